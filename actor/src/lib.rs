@@ -1,0 +1,1 @@
+//! Rollout workers (later the actor service; not yet implemented).

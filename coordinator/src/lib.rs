@@ -1,0 +1,1 @@
+//! K-task scheduling and the job API (later; not yet implemented).

@@ -1,0 +1,1 @@
+//! `.proto` files and generated gRPC code (later; not yet implemented).

@@ -1,0 +1,99 @@
+//! Strain limiting after integration (`resolve_edge_constraints`): positions are
+//! projected, velocities are not touched (the true velocity picks it up).
+
+use crate::model::Model;
+use crate::state::PointState;
+use std::ops::Range;
+
+/// All springs: length kept within ±25 % of the material rest length.
+const STRAIN_LIMIT: f64 = 0.25;
+/// Rigid voxels' axis springs: ±3 %.
+const RIGID_STRAIN_LIMIT: f64 = 0.03;
+
+/// Scratch for the simultaneous (Jacobi) pass.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ConstraintScratch {
+    cx: Vec<f64>,
+    cy: Vec<f64>,
+}
+
+impl ConstraintScratch {
+    pub fn new(n_edges: usize) -> ConstraintScratch {
+        ConstraintScratch {
+            cx: vec![0.0; n_edges],
+            cy: vec![0.0; n_edges],
+        }
+    }
+}
+
+/// Pass (a): every spring in `edge_ranges`, corrections computed from the same
+/// positions, then applied to a-points in spring order, then to b-points;
+/// fixed points are not moved.
+pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch) {
+    let hi = 1.0 + STRAIN_LIMIT;
+    let lo = 1.0 - STRAIN_LIMIT;
+    for r in edge_ranges {
+        for e in r.clone() {
+            let (a, b) = (model.spring_a[e], model.spring_b[e]);
+            let wx = p.x[a] - p.x[b];
+            let wy = p.y[a] - p.y[b];
+            let d = (wx * wx + wy * wy).sqrt();
+            let l0 = model.rest_length[e];
+            let over = (d - l0 * hi) / (d * 2.0);
+            let under = (d - l0 * lo) / (d * 2.0);
+            let stress = d / l0;
+            let (ox, oy) = if stress > hi { (wx * over, wy * over) } else { (0.0, 0.0) };
+            let (ux, uy) = if stress < lo { (wx * under, wy * under) } else { (0.0, 0.0) };
+            s.cx[e] = (ox + ux) * 0.8;
+            s.cy[e] = (oy + uy) * 0.8;
+        }
+    }
+    for r in edge_ranges {
+        for e in r.clone() {
+            let a = model.spring_a[e];
+            if !model.fixed[a] {
+                p.x[a] -= s.cx[e];
+                p.y[a] -= s.cy[e];
+            }
+        }
+    }
+    for r in edge_ranges {
+        for e in r.clone() {
+            let b = model.spring_b[e];
+            if !model.fixed[b] {
+                p.x[b] += s.cx[e];
+                p.y[b] += s.cy[e];
+            }
+        }
+    }
+}
+
+/// Pass (b): the four axis springs (top, right, bottom, left) of every RIGID
+/// voxel, sequentially with the already corrected positions; EvoGym does not
+/// check for fixed points here. `rigid_sides` lists the springs in that order.
+pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides: &[usize]) {
+    let hi = 1.0 + RIGID_STRAIN_LIMIT;
+    let lo = 1.0 - RIGID_STRAIN_LIMIT;
+    for &e in rigid_sides {
+        let (a, b) = (model.spring_a[e], model.spring_b[e]);
+        let wx = p.x[a] - p.x[b];
+        let wy = p.y[a] - p.y[b];
+        let d = (wx * wx + wy * wy).sqrt();
+        let l0 = model.rest_length[e];
+        let stress = d / l0;
+        let m = if stress >= hi {
+            (d - l0 * hi) / (d * 2.0)
+        } else if stress <= lo {
+            (d - l0 * lo) / (d * 2.0)
+        } else {
+            continue;
+        };
+        let (cx, cy) = (wx * m, wy * m);
+        // (over + under) · 0.5 with the inactive one zero.
+        let (cx, cy) = ((cx + 0.0) * 0.5, (cy + 0.0) * 0.5);
+        p.x[a] -= cx;
+        p.y[a] -= cy;
+        p.x[b] += cx;
+        p.y[b] += cy;
+    }
+}

@@ -1,0 +1,143 @@
+//! Observation-style queries computed exactly as EvoGym computes them.
+
+use crate::model::VOXEL_SIZE;
+
+/// Eigen's full sum of a contiguous, aligned `double` array with SSE2 packets of
+/// two: two packet accumulators over blocks of four, then the leftover packet,
+/// then the two lanes, then the scalar tail.
+pub(crate) fn eigen_sum(v: &[f64]) -> f64 {
+    let n = v.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let aligned = n / 2 * 2;
+    if aligned == 0 {
+        return v[0];
+    }
+    let aligned2 = n / 4 * 4;
+    let mut p0 = [v[0], v[1]];
+    if aligned > 2 {
+        let mut p1 = [v[2], v[3]];
+        let mut i = 4;
+        while i < aligned2 {
+            p0 = [p0[0] + v[i], p0[1] + v[i + 1]];
+            p1 = [p1[0] + v[i + 2], p1[1] + v[i + 3]];
+            i += 4;
+        }
+        p0 = [p0[0] + p1[0], p0[1] + p1[1]];
+        if aligned > aligned2 {
+            p0 = [p0[0] + v[aligned2], p0[1] + v[aligned2 + 1]];
+        }
+    }
+    let mut res = p0[0] + p0[1];
+    for &x in &v[aligned..] {
+        res += x;
+    }
+    res
+}
+
+/// Eigen's `rowwise().sum()` of a 2×N column-major matrix, vectorised across the
+/// two rows (`packetwise_redux_impl`): `c0 + ((c1 + c2) + (c3 + c4)) + …` over
+/// blocks of four, then the tail one by one. Checked against the full-precision
+/// initial orientations of the reference data, which depend on these bits.
+pub(crate) fn eigen_rowwise_sum(v: &[f64]) -> f64 {
+    let n = v.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let size4 = (n - 1) & !3;
+    let mut p = v[0];
+    let mut i = 1;
+    while i < size4 {
+        p += (v[i] + v[i + 1]) + (v[i + 2] + v[i + 3]);
+        i += 4;
+    }
+    for &x in &v[i..] {
+        p += x;
+    }
+    p
+}
+
+/// EvoGym's `object_orientation_at_time` on point sets `new` and `old` (step 0).
+pub(crate) fn orientation(nx: &[f64], ny: &[f64], ox: &[f64], oy: &[f64]) -> f64 {
+    let n = nx.len();
+    let cols = n as f64;
+    let (ncx, ncy) = (eigen_rowwise_sum(nx) / cols, eigen_rowwise_sum(ny) / cols);
+    let (ocx, ocy) = (eigen_rowwise_sum(ox) / cols, eigen_rowwise_sum(oy) / cols);
+    let mut weighted = Vec::with_capacity(n);
+    let mut mags_old = Vec::with_capacity(n);
+    let mut crosses = Vec::with_capacity(n);
+    for i in 0..n {
+        let (ax, ay) = (nx[i] - ncx, ny[i] - ncy);
+        let (bx, by) = (ox[i] - ocx, oy[i] - ocy);
+        let ma = (ax * ax + ay * ay).sqrt();
+        let mb = (bx * bx + by * by).sqrt();
+        let (ax, ay) = (ax / ma, ay / ma);
+        let (bx, by) = (bx / mb, by / mb);
+        let mut c = ax * bx + ay * by;
+        if ma * mb < 0.0000001 {
+            c = 0.99999;
+        }
+        if c > 1.0 {
+            c = 0.99999;
+        }
+        if c < -1.0 {
+            c = -0.99999;
+        }
+        weighted.push(c.acos() * mb);
+        mags_old.push(mb);
+        crosses.push(ax * by - ay * bx);
+    }
+    let pi = 3.1415926;
+    let mut angle = eigen_sum(&weighted) / eigen_sum(&mags_old);
+    if eigen_sum(&crosses) > 0.0 {
+        angle = 2.0 * pi - angle;
+    }
+    angle
+}
+
+/// EvoGym's `get_floor_obs` (in voxel units) times 0.1; inputs in simulator units.
+pub(crate) fn floor_observation(x: &[f64], y: &[f64], tx: &[f64], ty: &[f64], sight_dist: usize, sight_range: f64) -> Vec<f64> {
+    let vx: Vec<f64> = x.iter().map(|v| v / VOXEL_SIZE).collect();
+    let vy: Vec<f64> = y.iter().map(|v| v / VOXEL_SIZE).collect();
+    let cx = vx.iter().sum::<f64>() / vx.len() as f64;
+    let cy = vy.iter().sum::<f64>() / vy.len() as f64;
+    let d = sight_dist as f64;
+    let kept: Vec<(f64, f64)> = tx
+        .iter()
+        .zip(ty)
+        .map(|(a, b)| (a / VOXEL_SIZE, b / VOXEL_SIZE))
+        .filter(|&(a, _)| a > cx - (d + 0.5))
+        .filter(|&(a, _)| a < cx + (d + 0.5))
+        .filter(|&(_, b)| b < cy)
+        .collect();
+    let sd = sight_dist as i64;
+    (-sd..=sd)
+        .map(|i| {
+            let i = i as f64;
+            let mut e = 0.0 - sight_range + cy;
+            let mut found = false;
+            for &(a, b) in &kept {
+                if a > cx + (i - 0.5) && a < cx + (i + 0.5) && (!found || b > e) {
+                    e = b;
+                    found = true;
+                }
+            }
+            (cy - e).clamp(0.0, sight_range) * VOXEL_SIZE
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eigen_sum_small_and_large() {
+        assert_eq!(eigen_sum(&[1.0]), 1.0);
+        assert_eq!(eigen_sum(&[1.0, 2.0, 3.0]), 6.0);
+        let v: Vec<f64> = (0..37).map(f64::from).collect();
+        assert_eq!(eigen_sum(&v), 666.0);
+        assert_eq!(eigen_rowwise_sum(&v), 666.0);
+    }
+}

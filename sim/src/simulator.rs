@@ -1,0 +1,394 @@
+//! The simulator: a [`Model`], its moving state, the substep pipeline and the
+//! per-step snapshots that every query reads (EvoGym's `Sim` + `Environment`).
+
+use crate::bbtree::Aabb;
+use crate::model::Model;
+use crate::physics::constraints::{self, ConstraintScratch};
+use crate::physics::contact::{self, TreeBoxes};
+use crate::physics::forces::ForceModel;
+use crate::physics::integrate::{rk4_step, Rk4Scratch};
+use crate::physics::{actuation, DT, SUBSTEPS_PER_STEP};
+use crate::state::{PointState, SpringState};
+use crate::world::{World, WorldError};
+use crate::Material;
+use nalgebra::Vector2;
+use std::ops::Range;
+use std::sync::Arc;
+use thiserror::Error;
+
+/// Errors of simulator calls whose arguments come from a user or a peer.
+#[derive(Debug, Error, PartialEq)]
+pub enum SimError {
+    /// No object with that index.
+    #[error("no object with index {0}")]
+    UnknownObject(usize),
+    /// The object has no actuators.
+    #[error("object {0:?} is not a robot (it has no actuators)")]
+    NotARobot(String),
+    /// Wrong number of actuation values.
+    #[error("robot {robot:?} has {expected} actuators but the action has {got} values")]
+    ActionLength {
+        /// The robot.
+        robot: String,
+        /// Number of actuators.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A NaN or infinite actuation value.
+    #[error("action value {index} is {value}, not a finite number")]
+    NonFiniteAction {
+        /// Position in the action vector.
+        index: usize,
+        /// The value.
+        value: f64,
+    },
+    /// No snapshot was saved for that step.
+    #[error("no snapshot for step {requested} (the simulation is at step {current})")]
+    NoSnapshot {
+        /// Step asked for.
+        requested: usize,
+        /// Current step.
+        current: usize,
+    },
+}
+
+/// Result of one environment step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepOutcome {
+    /// All 30 substeps ran; time advanced and a snapshot was saved.
+    Stable,
+    /// A robot overlapped itself too much after substep `substep` (1-based): the
+    /// step was aborted, time did not advance and no snapshot was saved (EvoGym's
+    /// semantics; the internal state keeps the substeps already done).
+    Unstable {
+        /// The substep that raised the flag.
+        substep: usize,
+    },
+}
+
+impl StepOutcome {
+    /// True for [`StepOutcome::Stable`].
+    pub fn is_stable(self) -> bool {
+        self == StepOutcome::Stable
+    }
+}
+
+/// Positions and velocities of every point at one saved step.
+#[derive(Clone, Copy, Debug)]
+pub struct SnapshotView<'a> {
+    /// Positions x.
+    pub x: &'a [f64],
+    /// Positions y.
+    pub y: &'a [f64],
+    /// Velocities x.
+    pub vx: &'a [f64],
+    /// Velocities y.
+    pub vy: &'a [f64],
+}
+
+/// A running simulation.
+///
+/// Cloning a simulator copies its whole state (a full save point).
+#[derive(Clone, Debug)]
+pub struct Simulator {
+    model: Arc<Model>,
+    points: PointState,
+    springs: SpringState,
+    contact_x: Vec<f64>,
+    contact_y: Vec<f64>,
+    boxes: TreeBoxes,
+    rk4: Rk4Scratch,
+    constraint: ConstraintScratch,
+    goal_count: Vec<u32>,
+    /// Points and springs of objects that can move; the rest never change.
+    point_ranges: Vec<Range<usize>>,
+    edge_ranges: Vec<Range<usize>>,
+    /// Axis springs of RIGID voxels of moving objects, in the rigid pass order.
+    rigid_sides: Vec<usize>,
+    /// Saved steps, `4 * n_points` values each: x, y, vx, vy.
+    history: Vec<f64>,
+    time: usize,
+}
+
+fn merge_ranges(mut v: Vec<Range<usize>>) -> Vec<Range<usize>> {
+    v.retain(|r| !r.is_empty());
+    let mut out: Vec<Range<usize>> = Vec::new();
+    for r in v {
+        match out.last_mut() {
+            Some(last) if last.end == r.start => last.end = r.end,
+            _ => out.push(r),
+        }
+    }
+    out
+}
+
+impl Simulator {
+    /// Builds the simulation of `world` (robots first, then other objects by name).
+    pub fn new(world: &World) -> Result<Simulator, WorldError> {
+        Ok(Simulator::from_model(Arc::new(Model::build(world)?)))
+    }
+
+    /// Builds a simulator from an already built model (shared between copies).
+    pub fn from_model(model: Arc<Model>) -> Simulator {
+        let n = model.n_points();
+        let e = model.n_edges();
+        let points = PointState::at_rest(&model.initial_x, &model.initial_y);
+        let springs = SpringState {
+            rest: model.rest_length.clone(),
+            goal: model.rest_length.clone(),
+        };
+        let moving: Vec<_> = model.objects.iter().filter(|o| o.moves).collect();
+        let point_ranges = merge_ranges(moving.iter().map(|o| o.points.clone()).collect());
+        let edge_ranges = merge_ranges(moving.iter().map(|o| o.edges.clone()).collect());
+        let mut rigid_sides = Vec::new();
+        for o in &moving {
+            for v in o.voxels.iter().filter(|v| v.material == Material::Rigid) {
+                rigid_sides.extend_from_slice(&v.edges);
+            }
+        }
+        let boxes = TreeBoxes::new(&model, &points.x, &points.y);
+        let mut sim = Simulator {
+            points,
+            springs,
+            contact_x: vec![0.0; n],
+            contact_y: vec![0.0; n],
+            boxes,
+            rk4: Rk4Scratch::new(n, e),
+            constraint: ConstraintScratch::new(e),
+            goal_count: Vec::new(),
+            point_ranges,
+            edge_ranges,
+            rigid_sides,
+            history: Vec::new(),
+            time: 0,
+            model,
+        };
+        sim.save_snapshot();
+        sim
+    }
+
+    /// The static model (points, springs, objects, orders).
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// The shared model, for building more simulators of the same world cheaply.
+    pub fn shared_model(&self) -> Arc<Model> {
+        Arc::clone(&self.model)
+    }
+
+    /// Index of the object called `name`, in load order.
+    pub fn object_index(&self, name: &str) -> Option<usize> {
+        self.model.objects.iter().position(|o| o.name == name)
+    }
+
+    /// Current step counter (number of completed environment steps since reset).
+    pub fn time(&self) -> usize {
+        self.time
+    }
+
+    /// Current internal point state (may be mid-step after an unstable step).
+    pub fn point_state(&self) -> &PointState {
+        &self.points
+    }
+
+    /// Sets a robot's actuation targets (one value per actuator, in action order).
+    /// Values are used as given; tasks clip them to [0.6, 1.6] first.
+    pub fn set_action(&mut self, object: usize, actions: &[f64]) -> Result<(), SimError> {
+        let obj = self.model.objects.get(object).ok_or(SimError::UnknownObject(object))?;
+        if obj.actuators.is_empty() {
+            return Err(SimError::NotARobot(obj.name.clone()));
+        }
+        if actions.len() != obj.actuators.len() {
+            return Err(SimError::ActionLength {
+                robot: obj.name.clone(),
+                expected: obj.actuators.len(),
+                got: actions.len(),
+            });
+        }
+        if let Some((index, &value)) = actions.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(SimError::NonFiniteAction { index, value });
+        }
+        actuation::set_goals(&self.model, object, actions, &mut self.springs, &mut self.goal_count);
+        Ok(())
+    }
+
+    /// One environment step: up to 30 substeps, then a snapshot.
+    pub fn step(&mut self) -> StepOutcome {
+        for k in 0..SUBSTEPS_PER_STEP {
+            if self.substep() {
+                return StepOutcome::Unstable { substep: k + 1 };
+            }
+        }
+        self.time += 1;
+        self.save_snapshot();
+        StepOutcome::Stable
+    }
+
+    /// One physics substep (EvoGym `Environment::step`); returns the instability flag.
+    fn substep(&mut self) -> bool {
+        let model = &*self.model;
+        let unstable = contact::resolve_contacts(model, &self.points, &mut self.boxes, &mut self.contact_x, &mut self.contact_y);
+        for r in &self.edge_ranges {
+            actuation::relax_rest_lengths(model, &self.points, &mut self.springs, r.clone());
+        }
+        let fm = ForceModel {
+            spring_a: &model.spring_a,
+            spring_b: &model.spring_b,
+            stiffness: &model.stiffness,
+            rest: &self.springs.rest,
+            mass: &model.mass,
+            contact_x: &self.contact_x,
+            contact_y: &self.contact_y,
+            edge_ranges: &self.edge_ranges,
+            point_ranges: &self.point_ranges,
+        };
+        rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4);
+        constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint);
+        constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides);
+        let p = &mut self.points;
+        for r in &self.point_ranges {
+            for i in r.clone() {
+                p.ux[i] = (p.x[i] - p.x_last[i]) / DT;
+                p.uy[i] = (p.y[i] - p.y_last[i]) / DT;
+                p.x_last[i] = p.x[i];
+                p.y_last[i] = p.y[i];
+            }
+        }
+        unstable
+    }
+
+    fn save_snapshot(&mut self) {
+        let p = &self.points;
+        self.history.extend_from_slice(&p.x);
+        self.history.extend_from_slice(&p.y);
+        self.history.extend_from_slice(&p.vx);
+        self.history.extend_from_slice(&p.vy);
+    }
+
+    /// The snapshot saved after step `t` (0 = initial state).
+    pub fn snapshot(&self, t: usize) -> Result<SnapshotView<'_>, SimError> {
+        if t > self.time {
+            return Err(SimError::NoSnapshot {
+                requested: t,
+                current: self.time,
+            });
+        }
+        let n = self.model.n_points();
+        let s = &self.history[4 * n * t..4 * n * (t + 1)];
+        Ok(SnapshotView {
+            x: &s[..n],
+            y: &s[n..2 * n],
+            vx: &s[2 * n..3 * n],
+            vy: &s[3 * n..],
+        })
+    }
+
+    /// Returns to the snapshot of step `t`: positions and velocities from it, true
+    /// velocity = velocity, later snapshots erased (EvoGym `revert`). Actuation
+    /// goals are kept, as in EvoGym; the next `set_action` overwrites them.
+    pub fn revert(&mut self, t: usize) -> Result<(), SimError> {
+        let snap = self.snapshot(t)?;
+        let (x, y, vx, vy) = (snap.x.to_vec(), snap.y.to_vec(), snap.vx.to_vec(), snap.vy.to_vec());
+        let p = &mut self.points;
+        p.x_last.clone_from(&x);
+        p.y_last.clone_from(&y);
+        p.ux.clone_from(&vx);
+        p.uy.clone_from(&vy);
+        p.x = x;
+        p.y = y;
+        p.vx = vx;
+        p.vy = vy;
+        self.time = t;
+        self.history.truncate(4 * self.model.n_points() * (t + 1));
+        Ok(())
+    }
+
+    /// `revert(0)`: back to the initial state.
+    pub fn reset(&mut self) {
+        self.revert(0).expect("snapshot 0 always exists");
+    }
+
+    fn object(&self, object: usize) -> Result<&crate::model::ObjectModel, SimError> {
+        self.model.objects.get(object).ok_or(SimError::UnknownObject(object))
+    }
+
+    /// An object's point positions at step `t` (xs, ys), in point order.
+    pub fn object_positions(&self, object: usize, t: usize) -> Result<(&[f64], &[f64]), SimError> {
+        let r = self.object(object)?.points.clone();
+        let s = self.snapshot(t)?;
+        Ok((&s.x[r.clone()], &s.y[r]))
+    }
+
+    /// An object's point velocities at step `t` (vxs, vys).
+    pub fn object_velocities(&self, object: usize, t: usize) -> Result<(&[f64], &[f64]), SimError> {
+        let r = self.object(object)?.points.clone();
+        let s = self.snapshot(t)?;
+        Ok((&s.vx[r.clone()], &s.vy[r]))
+    }
+
+    /// Unweighted mean of an object's point positions at step `t`.
+    pub fn object_com(&self, object: usize, t: usize) -> Result<Vector2<f64>, SimError> {
+        let (x, y) = self.object_positions(object, t)?;
+        Ok(Vector2::new(mean(x), mean(y)))
+    }
+
+    /// Mean of an object's point velocities at step `t`.
+    pub fn object_com_velocity(&self, object: usize, t: usize) -> Result<Vector2<f64>, SimError> {
+        let (x, y) = self.object_velocities(object, t)?;
+        Ok(Vector2::new(mean(x), mean(y)))
+    }
+
+    /// Point positions relative to the object's centre of mass at step `t`,
+    /// all xs then all ys (EvoGym's `get_relative_pos_obs` layout, simulator units).
+    pub fn relative_positions(&self, object: usize, t: usize) -> Result<Vec<f64>, SimError> {
+        let (x, y) = self.object_positions(object, t)?;
+        let c = self.object_com(object, t)?;
+        Ok(x.iter().map(|v| v - c.x).chain(y.iter().map(|v| v - c.y)).collect())
+    }
+
+    /// Orientation of an object at step `t` relative to step 0, in [0, 2π),
+    /// counter-clockwise, exactly as EvoGym computes it
+    /// (`Environment::object_orientation_at_time`, including its 0.99999 clamps
+    /// and its π = 3.1415926).
+    pub fn object_orientation(&self, object: usize, t: usize) -> Result<f64, SimError> {
+        let (nx, ny) = self.object_positions(object, t)?;
+        let (ox, oy) = self.object_positions(object, 0)?;
+        Ok(crate::query::orientation(nx, ny, ox, oy))
+    }
+
+    /// The floor (elevation) observation: for `2 D + 1` one-voxel-wide columns centred
+    /// on the object's COM, the distance down to the highest point of the `terrain`
+    /// objects in that column, clipped to [0, R] voxels, in simulator units
+    /// (EvoGym's `get_floor_obs`, with `BenchmarkBase`'s scaling).
+    pub fn floor_observation(&self, object: usize, terrain: &[usize], t: usize, sight_dist: usize, sight_range: f64) -> Result<Vec<f64>, SimError> {
+        let (x, y) = self.object_positions(object, t)?;
+        let mut tx = Vec::new();
+        let mut ty = Vec::new();
+        for &o in terrain {
+            let (a, b) = self.object_positions(o, t)?;
+            tx.extend_from_slice(a);
+            ty.extend_from_slice(b);
+        }
+        Ok(crate::query::floor_observation(x, y, &tx, &ty, sight_dist, sight_range))
+    }
+
+    /// Bounding boxes of every surface voxel of `object` at the start of the last
+    /// substep, as (min_x, min_y, max_x, max_y) per tree leaf (for renderers and tests).
+    pub fn surface_boxes(&self, object: usize) -> Result<Vec<(f64, f64, f64, f64)>, SimError> {
+        let o = self.object(object)?;
+        let boxes: &[Aabb] = &self.boxes.per_object[object];
+        Ok(o.tree
+            .nodes
+            .iter()
+            .zip(boxes)
+            .filter(|(n, _)| matches!(n, crate::bbtree::Node::Leaf(_)))
+            .map(|(_, b)| (b.min_x, b.min_y, b.max_x, b.max_y))
+            .collect())
+    }
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
