@@ -22,6 +22,7 @@
 //! ```
 
 mod bbtree;
+pub mod bench;
 pub mod body;
 pub mod material;
 pub mod model;
@@ -39,4 +40,5 @@ pub use body::{Body, BodyError};
 pub use material::Material;
 pub use model::{Model, ObjectModel, Voxel, VOXEL_SIZE};
 pub use simulator::{SimError, Simulator, SnapshotView, StepOutcome};
+pub use terrain::builtin_robot_placement;
 pub use world::{World, WorldError, WorldObject};

@@ -5,7 +5,7 @@ use crate::bbtree::Aabb;
 use crate::model::Model;
 use crate::physics::constraints::{self, ConstraintScratch};
 use crate::physics::contact::{self, TreeBoxes};
-use crate::physics::forces::ForceModel;
+use crate::physics::forces::{self, ForceModel};
 use crate::physics::integrate::{rk4_step, Rk4Scratch};
 use crate::physics::{actuation, DT, SUBSTEPS_PER_STEP};
 use crate::state::{PointState, SpringState};
@@ -130,9 +130,21 @@ impl Simulator {
     }
 
     /// Builds a simulator from an already built model (shared between copies).
+    ///
+    /// # Panics
+    /// If the model is inconsistent (a spring or voxel naming a point that does
+    /// not exist, or per-point / per-spring arrays of different lengths). Models
+    /// from [`Model::build`] always pass; the hot loops rely on this check.
     pub fn from_model(model: Arc<Model>) -> Simulator {
         let n = model.n_points();
         let e = model.n_edges();
+        assert!(
+            [model.initial_y.len(), model.mass.len(), model.fixed.len()].iter().all(|&l| l == n)
+                && [model.spring_b.len(), model.rest_length.len(), model.stiffness.len(), model.on_surface.len()].iter().all(|&l| l == e)
+                && model.spring_a.iter().chain(&model.spring_b).all(|&p| p < n)
+                && model.objects.iter().flat_map(|o| &o.voxels).all(|v| v.points.iter().all(|&p| p < n) && v.edges.iter().all(|&s| s < e)),
+            "inconsistent simulator model"
+        );
         let points = PointState::at_rest(&model.initial_x, &model.initial_y);
         let springs = SpringState {
             rest: model.rest_length.clone(),
@@ -230,8 +242,11 @@ impl Simulator {
     fn substep(&mut self) -> bool {
         let model = &*self.model;
         let unstable = contact::resolve_contacts(model, &self.points, &mut self.boxes, &mut self.contact_x, &mut self.contact_y);
+        // The spring geometry at the substep start serves both the rest-length
+        // update and the first RK4 stage.
+        forces::spring_geometry(&model.spring_a, &model.spring_b, &self.edge_ranges, &self.points.x, &self.points.y, &mut self.rk4.forces);
         for r in &self.edge_ranges {
-            actuation::relax_rest_lengths(model, &self.points, &mut self.springs, r.clone());
+            actuation::relax_rest_lengths(&self.rk4.forces.dist, &mut self.springs, r.clone());
         }
         let fm = ForceModel {
             spring_a: &model.spring_a,
@@ -244,8 +259,8 @@ impl Simulator {
             edge_ranges: &self.edge_ranges,
             point_ranges: &self.point_ranges,
         };
-        rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4);
-        constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint);
+        rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4, true);
+        constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint, &mut self.rk4.forces);
         constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides);
         let p = &mut self.points;
         for r in &self.point_ranges {

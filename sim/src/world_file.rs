@@ -245,10 +245,15 @@ impl Ctx<'_> {
     fn uint(&self, v: &Json, path: &str, what: &str) -> Result<u64, WorldError> {
         match v {
             Json::UInt(u) => Ok(*u),
-            Json::NegInt(i) => Err(self.err(path, format!("{what} must not be negative, found {i}"))),
+            Json::NegInt(i) => {
+                Err(self.err(path, format!("{what} must not be negative, found {i}")))
+            }
             _ => Err(self.err(
                 path,
-                format!("{what} must be a non-negative integer, found {}", describe(v)),
+                format!(
+                    "{what} must be a non-negative integer, found {}",
+                    describe(v)
+                ),
             )),
         }
     }
@@ -285,7 +290,8 @@ fn parse_object(
     let indices = ctx.array(ctx.field(entries, path, "indices")?, &indices_path)?;
     let types = ctx.array(ctx.field(entries, path, "types")?, &types_path)?;
     let neighbors_value = ctx.field(entries, path, "neighbors")?;
-    let neighbors = ctx.object(neighbors_value, &neighbors_path)?;
+    // Duplicated keys are checked in the neighbours loop, after the indices.
+    let neighbors = ctx.entries(neighbors_value, &neighbors_path)?;
     if indices.len() != types.len() {
         return Err(ctx.err(
             types_path,
@@ -326,28 +332,27 @@ fn parse_object(
         }
         cells.push((index % grid_width, index / grid_width));
         let tpath = format!("{types_path}[{k}]");
-        let material = match tv {
-            Json::UInt(code @ 1..=5) => Material::from_code(*code as i64),
-            Json::UInt(0) => {
-                return Err(ctx.err(
+        let material =
+            match tv {
+                Json::UInt(code @ 1..=5) => Material::from_code(*code as i64),
+                Json::UInt(0) => return Err(ctx.err(
                     tpath,
                     "material code 0 (empty) cannot be listed as a voxel; valid codes are 1..=5",
-                ))
-            }
-            Json::UInt(code) => {
-                return Err(ctx.err(
-                    tpath,
-                    format!("unknown material code {code}; valid codes are 1..=5"),
-                ))
-            }
-            Json::NegInt(code) => {
-                return Err(ctx.err(
-                    tpath,
-                    format!("unknown material code {code}; valid codes are 1..=5"),
-                ))
-            }
-            _ => None,
-        };
+                )),
+                Json::UInt(code) => {
+                    return Err(ctx.err(
+                        tpath,
+                        format!("unknown material code {code}; valid codes are 1..=5"),
+                    ))
+                }
+                Json::NegInt(code) => {
+                    return Err(ctx.err(
+                        tpath,
+                        format!("unknown material code {code}; valid codes are 1..=5"),
+                    ))
+                }
+                _ => None,
+            };
         let Some(material) = material else {
             return Err(ctx.err(
                 tpath,
@@ -360,8 +365,15 @@ fn parse_object(
         materials.push(material);
     }
     let mut pairs = BTreeSet::new();
+    let mut seen_keys = BTreeSet::new();
     for (key, list) in neighbors {
         let kpath = path_key(&neighbors_path, key);
+        if !seen_keys.insert(key.as_str()) {
+            return Err(ctx.err(
+                kpath,
+                format!("key {} appears more than once", json_string(key)),
+            ));
+        }
         let a = match key.parse::<u64>() {
             Ok(a) if a.to_string() == *key => a,
             _ => {
@@ -436,8 +448,8 @@ impl World {
     /// ```
     pub fn from_evogym_json(text: &str, source_name: &str) -> Result<World, WorldError> {
         let ctx = Ctx { source_name };
-        let doc: Json =
-            serde_json::from_str(text).map_err(|e| ctx.err("(document)", format!("invalid JSON: {e}")))?;
+        let doc: Json = serde_json::from_str(text)
+            .map_err(|e| ctx.err("(document)", format!("invalid JSON: {e}")))?;
         let root = ctx.object(&doc, "")?;
         let grid_width = positive(&ctx, ctx.field(root, "", "grid_width")?, "grid_width")?;
         let grid_height = positive(&ctx, ctx.field(root, "", "grid_height")?, "grid_height")?;
@@ -570,10 +582,7 @@ impl World {
                 join(&mut voxels.keys().map(|i| i.to_string())),
                 join(&mut voxels.values().map(|v| v.0.to_string())),
                 join(&mut voxels.iter().map(|(i, v)| {
-                    format!(
-                        "\"{i}\":[{}]",
-                        join(&mut v.1.iter().map(|j| j.to_string()))
-                    )
+                    format!("\"{i}\":[{}]", join(&mut v.1.iter().map(|j| j.to_string())))
                 })),
             );
         }

@@ -132,7 +132,7 @@ fn arbitrary_strings_never_panic() {
         "[{}\\[\\],:\"0-9a-z_ .eE+-]{0,120}",
         "\\{\"grid_width\": ?[0-9-]{1,3}, ?\"grid_height\": ?[0-9.]{1,3}, ?\"objects\": ?\\{[{}\\[\\],:\"0-9a-z_ ]{0,80}",
     ];
-    run_property("arbitrary strings", 3000, strategy, |s| parse_anything(&s));
+    run_property("arbitrary strings", 4000, strategy, |s| parse_anything(&s));
 }
 
 /// One byte-level edit of a file.
@@ -159,8 +159,8 @@ fn edit_strategy() -> impl Strategy<Value = Edit> {
 #[test]
 fn mutated_world_files_never_panic() {
     let texts = reference_texts();
-    let strategy = (0..texts.len(), prop::collection::vec(edit_strategy(), 1..6));
-    run_property("mutated world files", 600, strategy, |(file, edits)| {
+    let strategy = (0..texts.len(), prop::collection::vec(edit_strategy(), 1..4));
+    run_property("mutated world files", 1500, strategy, |(file, edits)| {
         let mut bytes = texts[file].as_bytes().to_vec();
         for e in edits {
             let n = bytes.len().max(1);
@@ -193,22 +193,37 @@ struct GenObject {
 
 const NAMES: [&str; 5] = ["ground", "package", "platform_1", "robot", "box"];
 
-fn gen_object() -> impl Strategy<Value = GenObject> {
+fn gen_object(w: u64, h: u64) -> impl Strategy<Value = GenObject> {
     let ty = prop_oneof![12 => 1..=5i64, 1 => -1..=7i64];
+    // x may reach the width (the index then wraps onto the next row) and the last
+    // row's wrap may leave the grid; most cells are inside.
+    let cell = prop_oneof![
+        8 => (0..w, 0..h),
+        1 => (0..w + 1, 0..h + 1),
+    ];
     (
         0..NAMES.len(),
-        prop::collection::vec((0..7u64, 0..7u64, ty), 1..10),
+        prop::collection::vec((cell, ty), 1..10),
+        prop::bool::weighted(0.85),
         0..4u8,
         prop::collection::vec((0..10usize, prop::collection::vec(-1..40i64, 0..4)), 0..4),
         prop::option::weighted(0.1, -1..50i64),
     )
         .prop_map(
-            |(name, cells, neighbor_mode, random_neighbors, extra_key)| GenObject {
-                name,
-                cells,
-                neighbor_mode,
-                random_neighbors,
-                extra_key,
+            |(name, cells, dedup, neighbor_mode, random_neighbors, extra_key)| {
+                let mut cells: Vec<(u64, u64, i64)> =
+                    cells.into_iter().map(|((x, y), t)| (x, y, t)).collect();
+                if dedup {
+                    let mut seen = BTreeSet::new();
+                    cells.retain(|&(x, y, _)| seen.insert((x, y)));
+                }
+                GenObject {
+                    name,
+                    cells,
+                    neighbor_mode,
+                    random_neighbors,
+                    extra_key,
+                }
             },
         )
 }
@@ -222,7 +237,11 @@ fn write_world(w: u64, h: u64, objects: &[GenObject]) -> String {
         }
         // x may exceed the width: the index then wraps onto another row, which the
         // reader must treat like any other index.
-        let idx: Vec<i64> = o.cells.iter().map(|&(x, y, _)| (y * w + x) as i64).collect();
+        let idx: Vec<i64> = o
+            .cells
+            .iter()
+            .map(|&(x, y, _)| (y * w + x) as i64)
+            .collect();
         let types: Vec<String> = o.cells.iter().map(|c| c.2.to_string()).collect();
         let adjacent = |a: i64, b: i64| {
             let (a, b) = (a as u64, b as u64);
@@ -273,8 +292,14 @@ fn write_world(w: u64, h: u64, objects: &[GenObject]) -> String {
 
 #[test]
 fn random_world_json_parses_or_errors() {
-    let strategy = (1..7u64, 1..7u64, prop::collection::vec(gen_object(), 0..4));
-    run_property("random world JSON", 1500, strategy, |(w, h, objects)| {
+    let strategy = (1..7u64, 1..7u64).prop_flat_map(|(w, h)| {
+        (
+            Just(w),
+            Just(h),
+            prop::collection::vec(gen_object(w, h), 0..4),
+        )
+    });
+    run_property("random world JSON", 3000, strategy, |(w, h, objects)| {
         let text = write_world(w, h, &objects);
         match World::from_evogym_json(&text, "gen") {
             Ok(world) => {
@@ -315,7 +340,11 @@ fn api_object() -> impl Strategy<Value = ApiObject> {
 
 /// Cells and world-coordinate connections of each object, for comparing worlds
 /// whose objects may have been trimmed to their bounding boxes.
-type Footprint = (String, BTreeSet<(usize, usize, u8)>, BTreeSet<((usize, usize), (usize, usize))>);
+type Footprint = (
+    String,
+    BTreeSet<(usize, usize, u8)>,
+    BTreeSet<((usize, usize), (usize, usize))>,
+);
 
 fn footprint(world: &World) -> Vec<Footprint> {
     world
@@ -352,7 +381,7 @@ fn is_tight(body: &Body) -> bool {
 #[test]
 fn random_api_worlds_round_trip() {
     let strategy = prop::collection::vec(api_object(), 1..5);
-    run_property("random API worlds", 800, strategy, |objects| {
+    run_property("random API worlds", 1500, strategy, |objects| {
         let mut world = World::new("api");
         for (k, (codes, x, y, mode, keep)) in objects.iter().enumerate() {
             let body = Body::from_codes(codes).map_err(|e| TestCaseError::fail(e.to_string()))?;
@@ -405,7 +434,7 @@ fn random_api_worlds_round_trip() {
 fn body_from_codes_ragged_rows() {
     let code = prop_oneof![8 => 0..=5i64, 1 => any::<i64>(), 1 => -2..9i64];
     let strategy = prop::collection::vec(prop::collection::vec(code, 0..5), 0..5);
-    run_property("Body::from_codes", 3000, strategy, |rows| {
+    run_property("Body::from_codes", 4000, strategy, |rows| {
         let result = Body::from_codes(&rows);
         let width = rows.first().map_or(0, Vec::len);
         let bad_code = rows
@@ -437,9 +466,7 @@ fn body_from_codes_ragged_rows() {
                 prop_assert_ne!(len, width);
                 false
             }
-            Err(other) => {
-                return Err(TestCaseError::fail(format!("unexpected error {other:?}")))
-            }
+            Err(other) => return Err(TestCaseError::fail(format!("unexpected error {other:?}"))),
         };
         Ok(accepted)
     });
@@ -455,42 +482,52 @@ fn body_validate_connections_random_pairs() {
             prop::collection::vec((index.clone(), index), 0..8),
         )
     });
-    run_property("Body::validate_connections", 3000, strategy, |(codes, pairs)| {
-        let body = Body::from_codes(&codes).map_err(|e| TestCaseError::fail(e.to_string()))?;
-        let (w, h) = (body.width(), body.height());
-        let n = (w * h) as i64;
-        // The first pair that is out of range, not adjacent, or touches an empty cell.
-        let first_bad = pairs.iter().position(|&(a, b)| {
-            if a < 0 || b < 0 || a >= n || b >= n {
-                return true;
-            }
-            let (a, b) = (a as usize, b as usize);
-            let (ra, ca, rb, cb) = (a / w, a % w, b / w, b % w);
-            let adjacent = (ra == rb && ca.abs_diff(cb) == 1) || (ca == cb && ra.abs_diff(rb) == 1);
-            !adjacent || body.cells()[a] == Material::Empty || body.cells()[b] == Material::Empty
-        });
-        let accepted = match body.validate_connections(&pairs) {
-            Ok(out) => {
-                prop_assert_eq!(first_bad, None);
-                let expected: Vec<(usize, usize)> =
-                    pairs.iter().map(|&(a, b)| (a as usize, b as usize)).collect();
-                prop_assert_eq!(&out, &expected);
-                // Any valid list can be asked about connectivity.
-                let _ = body.is_connected_through(&out);
-                true
-            }
-            Err(
-                BodyError::ConnectionOutOfRange { index, .. }
-                | BodyError::ConnectionNotAdjacent { index, .. }
-                | BodyError::ConnectionToEmpty { index, .. },
-            ) => {
-                prop_assert_eq!(Some(index), first_bad);
-                false
-            }
-            Err(other) => {
-                return Err(TestCaseError::fail(format!("unexpected error {other:?}")))
-            }
-        };
-        Ok(accepted)
-    });
+    run_property(
+        "Body::validate_connections",
+        4000,
+        strategy,
+        |(codes, pairs)| {
+            let body = Body::from_codes(&codes).map_err(|e| TestCaseError::fail(e.to_string()))?;
+            let (w, h) = (body.width(), body.height());
+            let n = (w * h) as i64;
+            // The first pair that is out of range, not adjacent, or touches an empty cell.
+            let first_bad = pairs.iter().position(|&(a, b)| {
+                if a < 0 || b < 0 || a >= n || b >= n {
+                    return true;
+                }
+                let (a, b) = (a as usize, b as usize);
+                let (ra, ca, rb, cb) = (a / w, a % w, b / w, b % w);
+                let adjacent =
+                    (ra == rb && ca.abs_diff(cb) == 1) || (ca == cb && ra.abs_diff(rb) == 1);
+                !adjacent
+                    || body.cells()[a] == Material::Empty
+                    || body.cells()[b] == Material::Empty
+            });
+            let accepted = match body.validate_connections(&pairs) {
+                Ok(out) => {
+                    prop_assert_eq!(first_bad, None);
+                    let expected: Vec<(usize, usize)> = pairs
+                        .iter()
+                        .map(|&(a, b)| (a as usize, b as usize))
+                        .collect();
+                    prop_assert_eq!(&out, &expected);
+                    // Any valid list can be asked about connectivity.
+                    let _ = body.is_connected_through(&out);
+                    true
+                }
+                Err(
+                    BodyError::ConnectionOutOfRange { index, .. }
+                    | BodyError::ConnectionNotAdjacent { index, .. }
+                    | BodyError::ConnectionToEmpty { index, .. },
+                ) => {
+                    prop_assert_eq!(Some(index), first_bad);
+                    false
+                }
+                Err(other) => {
+                    return Err(TestCaseError::fail(format!("unexpected error {other:?}")))
+                }
+            };
+            Ok(accepted)
+        },
+    );
 }

@@ -86,12 +86,21 @@ fn every_builtin_equals_its_reference_file() {
         // Every world cell.
         for y in 0..builtin.height() {
             for x in 0..builtin.width() {
-                assert_eq!(builtin.cell(x, y), parsed.cell(x, y), "{id}: cell ({x}, {y})");
+                assert_eq!(
+                    builtin.cell(x, y),
+                    parsed.cell(x, y),
+                    "{id}: cell ({x}, {y})"
+                );
             }
         }
 
         // Objects: order, names, placement, grids, connections.
-        let names = |w: &World| w.objects().iter().map(|o| o.name.clone()).collect::<Vec<_>>();
+        let names = |w: &World| {
+            w.objects()
+                .iter()
+                .map(|o| o.name.clone())
+                .collect::<Vec<_>>()
+        };
         assert_eq!(names(&builtin), names(&parsed), "{id}: object order");
         for (b, p) in builtin.objects().iter().zip(parsed.objects()) {
             assert_eq!((b.x, b.y), (p.x, p.y), "{id}/{}: position", b.name);
@@ -142,8 +151,14 @@ fn voxel_counts_match_the_spec() {
         let o = w.objects().iter().find(|o| o.name == name).unwrap();
         o.body.cells().iter().filter(|c| **c == m).count()
     };
-    assert_eq!(count("BridgeWalker-v0", "new_object_2", Material::Fixed), 92);
-    assert_eq!(count("BridgeWalker-v0", "new_object_2", Material::Soft), 104);
+    assert_eq!(
+        count("BridgeWalker-v0", "new_object_2", Material::Fixed),
+        92
+    );
+    assert_eq!(
+        count("BridgeWalker-v0", "new_object_2", Material::Soft),
+        104
+    );
     assert_eq!(count("Climber-v0", "pipe", Material::Fixed), 190);
     assert_eq!(count("Pusher-v0", "package", Material::Soft), 6);
 }
@@ -236,7 +251,10 @@ fn written_file_lists_neighbors_both_ways() {
         serde_json::json!([108, 109, 110, 208, 209, 210])
     );
     assert_eq!(package["types"], serde_json::json!([2, 2, 2, 2, 2, 2]));
-    assert_eq!(package["neighbors"]["109"], serde_json::json!([108, 110, 209]));
+    assert_eq!(
+        package["neighbors"]["109"],
+        serde_json::json!([108, 110, 209])
+    );
     assert_eq!(package["neighbors"]["208"], serde_json::json!([108, 209]));
 }
 
@@ -312,8 +330,13 @@ fn expect_format(text: &str, field: &str, parts: &[&str]) {
     for p in parts {
         assert!(m.contains(p), "message {m:?} lacks {p:?} for {text}");
     }
-    let shown = World::from_evogym_json(text, "test.json").unwrap_err().to_string();
-    assert!(shown.contains("test.json") && shown.contains(field), "{shown}");
+    let shown = World::from_evogym_json(text, "test.json")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        shown.contains("test.json") && shown.contains(field),
+        "{shown}"
+    );
 }
 
 /// A one-object world around `record` (the JSON of the object record).
@@ -325,13 +348,21 @@ fn one(record: &str) -> String {
 fn malformed_json() {
     expect_format("{", "(document)", &["invalid JSON"]);
     expect_format("", "(document)", &["invalid JSON"]);
-    expect_format(r#"{"grid_width": 1} trailing"#, "(document)", &["invalid JSON"]);
+    expect_format(
+        r#"{"grid_width": 1} trailing"#,
+        "(document)",
+        &["invalid JSON"],
+    );
     expect_format(&"[".repeat(10_000), "(document)", &["invalid JSON"]);
 }
 
 #[test]
 fn root_must_be_an_object() {
-    expect_format("[1, 2]", "(root)", &["expected a JSON object", "array of 2"]);
+    expect_format(
+        "[1, 2]",
+        "(root)",
+        &["expected a JSON object", "array of 2"],
+    );
     expect_format("42", "(root)", &["42"]);
     expect_format("null", "(root)", &["null"]);
 }
@@ -339,9 +370,23 @@ fn root_must_be_an_object() {
 #[test]
 fn grid_size_fields() {
     let objs = r#""objects": {}"#;
-    expect_format(&format!(r#"{{"grid_height": 1, {objs}}}"#), "grid_width", &["missing"]);
-    expect_format(&format!(r#"{{"grid_width": 1, {objs}}}"#), "grid_height", &["missing"]);
-    for (bad, shown) in [("0", "0"), ("-3", "-3"), ("2.5", "2.5"), (r#""5""#, "\"5\""), ("null", "null")] {
+    expect_format(
+        &format!(r#"{{"grid_height": 1, {objs}}}"#),
+        "grid_width",
+        &["missing"],
+    );
+    expect_format(
+        &format!(r#"{{"grid_width": 1, {objs}}}"#),
+        "grid_height",
+        &["missing"],
+    );
+    for (bad, shown) in [
+        ("0", "0"),
+        ("-3", "-3"),
+        ("2.5", "2.5"),
+        (r#""5""#, "\"5\""),
+        ("null", "null"),
+    ] {
         expect_format(
             &format!(r#"{{"grid_width": {bad}, "grid_height": 1, {objs}}}"#),
             "grid_width",
@@ -354,26 +399,47 @@ fn grid_size_fields() {
         );
     }
     // An empty objects map is a valid (empty, 1x1) world.
-    let w = World::from_evogym_json(r#"{"grid_width": 1, "grid_height": 1, "objects": {}}"#, "e").unwrap();
+    let w = World::from_evogym_json(r#"{"grid_width": 1, "grid_height": 1, "objects": {}}"#, "e")
+        .unwrap();
     assert_eq!((w.width(), w.height(), w.objects().len()), (1, 1, 0));
 }
 
 #[test]
 fn objects_field() {
-    expect_format(r#"{"grid_width": 1, "grid_height": 1}"#, "objects", &["missing"]);
+    expect_format(
+        r#"{"grid_width": 1, "grid_height": 1}"#,
+        "objects",
+        &["missing"],
+    );
     expect_format(
         r#"{"grid_width": 1, "grid_height": 1, "objects": [1]}"#,
         "objects",
         &["expected a JSON object", "array of 1"],
     );
-    expect_format(&one("7"), "objects.ground", &["expected a JSON object", "7"]);
+    expect_format(
+        &one("7"),
+        "objects.ground",
+        &["expected a JSON object", "7"],
+    );
 }
 
 #[test]
 fn record_fields() {
-    expect_format(&one(r#"{"types": [5], "neighbors": {}}"#), "objects.ground.indices", &["missing"]);
-    expect_format(&one(r#"{"indices": [0], "neighbors": {}}"#), "objects.ground.types", &["missing"]);
-    expect_format(&one(r#"{"indices": [0], "types": [5]}"#), "objects.ground.neighbors", &["missing"]);
+    expect_format(
+        &one(r#"{"types": [5], "neighbors": {}}"#),
+        "objects.ground.indices",
+        &["missing"],
+    );
+    expect_format(
+        &one(r#"{"indices": [0], "neighbors": {}}"#),
+        "objects.ground.types",
+        &["missing"],
+    );
+    expect_format(
+        &one(r#"{"indices": [0], "types": [5]}"#),
+        "objects.ground.neighbors",
+        &["missing"],
+    );
     expect_format(
         &one(r#"{"indices": 0, "types": [5], "neighbors": {}}"#),
         "objects.ground.indices",
@@ -438,7 +504,9 @@ fn bad_material_codes() {
         (r#""soft""#, vec!["integer", "\"soft\""]),
     ] {
         expect_format(
-            &one(&format!(r#"{{"indices": [0, 1], "types": [5, {code}], "neighbors": {{}}}}"#)),
+            &one(&format!(
+                r#"{{"indices": [0, 1], "types": [5, {code}], "neighbors": {{}}}}"#
+            )),
             "objects.ground.types[1]",
             &parts,
         );

@@ -1,7 +1,7 @@
 //! Actuation: goals from actions, and the per-substep rest-length relaxation.
 
 use crate::model::{Model, E_BOT, E_LEFT, E_RIGHT, E_TOP};
-use crate::state::{PointState, SpringState};
+use crate::state::SpringState;
 use crate::Material;
 use std::ops::Range;
 
@@ -44,16 +44,20 @@ pub(crate) fn set_goals(model: &Model, object: usize, actions: &[f64], springs: 
     }
 }
 
-/// `L ← d + 0.006 (G − d)` for every spring in `edges` (`update_actuators`).
+/// `L ← d + 0.006 (G − d)` for every spring in `edges` (`update_actuators`),
+/// with the lengths `d` at the current positions already in `dist`.
 #[inline]
-pub(crate) fn relax_rest_lengths(model: &Model, p: &PointState, s: &mut SpringState, edges: Range<usize>) {
-    let (a, b) = (&model.spring_a[edges.clone()], &model.spring_b[edges.clone()]);
-    let goal = &s.goal[edges.clone()];
-    let rest = &mut s.rest[edges];
-    for i in 0..rest.len() {
-        let wx = p.x[a[i]] - p.x[b[i]];
-        let wy = p.y[a[i]] - p.y[b[i]];
-        let d = (wx * wx + wy * wy).sqrt();
-        rest[i] = d + (goal[i] - d) * CONVERGENCE;
+pub(crate) fn relax_rest_lengths(dist: &[f64], s: &mut SpringState, edges: Range<usize>) {
+    relax_kernel(&dist[edges.clone()], &s.goal[edges.clone()], &mut s.rest[edges]);
+}
+
+super::simd::dispatch! {
+    fn relax_kernel(dist: &[f64], goal: &[f64], rest: &mut [f64]) {
+        let n = dist.len();
+        let (goal, rest) = (&goal[..n], &mut rest[..n]);
+        for i in 0..n {
+            let d = dist[i];
+            rest[i] = d + (goal[i] - d) * CONVERGENCE;
+        }
     }
 }

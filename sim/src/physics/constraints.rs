@@ -1,6 +1,7 @@
 //! Strain limiting after integration (`resolve_edge_constraints`): positions are
 //! projected, velocities are not touched (the true velocity picks it up).
 
+use super::forces::{spring_geometry, ForceScratch};
 use crate::model::Model;
 use crate::state::PointState;
 use std::ops::Range;
@@ -15,6 +16,8 @@ const RIGID_STRAIN_LIMIT: f64 = 0.03;
 pub(crate) struct ConstraintScratch {
     cx: Vec<f64>,
     cy: Vec<f64>,
+    stress: Vec<f64>,
+    violating: Vec<usize>,
 }
 
 impl ConstraintScratch {
@@ -22,50 +25,82 @@ impl ConstraintScratch {
         ConstraintScratch {
             cx: vec![0.0; n_edges],
             cy: vec![0.0; n_edges],
+            stress: vec![0.0; n_edges],
+            violating: Vec::new(),
         }
     }
 }
 
 /// Pass (a): every spring in `edge_ranges`, corrections computed from the same
 /// positions, then applied to a-points in spring order, then to b-points;
-/// fixed points are not moved.
-pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch) {
+/// fixed points are not moved. Springs within the limits (nearly all) add an
+/// exact zero, so only the others are visited.
+pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch, g: &mut ForceScratch) {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
+    spring_geometry(&model.spring_a, &model.spring_b, edge_ranges, &p.x, &p.y, g);
+    s.violating.clear();
     for r in edge_ranges {
-        for e in r.clone() {
-            let (a, b) = (model.spring_a[e], model.spring_b[e]);
-            let wx = p.x[a] - p.x[b];
-            let wy = p.y[a] - p.y[b];
-            let d = (wx * wx + wy * wy).sqrt();
-            let l0 = model.rest_length[e];
-            let over = (d - l0 * hi) / (d * 2.0);
-            let under = (d - l0 * lo) / (d * 2.0);
-            let stress = d / l0;
-            let (ox, oy) = if stress > hi { (wx * over, wy * over) } else { (0.0, 0.0) };
-            let (ux, uy) = if stress < lo { (wx * under, wy * under) } else { (0.0, 0.0) };
-            s.cx[e] = (ox + ux) * 0.8;
-            s.cy[e] = (oy + uy) * 0.8;
-        }
-    }
-    for r in edge_ranges {
-        for e in r.clone() {
-            let a = model.spring_a[e];
-            if !model.fixed[a] {
-                p.x[a] -= s.cx[e];
-                p.y[a] -= s.cy[e];
+        let before = s.violating.len();
+        let any = stress_kernel(&g.dist[r.clone()], &model.rest_length[r.clone()], &mut s.stress[r.clone()], hi, lo);
+        if any {
+            for e in r.clone() {
+                let st = s.stress[e];
+                if st > hi || st < lo {
+                    s.violating.push(e);
+                }
             }
         }
+        debug_assert!(s.violating.len() >= before);
     }
-    for r in edge_ranges {
-        for e in r.clone() {
-            let b = model.spring_b[e];
-            if !model.fixed[b] {
-                p.x[b] += s.cx[e];
-                p.y[b] += s.cy[e];
-            }
+    if s.violating.is_empty() {
+        return;
+    }
+    for &e in &s.violating {
+        let (wx, wy, d, l0, stress) = (g.wx[e], g.wy[e], g.dist[e], model.rest_length[e], s.stress[e]);
+        let over = (d - l0 * hi) / (d * 2.0);
+        let under = (d - l0 * lo) / (d * 2.0);
+        let (ox, oy) = if stress > hi { (wx * over, wy * over) } else { (0.0, 0.0) };
+        let (ux, uy) = if stress < lo { (wx * under, wy * under) } else { (0.0, 0.0) };
+        s.cx[e] = (ox + ux) * 0.8;
+        s.cy[e] = (oy + uy) * 0.8;
+    }
+    for &e in &s.violating {
+        let a = model.spring_a[e];
+        if !model.fixed[a] {
+            p.x[a] -= s.cx[e];
+            p.y[a] -= s.cy[e];
         }
     }
+    for &e in &s.violating {
+        let b = model.spring_b[e];
+        if !model.fixed[b] {
+            p.x[b] += s.cx[e];
+            p.y[b] += s.cy[e];
+        }
+    }
+}
+
+super::simd::dispatch! {
+    fn stress_kernel_impl(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64, any: &mut bool) {
+        let n = dist.len();
+        let (rest, stress) = (&rest[..n], &mut stress[..n]);
+        let mut out = false;
+        for i in 0..n {
+            let st = dist[i] / rest[i];
+            stress[i] = st;
+            out |= (st > hi) | (st < lo);
+        }
+        *any = out;
+    }
+}
+
+/// `stress = d / L0` per spring; true if any is outside (lo, hi) or NaN-free bounds.
+#[inline]
+fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64) -> bool {
+    let mut any = false;
+    stress_kernel_impl(dist, rest, stress, hi, lo, &mut any);
+    any
 }
 
 /// Pass (b): the four axis springs (top, right, bottom, left) of every RIGID

@@ -76,8 +76,22 @@ pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBo
             if !(oi.moves || oj.moves || self_count) {
                 continue;
             }
-            let mut count = 0usize;
-            pass.traverse(i, oi.tree.root(), j, oj.tree.root(), self_count.then_some(&mut count));
+            // Fast path for a self pair: if no point of any overlapping voxel pair
+            // lies in the other voxel, the pair adds no force and the traversal
+            // order cannot matter; only the overlap count is needed.
+            let fast = if i == j && oi.surface.len() <= FAST_SELF_PAIR_MAX_VOXELS {
+                pass.self_pair_without_contact(i)
+            } else {
+                None
+            };
+            let count = match fast {
+                Some(c) => c,
+                None => {
+                    let mut count = 0usize;
+                    pass.traverse(i, oi.tree.root(), j, oj.tree.root(), self_count.then_some(&mut count));
+                    count
+                }
+            };
             if self_count && count as f64 > oi.surface.len() as f64 {
                 unstable = true;
             }
@@ -85,6 +99,10 @@ pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBo
     }
     unstable
 }
+
+/// Largest surface for which a self pair is screened pair by pair (O(n²) box
+/// tests) before the ordered traversal.
+const FAST_SELF_PAIR_MAX_VOXELS: usize = 64;
 
 struct ContactPass<'a> {
     model: &'a Model,
@@ -139,6 +157,43 @@ impl ContactPass<'_> {
         }
     }
 
+    /// For object `o` against itself: `Some(count of non-adjacent overlapping
+    /// ordered pairs)` if no point-in-voxel test of any overlapping pair passes,
+    /// `None` if one does (the caller then runs the exact, ordered traversal).
+    fn self_pair_without_contact(&self, o: usize) -> Option<usize> {
+        let obj = &self.model.objects[o];
+        let boxes = &self.boxes.per_object[o];
+        let n = obj.surface.len();
+        let w = obj.grid_width;
+        let mut count = 0;
+        // The first n tree nodes are the leaves, in surface order.
+        for la in 0..n {
+            for lb in la + 1..n {
+                if !boxes[la].overlaps(&boxes[lb]) {
+                    continue;
+                }
+                let (va, vb) = (&obj.voxels[obj.surface[la]], &obj.voxels[obj.surface[lb]]);
+                if self.any_point_inside(va, vb) || self.any_point_inside(vb, va) {
+                    return None;
+                }
+                let (c1, r1) = ((va.grid_index % w) as i64, (va.grid_index / w) as i64);
+                let (c2, r2) = ((vb.grid_index % w) as i64, (vb.grid_index / w) as i64);
+                if !((c1 - c2).abs() < 2 && (r1 - r2).abs() < 2) {
+                    // Reached as (A, B) and as (B, A) by the traversal.
+                    count += 2;
+                }
+            }
+        }
+        Some(count)
+    }
+
+    #[inline]
+    fn any_point_inside(&self, main: &Voxel, reference: &Voxel) -> bool {
+        main.points
+            .iter()
+            .any(|&pt| !reference.points.contains(&pt) && self.point_in_voxel(pt, reference))
+    }
+
     /// `resolve_boxel_collisions(main, reference)`.
     #[inline]
     fn voxel_contact(&mut self, main: &Voxel, reference: &Voxel) {
@@ -155,13 +210,18 @@ impl ContactPass<'_> {
     /// Inclusive point-in-quad test, the quad split along its TL–BR diagonal.
     #[inline]
     fn point_in_voxel(&self, pt: usize, v: &Voxel) -> bool {
-        let (x, y) = (&self.p.x, &self.p.y);
-        let (px, py) = (x[pt], y[pt]);
+        let (x, y) = (&self.p.x[..], &self.p.y[..]);
         let q = v.points;
-        let (tlx, tly) = (x[q[TL]] - px, y[q[TL]] - py);
-        let (trx, try_) = (x[q[TR]] - px, y[q[TR]] - py);
-        let (blx, bly) = (x[q[BL]] - px, y[q[BL]] - py);
-        let (brx, bry) = (x[q[BR]] - px, y[q[BR]] - py);
+        debug_assert!(pt < x.len() && q.iter().all(|&i| i < x.len()) && x.len() == y.len());
+        // SAFETY: voxel corners and `pt` (a voxel corner too) are validated point
+        // indices (`Simulator::from_model`).
+        let at = |i: usize| unsafe { (*x.get_unchecked(i), *y.get_unchecked(i)) };
+        let (px, py) = at(pt);
+        let ((x0, y0), (x1, y1), (x2, y2), (x3, y3)) = (at(q[TL]), at(q[TR]), at(q[BL]), at(q[BR]));
+        let (tlx, tly) = (x0 - px, y0 - py);
+        let (trx, try_) = (x1 - px, y1 - py);
+        let (blx, bly) = (x2 - px, y2 - py);
+        let (brx, bry) = (x3 - px, y3 - py);
         let cross = |ax: f64, ay: f64, bx: f64, by: f64| ax * by - ay * bx;
         let a = cross(tlx, tly, trx, try_);
         let b = cross(trx, try_, brx, bry);

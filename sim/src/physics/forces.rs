@@ -30,6 +30,10 @@ pub(crate) struct ForceModel<'a> {
 /// Per-spring and per-point scratch for one evaluation.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct ForceScratch {
+    pub wx: Vec<f64>,
+    pub wy: Vec<f64>,
+    /// Spring lengths |w| of the current stage.
+    pub dist: Vec<f64>,
     pub spring_fx: Vec<f64>,
     pub spring_fy: Vec<f64>,
     pub fx: Vec<f64>,
@@ -39,10 +43,63 @@ pub(crate) struct ForceScratch {
 impl ForceScratch {
     pub fn new(n_points: usize, n_edges: usize) -> ForceScratch {
         ForceScratch {
+            wx: vec![0.0; n_edges],
+            wy: vec![0.0; n_edges],
+            dist: vec![0.0; n_edges],
             spring_fx: vec![0.0; n_edges],
             spring_fy: vec![0.0; n_edges],
             fx: vec![0.0; n_points],
             fy: vec![0.0; n_points],
+        }
+    }
+}
+
+/// `w = x_a − x_b` for every spring of a range (a gather; stays scalar).
+///
+/// Every index in `a` and `b` must be below `x.len()` and `y.len()`;
+/// [`crate::Simulator::from_model`] checks this once for every spring.
+#[inline(always)]
+pub(crate) fn spring_vectors(a: &[usize], b: &[usize], x: &[f64], y: &[f64], wx: &mut [f64], wy: &mut [f64]) {
+    let n = a.len();
+    let (b, wx, wy) = (&b[..n], &mut wx[..n], &mut wy[..n]);
+    for i in 0..n {
+        let (ia, ib) = (a[i], b[i]);
+        debug_assert!(ia < x.len() && ib < x.len() && x.len() == y.len());
+        // SAFETY: spring endpoints are validated point indices (see above).
+        unsafe {
+            wx[i] = x.get_unchecked(ia) - x.get_unchecked(ib);
+            wy[i] = y.get_unchecked(ia) - y.get_unchecked(ib);
+        }
+    }
+}
+
+super::simd::dispatch! {
+    fn spring_length_kernel(wx: &[f64], wy: &[f64], dist: &mut [f64]) {
+        let n = wx.len();
+        let (wy, dist) = (&wy[..n], &mut dist[..n]);
+        for i in 0..n {
+            dist[i] = (wx[i] * wx[i] + wy[i] * wy[i]).sqrt();
+        }
+    }
+}
+
+/// Spring vectors and lengths of every spring in `ranges` at positions (x, y).
+pub(crate) fn spring_geometry(spring_a: &[usize], spring_b: &[usize], ranges: &[Range<usize>], x: &[f64], y: &[f64], s: &mut ForceScratch) {
+    for r in ranges {
+        spring_vectors(&spring_a[r.clone()], &spring_b[r.clone()], x, y, &mut s.wx[r.clone()], &mut s.wy[r.clone()]);
+        spring_length_kernel(&s.wx[r.clone()], &s.wy[r.clone()], &mut s.dist[r.clone()]);
+    }
+}
+
+super::simd::dispatch! {
+    fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64], fx: &mut [f64], fy: &mut [f64]) {
+        let n = wx.len();
+        let (wy, dist, rest, k, fx, fy) = (&wy[..n], &dist[..n], &rest[..n], &k[..n], &mut fx[..n], &mut fy[..n]);
+        for i in 0..n {
+            let d = dist[i];
+            let f = (d - rest[i]) * k[i] / d;
+            fx[i] = wx[i] * f;
+            fy[i] = wy[i] * f;
         }
     }
 }
@@ -53,6 +110,9 @@ impl ForceModel<'_> {
     /// The order of every floating-point operation follows EvoGym's Eigen code:
     /// all spring forces are computed, then subtracted from their a-points in
     /// spring order, then added to their b-points in spring order.
+    ///
+    /// With `geometry_ready`, `s.wx`, `s.wy` and `s.dist` already hold the spring
+    /// geometry at (x, y) (the rest-length update computed it at the same positions).
     #[allow(clippy::too_many_arguments)]
     #[inline]
     pub fn accelerations(
@@ -64,61 +124,135 @@ impl ForceModel<'_> {
         ax: &mut [f64],
         ay: &mut [f64],
         s: &mut ForceScratch,
+        geometry_ready: bool,
     ) {
+        if !geometry_ready {
+            spring_geometry(self.spring_a, self.spring_b, self.edge_ranges, x, y, s);
+        }
         for r in self.point_ranges {
             s.fx[r.clone()].fill(0.0);
             s.fy[r.clone()].fill(0.0);
         }
         for r in self.edge_ranges {
-            let a = &self.spring_a[r.clone()];
-            let b = &self.spring_b[r.clone()];
-            let k = &self.stiffness[r.clone()];
-            let rest = &self.rest[r.clone()];
-            let sfx = &mut s.spring_fx[r.clone()];
-            let sfy = &mut s.spring_fy[r.clone()];
-            for i in 0..a.len() {
-                let wx = x[a[i]] - x[b[i]];
-                let wy = y[a[i]] - y[b[i]];
-                let d = (wx * wx + wy * wy).sqrt();
-                let f = (d - rest[i]) * k[i] / d;
-                sfx[i] = wx * f;
-                sfy[i] = wy * f;
-            }
+            spring_force_kernel(
+                &s.wx[r.clone()],
+                &s.wy[r.clone()],
+                &s.dist[r.clone()],
+                &self.rest[r.clone()],
+                &self.stiffness[r.clone()],
+                &mut s.spring_fx[r.clone()],
+                &mut s.spring_fy[r.clone()],
+            );
         }
         for r in self.edge_ranges {
-            for e in r.clone() {
-                let a = self.spring_a[e];
-                s.fx[a] -= s.spring_fx[e];
-                s.fy[a] -= s.spring_fy[e];
-            }
+            scatter(&self.spring_a[r.clone()], &s.spring_fx[r.clone()], &s.spring_fy[r.clone()], &mut s.fx, &mut s.fy, -1.0);
         }
         for r in self.edge_ranges {
-            for e in r.clone() {
-                let b = self.spring_b[e];
-                s.fx[b] += s.spring_fx[e];
-                s.fy[b] += s.spring_fy[e];
-            }
+            scatter(&self.spring_b[r.clone()], &s.spring_fx[r.clone()], &s.spring_fy[r.clone()], &mut s.fx, &mut s.fy, 1.0);
         }
         for r in self.point_ranges {
-            for i in r.clone() {
-                let mut fx = s.fx[i] + vx[i] * -VISCOUS_DRAG;
-                let mut fy = s.fy[i] + vy[i] * -VISCOUS_DRAG;
-                fy += self.mass[i] * -GRAVITY;
-                fx += self.contact_x[i];
-                fy += self.contact_y[i];
-                // Ground plane y = 0; for points above it EvoGym adds -0.0 to y and
-                // +0.0 to x, which only matters for the sign of a zero force.
-                if y[i] < 0.0 {
-                    let n = y[i] * -GROUND_PENALTY;
-                    fy += n;
-                    let t = (vx[i] * n * DYNAMIC_FRICTION).tanh();
-                    fx += (-10.0 * DYNAMIC_FRICTION) * (n * t);
-                } else {
-                    fy += -0.0;
-                    fx += 0.0;
+            let r = r.clone();
+            let below = point_force_kernel(
+                &mut s.fx[r.clone()],
+                &mut s.fy[r.clone()],
+                &vx[r.clone()],
+                &vy[r.clone()],
+                &y[r.clone()],
+                &self.mass[r.clone()],
+                &self.contact_x[r.clone()],
+                &self.contact_y[r.clone()],
+                &mut ax[r.clone()],
+                &mut ay[r.clone()],
+            );
+            if below {
+                for i in r {
+                    if y[i] < 0.0 {
+                        // Ground plane y = 0: penalty and tanh friction, added last.
+                        let n = y[i] * -GROUND_PENALTY;
+                        let fy = s.fy[i] + n;
+                        let t = (vx[i] * n * DYNAMIC_FRICTION).tanh();
+                        let fx = s.fx[i] + (-10.0 * DYNAMIC_FRICTION) * (n * t);
+                        ax[i] = fx / self.mass[i];
+                        ay[i] = fy / self.mass[i];
+                    }
                 }
-                ax[i] = fx / self.mass[i];
-                ay[i] = fy / self.mass[i];
+            }
+        }
+    }
+}
+
+/// Drag, gravity and contact added to the spring forces (left in `fx`, `fy`
+/// for the ground pass), and the accelerations of points above the ground.
+/// For those EvoGym adds a ground force of -0.0 in y (an identity) and +0.0 in
+/// x (which turns a -0.0 into +0.0). Returns whether any point is below y = 0.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn point_force_kernel(
+    fx: &mut [f64],
+    fy: &mut [f64],
+    vx: &[f64],
+    vy: &[f64],
+    y: &[f64],
+    mass: &[f64],
+    cx: &[f64],
+    cy: &[f64],
+    ax: &mut [f64],
+    ay: &mut [f64],
+) -> bool {
+    let mut below = false;
+    point_force_kernel_impl(fx, fy, vx, vy, y, mass, cx, cy, ax, ay, &mut below);
+    below
+}
+
+super::simd::dispatch! {
+    fn point_force_kernel_impl(
+        fx: &mut [f64],
+        fy: &mut [f64],
+        vx: &[f64],
+        vy: &[f64],
+        y: &[f64],
+        mass: &[f64],
+        cx: &[f64],
+        cy: &[f64],
+        ax: &mut [f64],
+        ay: &mut [f64],
+        below: &mut bool,
+    ) {
+        let n = fx.len();
+        let (fy, vx, vy, y, mass, cx, cy, ax, ay) =
+            (&mut fy[..n], &vx[..n], &vy[..n], &y[..n], &mass[..n], &cx[..n], &cy[..n], &mut ax[..n], &mut ay[..n]);
+        let mut any = false;
+        for i in 0..n {
+            let gx = fx[i] + vx[i] * -VISCOUS_DRAG + cx[i];
+            let gy = fy[i] + vy[i] * -VISCOUS_DRAG + mass[i] * -GRAVITY + cy[i];
+            fx[i] = gx;
+            fy[i] = gy;
+            ax[i] = (gx + 0.0) / mass[i];
+            ay[i] = gy / mass[i];
+            any |= y[i] < 0.0;
+        }
+        *below = any;
+    }
+}
+
+/// `F[idx[e]] −= f[e]` (`sign` < 0, the a-points) or `+= f[e]` (the b-points),
+/// in spring order.
+#[inline(always)]
+fn scatter(idx: &[usize], sfx: &[f64], sfy: &[f64], fx: &mut [f64], fy: &mut [f64], sign: f64) {
+    let n = idx.len();
+    let (sfx, sfy) = (&sfx[..n], &sfy[..n]);
+    assert_eq!(fx.len(), fy.len());
+    for e in 0..n {
+        let p = idx[e];
+        debug_assert!(p < fx.len());
+        // SAFETY: spring endpoints are validated point indices (see `spring_vectors`).
+        unsafe {
+            if sign < 0.0 {
+                *fx.get_unchecked_mut(p) -= sfx[e];
+                *fy.get_unchecked_mut(p) -= sfy[e];
+            } else {
+                *fx.get_unchecked_mut(p) += sfx[e];
+                *fy.get_unchecked_mut(p) += sfy[e];
             }
         }
     }

@@ -13,6 +13,7 @@ pub(crate) mod constraints;
 pub(crate) mod contact;
 pub(crate) mod forces;
 pub(crate) mod integrate;
+mod simd;
 
 /// Physics substep length (s).
 pub const DT: f64 = 1.0e-4;
