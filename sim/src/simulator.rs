@@ -262,15 +262,7 @@ impl Simulator {
         rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4, true);
         constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint, &mut self.rk4.forces);
         constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides);
-        let p = &mut self.points;
-        for r in &self.point_ranges {
-            for i in r.clone() {
-                p.ux[i] = (p.x[i] - p.x_last[i]) / DT;
-                p.uy[i] = (p.y[i] - p.y_last[i]) / DT;
-                p.x_last[i] = p.x[i];
-                p.y_last[i] = p.y[i];
-            }
-        }
+        crate::physics::integrate::update_true_velocity(&mut self.points, &self.point_ranges, DT);
         unstable
     }
 

@@ -59,45 +59,74 @@ enum Stage {
 /// stage state built from the base state (x, y, vx, vy).
 #[inline(always)]
 fn stage_update(kind: Stage, dt: f64, base: [&[f64]; 4], acc: [&[f64]; 2], sums: [&mut [f64]; 4], stage: [&mut [f64]; 4]) {
-    let n = base[0].len();
-    let [x, y, vx, vy] = base.map(|s| &s[..n]);
-    let [ax, ay] = acc.map(|s| &s[..n]);
-    let [kx, ky, kvx, kvy] = sums.map(|s| &mut s[..n]);
-    let [nx, ny, nvx, nvy] = stage.map(|s| &mut s[..n]);
-    for i in 0..n {
-        let (vxi, vyi) = if kind == Stage::First { (vx[i], vy[i]) } else { (nvx[i], nvy[i]) };
-        let k = [vxi * dt, vyi * dt, ax[i] * dt, ay[i] * dt];
-        match kind {
-            Stage::First => {
-                kx[i] = k[0];
-                ky[i] = k[1];
-                kvx[i] = k[2];
-                kvy[i] = k[3];
-            }
-            Stage::Half | Stage::Full => {
-                kx[i] += 2.0 * k[0];
-                ky[i] += 2.0 * k[1];
-                kvx[i] += 2.0 * k[2];
-                kvy[i] += 2.0 * k[3];
-            }
-            Stage::Last => {
-                kx[i] += k[0];
-                ky[i] += k[1];
-                kvx[i] += k[2];
-                kvy[i] += k[3];
-                continue;
-            }
-        }
-        if kind == Stage::Full {
-            nx[i] = x[i] + k[0];
-            ny[i] = y[i] + k[1];
-            nvx[i] = vx[i] + k[2];
-            nvy[i] = vy[i] + k[3];
-        } else {
+    let [x, y, vx, vy] = base;
+    let [ax, ay] = acc;
+    let [kx, ky, kvx, kvy] = sums;
+    let [nx, ny, nvx, nvy] = stage;
+    match kind {
+        Stage::First => first_stage(dt, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
+        Stage::Half => middle_stage(dt, 0.5, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
+        Stage::Full => middle_stage(dt, 1.0, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
+        Stage::Last => last_stage(dt, ax, ay, kx, ky, kvx, kvy, nvx, nvy),
+    }
+}
+
+super::simd::dispatch! {
+    fn first_stage(dt: f64, x: &[f64], y: &[f64], vx: &[f64], vy: &[f64], ax: &[f64], ay: &[f64],
+        kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
+        nx: &mut [f64], ny: &mut [f64], nvx: &mut [f64], nvy: &mut [f64]) {
+        let n = x.len();
+        let (y, vx, vy, ax, ay) = (&y[..n], &vx[..n], &vy[..n], &ax[..n], &ay[..n]);
+        let (kx, ky, kvx, kvy) = (&mut kx[..n], &mut ky[..n], &mut kvx[..n], &mut kvy[..n]);
+        let (nx, ny, nvx, nvy) = (&mut nx[..n], &mut ny[..n], &mut nvx[..n], &mut nvy[..n]);
+        for i in 0..n {
+            let k = [vx[i] * dt, vy[i] * dt, ax[i] * dt, ay[i] * dt];
+            kx[i] = k[0];
+            ky[i] = k[1];
+            kvx[i] = k[2];
+            kvy[i] = k[3];
             nx[i] = x[i] + k[0] * 0.5;
             ny[i] = y[i] + k[1] * 0.5;
             nvx[i] = vx[i] + k[2] * 0.5;
             nvy[i] = vy[i] + k[3] * 0.5;
+        }
+    }
+}
+
+super::simd::dispatch! {
+    fn middle_stage(dt: f64, h: f64, x: &[f64], y: &[f64], vx: &[f64], vy: &[f64], ax: &[f64], ay: &[f64],
+        kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
+        nx: &mut [f64], ny: &mut [f64], nvx: &mut [f64], nvy: &mut [f64]) {
+        let n = x.len();
+        let (y, vx, vy, ax, ay) = (&y[..n], &vx[..n], &vy[..n], &ax[..n], &ay[..n]);
+        let (kx, ky, kvx, kvy) = (&mut kx[..n], &mut ky[..n], &mut kvx[..n], &mut kvy[..n]);
+        let (nx, ny, nvx, nvy) = (&mut nx[..n], &mut ny[..n], &mut nvx[..n], &mut nvy[..n]);
+        for i in 0..n {
+            let k = [nvx[i] * dt, nvy[i] * dt, ax[i] * dt, ay[i] * dt];
+            kx[i] += 2.0 * k[0];
+            ky[i] += 2.0 * k[1];
+            kvx[i] += 2.0 * k[2];
+            kvy[i] += 2.0 * k[3];
+            // h = 1 gives x + k exactly (k · 1.0 is k), h = 0.5 the half step.
+            nx[i] = x[i] + k[0] * h;
+            ny[i] = y[i] + k[1] * h;
+            nvx[i] = vx[i] + k[2] * h;
+            nvy[i] = vy[i] + k[3] * h;
+        }
+    }
+}
+
+super::simd::dispatch! {
+    fn last_stage(dt: f64, ax: &[f64], ay: &[f64], kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
+        nvx: &[f64], nvy: &[f64]) {
+        let n = ax.len();
+        let (ay, nvx, nvy) = (&ay[..n], &nvx[..n], &nvy[..n]);
+        let (kx, ky, kvx, kvy) = (&mut kx[..n], &mut ky[..n], &mut kvx[..n], &mut kvy[..n]);
+        for i in 0..n {
+            kx[i] += nvx[i] * dt;
+            ky[i] += nvy[i] * dt;
+            kvx[i] += ax[i] * dt;
+            kvy[i] += ay[i] * dt;
         }
     }
 }
@@ -129,16 +158,39 @@ pub(crate) fn rk4_step(fm: &ForceModel<'_>, fixed: &[bool], p: &mut PointState, 
     // Δ = sum / 6, replaced by 0.0 for fixed points (EvoGym adds that zero).
     for r in fm.point_ranges {
         let r = r.clone();
-        let n = r.len();
-        let f = &fixed[r.clone()];
-        let (x, y, vx, vy) = (&mut p.x[r.clone()], &mut p.y[r.clone()], &mut p.vx[r.clone()], &mut p.vy[r.clone()]);
-        let (kx, ky, kvx, kvy) = (&kx[r.clone()], &ky[r.clone()], &kvx[r.clone()], &kvy[r]);
+        apply_increment(&fixed[r.clone()], &mut p.x[r.clone()], &kx[r.clone()]);
+        apply_increment(&fixed[r.clone()], &mut p.y[r.clone()], &ky[r.clone()]);
+        apply_increment(&fixed[r.clone()], &mut p.vx[r.clone()], &kvx[r.clone()]);
+        apply_increment(&fixed[r.clone()], &mut p.vy[r.clone()], &kvy[r]);
+    }
+}
+
+super::simd::dispatch! {
+    fn apply_increment(fixed: &[bool], v: &mut [f64], sum: &[f64]) {
+        let n = v.len();
+        let (fixed, sum) = (&fixed[..n], &sum[..n]);
         for i in 0..n {
-            let keep = !f[i];
-            x[i] += if keep { kx[i] / 6.0 } else { 0.0 };
-            y[i] += if keep { ky[i] / 6.0 } else { 0.0 };
-            vx[i] += if keep { kvx[i] / 6.0 } else { 0.0 };
-            vy[i] += if keep { kvy[i] / 6.0 } else { 0.0 };
+            let d = sum[i] / 6.0;
+            v[i] += if fixed[i] { 0.0 } else { d };
         }
+    }
+}
+
+super::simd::dispatch! {
+    fn true_velocity(dt: f64, x: &[f64], last: &mut [f64], u: &mut [f64]) {
+        let n = x.len();
+        let (last, u) = (&mut last[..n], &mut u[..n]);
+        for i in 0..n {
+            u[i] = (x[i] - last[i]) / dt;
+            last[i] = x[i];
+        }
+    }
+}
+
+/// `u = (x − x̄) / dt`, then `x̄ = x` (`update_true_vel`), over `ranges`.
+pub(crate) fn update_true_velocity(p: &mut PointState, ranges: &[std::ops::Range<usize>], dt: f64) {
+    for r in ranges {
+        true_velocity(dt, &p.x[r.clone()], &mut p.x_last[r.clone()], &mut p.ux[r.clone()]);
+        true_velocity(dt, &p.y[r.clone()], &mut p.y_last[r.clone()], &mut p.uy[r.clone()]);
     }
 }
