@@ -5,7 +5,7 @@ use crate::bbtree::Aabb;
 use crate::model::Model;
 use crate::physics::constraints::{self, ConstraintScratch};
 use crate::physics::contact::{self, TreeBoxes};
-use crate::physics::forces::{self, ForceModel};
+use crate::physics::forces::{self, ForceModel, Incidence};
 use crate::physics::integrate::{rk4_step, Rk4Scratch};
 use crate::physics::{actuation, DT, SUBSTEPS_PER_STEP};
 use crate::state::{PointState, SpringState};
@@ -106,6 +106,10 @@ pub struct Simulator {
     edge_ranges: Vec<Range<usize>>,
     /// Axis springs of RIGID voxels of moving objects, in the rigid pass order.
     rigid_sides: Vec<usize>,
+    /// Springs incident to each moving point, in summation order.
+    incidence: Incidence,
+    /// True when the force scratch holds the spring geometry at the current positions.
+    geometry_current: bool,
     /// Saved steps, `4 * n_points` values each: x, y, vx, vy.
     history: Vec<f64>,
     time: usize,
@@ -160,6 +164,7 @@ impl Simulator {
             }
         }
         let boxes = TreeBoxes::new(&model, &points.x, &points.y);
+        let incidence = Incidence::new(&model.spring_a, &model.spring_b, &edge_ranges, n);
         let mut sim = Simulator {
             points,
             springs,
@@ -172,6 +177,8 @@ impl Simulator {
             point_ranges,
             edge_ranges,
             rigid_sides,
+            incidence,
+            geometry_current: false,
             history: Vec::new(),
             time: 0,
             model,
@@ -244,7 +251,9 @@ impl Simulator {
         let unstable = contact::resolve_contacts(model, &self.points, &mut self.boxes, &mut self.contact_x, &mut self.contact_y);
         // The spring geometry at the substep start serves both the rest-length
         // update and the first RK4 stage.
-        forces::spring_geometry(&model.spring_a, &model.spring_b, &self.edge_ranges, &self.points.x, &self.points.y, &mut self.rk4.forces);
+        if !self.geometry_current {
+            forces::spring_geometry(&model.spring_a, &model.spring_b, &self.edge_ranges, &self.points.x, &self.points.y, &mut self.rk4.forces);
+        }
         for r in &self.edge_ranges {
             actuation::relax_rest_lengths(&self.rk4.forces.dist, &mut self.springs, r.clone());
         }
@@ -258,10 +267,15 @@ impl Simulator {
             contact_y: &self.contact_y,
             edge_ranges: &self.edge_ranges,
             point_ranges: &self.point_ranges,
+            incidence: &self.incidence,
         };
         rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4, true);
-        constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint, &mut self.rk4.forces);
-        constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides);
+        let moved = constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint, &mut self.rk4.forces);
+        let lengths = (!moved).then_some(&self.rk4.forces.dist[..]);
+        let moved_rigid = constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides, lengths);
+        // Pass (a) left the geometry of the post-RK4 positions in the scratch; if
+        // no pass moved a point it is the geometry the next substep starts from.
+        self.geometry_current = !moved && !moved_rigid;
         crate::physics::integrate::update_true_velocity(&mut self.points, &self.point_ranges, DT);
         unstable
     }
@@ -308,6 +322,7 @@ impl Simulator {
         p.vx = vx;
         p.vy = vy;
         self.time = t;
+        self.geometry_current = false;
         self.history.truncate(4 * self.model.n_points() * (t + 1));
         Ok(())
     }

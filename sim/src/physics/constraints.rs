@@ -34,8 +34,9 @@ impl ConstraintScratch {
 /// Pass (a): every spring in `edge_ranges`, corrections computed from the same
 /// positions, then applied to a-points in spring order, then to b-points;
 /// fixed points are not moved. Springs within the limits (nearly all) add an
-/// exact zero, so only the others are visited.
-pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch, g: &mut ForceScratch) {
+/// exact zero, so only the others are visited. Leaves the spring geometry at the
+/// incoming positions in `g`; returns whether any point moved.
+pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch, g: &mut ForceScratch) -> bool {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
     spring_geometry(&model.spring_a, &model.spring_b, edge_ranges, &p.x, &p.y, g);
@@ -54,7 +55,7 @@ pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: 
         debug_assert!(s.violating.len() >= before);
     }
     if s.violating.is_empty() {
-        return;
+        return false;
     }
     for &e in &s.violating {
         let (wx, wy, d, l0, stress) = (g.wx[e], g.wy[e], g.dist[e], model.rest_length[e], s.stress[e]);
@@ -79,6 +80,7 @@ pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: 
             p.y[b] += s.cy[e];
         }
     }
+    true
 }
 
 super::simd::dispatch! {
@@ -106,10 +108,29 @@ fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f6
 /// Pass (b): the four axis springs (top, right, bottom, left) of every RIGID
 /// voxel, sequentially with the already corrected positions; EvoGym does not
 /// check for fixed points here. `rigid_sides` lists the springs in that order.
-pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides: &[usize]) {
+///
+/// `current` holds the spring lengths at the incoming positions when pass (a)
+/// moved nothing: the leading springs within limits are then skipped (they
+/// would compute the same lengths and correct nothing). Returns whether any
+/// point moved.
+pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides: &[usize], current: Option<&[f64]>) -> bool {
     let hi = 1.0 + RIGID_STRAIN_LIMIT;
     let lo = 1.0 - RIGID_STRAIN_LIMIT;
-    for &e in rigid_sides {
+    let first = match current {
+        Some(dist) => {
+            let within = |&e: &usize| {
+                let stress = dist[e] / model.rest_length[e];
+                stress < hi && stress > lo
+            };
+            match rigid_sides.iter().position(|e| !within(e)) {
+                Some(k) => k,
+                None => return false,
+            }
+        }
+        None => 0,
+    };
+    let mut moved = false;
+    for &e in &rigid_sides[first..] {
         let (a, b) = (model.spring_a[e], model.spring_b[e]);
         let wx = p.x[a] - p.x[b];
         let wy = p.y[a] - p.y[b];
@@ -126,9 +147,11 @@ pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides:
         let (cx, cy) = (wx * m, wy * m);
         // (over + under) · 0.5 with the inactive one zero.
         let (cx, cy) = ((cx + 0.0) * 0.5, (cy + 0.0) * 0.5);
+        moved = true;
         p.x[a] -= cx;
         p.y[a] -= cy;
         p.x[b] += cx;
         p.y[b] += cy;
     }
+    moved
 }

@@ -25,6 +25,47 @@ pub(crate) struct ForceModel<'a> {
     pub edge_ranges: &'a [Range<usize>],
     /// Points that can move.
     pub point_ranges: &'a [Range<usize>],
+    /// Springs incident to each point, in the order their forces are summed.
+    pub incidence: &'a Incidence,
+}
+
+/// For every point, the springs it is the a-end of, then those it is the b-end
+/// of, each in spring order: EvoGym subtracts all a-side spring forces in spring
+/// order, then adds all b-side ones, so summing each point's list in this order
+/// gives the same bits while keeping the running sum in a register.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Incidence {
+    /// `a_edges[a_start[p]..a_start[p + 1]]`: springs whose a-end is p.
+    a_start: Vec<usize>,
+    a_edges: Vec<usize>,
+    /// Likewise for b-ends.
+    b_start: Vec<usize>,
+    b_edges: Vec<usize>,
+}
+
+impl Incidence {
+    /// Incidence of the springs in `edge_ranges` over `n_points` points.
+    pub fn new(spring_a: &[usize], spring_b: &[usize], edge_ranges: &[Range<usize>], n_points: usize) -> Incidence {
+        let build = |ends: &[usize]| {
+            let mut lists = vec![Vec::new(); n_points];
+            for r in edge_ranges {
+                for e in r.clone() {
+                    lists[ends[e]].push(e);
+                }
+            }
+            let mut start = Vec::with_capacity(n_points + 1);
+            let mut edges = Vec::new();
+            start.push(0);
+            for l in lists {
+                edges.extend(l);
+                start.push(edges.len());
+            }
+            (start, edges)
+        };
+        let (a_start, a_edges) = build(spring_a);
+        let (b_start, b_edges) = build(spring_b);
+        Incidence { a_start, a_edges, b_start, b_edges }
+    }
 }
 
 /// Per-spring and per-point scratch for one evaluation.
@@ -129,10 +170,6 @@ impl ForceModel<'_> {
         if !geometry_ready {
             spring_geometry(self.spring_a, self.spring_b, self.edge_ranges, x, y, s);
         }
-        for r in self.point_ranges {
-            s.fx[r.clone()].fill(0.0);
-            s.fy[r.clone()].fill(0.0);
-        }
         for r in self.edge_ranges {
             spring_force_kernel(
                 &s.wx[r.clone()],
@@ -144,11 +181,30 @@ impl ForceModel<'_> {
                 &mut s.spring_fy[r.clone()],
             );
         }
-        for r in self.edge_ranges {
-            scatter(&self.spring_a[r.clone()], &s.spring_fx[r.clone()], &s.spring_fy[r.clone()], &mut s.fx, &mut s.fy, -1.0);
-        }
-        for r in self.edge_ranges {
-            scatter(&self.spring_b[r.clone()], &s.spring_fx[r.clone()], &s.spring_fy[r.clone()], &mut s.fx, &mut s.fy, 1.0);
+        let inc = self.incidence;
+        let (sfx, sfy) = (&s.spring_fx[..], &s.spring_fy[..]);
+        for r in self.point_ranges {
+            for p in r.clone() {
+                let (mut gx, mut gy) = (0.0, 0.0);
+                // SAFETY: `Incidence::new` stores only spring indices below the
+                // spring count and one start offset per point plus one.
+                unsafe {
+                    let (a0, a1) = (*inc.a_start.get_unchecked(p), *inc.a_start.get_unchecked(p + 1));
+                    for k in a0..a1 {
+                        let e = *inc.a_edges.get_unchecked(k);
+                        gx -= *sfx.get_unchecked(e);
+                        gy -= *sfy.get_unchecked(e);
+                    }
+                    let (b0, b1) = (*inc.b_start.get_unchecked(p), *inc.b_start.get_unchecked(p + 1));
+                    for k in b0..b1 {
+                        let e = *inc.b_edges.get_unchecked(k);
+                        gx += *sfx.get_unchecked(e);
+                        gy += *sfy.get_unchecked(e);
+                    }
+                }
+                s.fx[p] = gx;
+                s.fy[p] = gy;
+            }
         }
         for r in self.point_ranges {
             let r = r.clone();
@@ -232,28 +288,5 @@ super::simd::dispatch! {
             any |= y[i] < 0.0;
         }
         *below = any;
-    }
-}
-
-/// `F[idx[e]] −= f[e]` (`sign` < 0, the a-points) or `+= f[e]` (the b-points),
-/// in spring order.
-#[inline(always)]
-fn scatter(idx: &[usize], sfx: &[f64], sfy: &[f64], fx: &mut [f64], fy: &mut [f64], sign: f64) {
-    let n = idx.len();
-    let (sfx, sfy) = (&sfx[..n], &sfy[..n]);
-    assert_eq!(fx.len(), fy.len());
-    for e in 0..n {
-        let p = idx[e];
-        debug_assert!(p < fx.len());
-        // SAFETY: spring endpoints are validated point indices (see `spring_vectors`).
-        unsafe {
-            if sign < 0.0 {
-                *fx.get_unchecked_mut(p) -= sfx[e];
-                *fy.get_unchecked_mut(p) -= sfy[e];
-            } else {
-                *fx.get_unchecked_mut(p) += sfx[e];
-                *fy.get_unchecked_mut(p) += sfy[e];
-            }
-        }
     }
 }
