@@ -29,42 +29,66 @@ pub(crate) struct ForceModel<'a> {
     pub incidence: &'a Incidence,
 }
 
-/// For every point, the springs it is the a-end of, then those it is the b-end
-/// of, each in spring order: EvoGym subtracts all a-side spring forces in spring
-/// order, then adds all b-side ones, so summing each point's list in this order
-/// gives the same bits while keeping the running sum in a register.
+/// For every point, the terms of its spring-force sum in EvoGym's order: the
+/// springs it is the a-end of (subtracted, in spring order), then those it is
+/// the b-end of (added, in spring order). Subtracting f and adding −f round
+/// identically, so each term is an index into [`ForceScratch::signed_x`]
+/// (`−f` at `e`, `+f` at `E + e`). Every point gets the same number of terms,
+/// padded with an index to a constant +0.0: a running sum started at +0.0 can
+/// never be −0.0, and adding +0.0 to anything else is an identity, so the
+/// padding changes no bit.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Incidence {
-    /// `a_edges[a_start[p]..a_start[p + 1]]`: springs whose a-end is p.
-    a_start: Vec<usize>,
-    a_edges: Vec<usize>,
-    /// Likewise for b-ends.
-    b_start: Vec<usize>,
-    b_edges: Vec<usize>,
+    /// Terms per point.
+    degree: usize,
+    /// `terms[p * degree..(p + 1) * degree]` for point p.
+    terms: Vec<usize>,
 }
 
 impl Incidence {
     /// Incidence of the springs in `edge_ranges` over `n_points` points.
     pub fn new(spring_a: &[usize], spring_b: &[usize], edge_ranges: &[Range<usize>], n_points: usize) -> Incidence {
-        let build = |ends: &[usize]| {
-            let mut lists = vec![Vec::new(); n_points];
-            for r in edge_ranges {
-                for e in r.clone() {
-                    lists[ends[e]].push(e);
-                }
+        let n_edges = spring_a.len();
+        let mut lists = vec![Vec::new(); n_points];
+        for r in edge_ranges {
+            for e in r.clone() {
+                lists[spring_a[e]].push(e);
             }
-            let mut start = Vec::with_capacity(n_points + 1);
-            let mut edges = Vec::new();
-            start.push(0);
-            for l in lists {
-                edges.extend(l);
-                start.push(edges.len());
+        }
+        for r in edge_ranges {
+            for e in r.clone() {
+                lists[spring_b[e]].push(n_edges + e);
             }
-            (start, edges)
-        };
-        let (a_start, a_edges) = build(spring_a);
-        let (b_start, b_edges) = build(spring_b);
-        Incidence { a_start, a_edges, b_start, b_edges }
+        }
+        let degree = lists.iter().map(Vec::len).max().unwrap_or(0);
+        let zero = 2 * n_edges;
+        let mut terms = Vec::with_capacity(n_points * degree);
+        for l in lists {
+            let pad = degree - l.len();
+            terms.extend(l);
+            terms.extend(std::iter::repeat_n(zero, pad));
+        }
+        Incidence { degree, terms }
+    }
+}
+
+/// Sums each point's terms (see [`Incidence`]) for the points in `r`.
+#[inline(always)]
+fn sum_terms<const D: usize>(terms: &[usize], sx: &[f64], sy: &[f64], fx: &mut [f64], fy: &mut [f64], r: Range<usize>) {
+    for p in r {
+        let t = &terms[p * D..p * D + D];
+        let (mut gx, mut gy) = (0.0, 0.0);
+        for &k in t {
+            debug_assert!(k < sx.len() && k < sy.len());
+            // SAFETY: `Incidence::new` only stores indices below 2E + 1, the
+            // length of the signed force arrays.
+            unsafe {
+                gx += *sx.get_unchecked(k);
+                gy += *sy.get_unchecked(k);
+            }
+        }
+        fx[p] = gx;
+        fy[p] = gy;
     }
 }
 
@@ -75,8 +99,11 @@ pub(crate) struct ForceScratch {
     pub wy: Vec<f64>,
     /// Spring lengths |w| of the current stage.
     pub dist: Vec<f64>,
-    pub spring_fx: Vec<f64>,
-    pub spring_fy: Vec<f64>,
+    /// Spring forces on their a-ends (`−f`, first E) and b-ends (`+f`, next E),
+    /// then one constant +0.0 (see [`Incidence`]).
+    pub signed_x: Vec<f64>,
+    /// Likewise for y.
+    pub signed_y: Vec<f64>,
     pub fx: Vec<f64>,
     pub fy: Vec<f64>,
 }
@@ -87,8 +114,8 @@ impl ForceScratch {
             wx: vec![0.0; n_edges],
             wy: vec![0.0; n_edges],
             dist: vec![0.0; n_edges],
-            spring_fx: vec![0.0; n_edges],
-            spring_fy: vec![0.0; n_edges],
+            signed_x: vec![0.0; 2 * n_edges + 1],
+            signed_y: vec![0.0; 2 * n_edges + 1],
             fx: vec![0.0; n_points],
             fy: vec![0.0; n_points],
         }
@@ -133,14 +160,19 @@ pub(crate) fn spring_geometry(spring_a: &[usize], spring_b: &[usize], ranges: &[
 }
 
 super::simd::dispatch! {
-    fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64], fx: &mut [f64], fy: &mut [f64]) {
+    fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
+        neg_x: &mut [f64], neg_y: &mut [f64], pos_x: &mut [f64], pos_y: &mut [f64]) {
         let n = wx.len();
-        let (wy, dist, rest, k, fx, fy) = (&wy[..n], &dist[..n], &rest[..n], &k[..n], &mut fx[..n], &mut fy[..n]);
+        let (wy, dist, rest, k) = (&wy[..n], &dist[..n], &rest[..n], &k[..n]);
+        let (neg_x, neg_y, pos_x, pos_y) = (&mut neg_x[..n], &mut neg_y[..n], &mut pos_x[..n], &mut pos_y[..n]);
         for i in 0..n {
             let d = dist[i];
             let f = (d - rest[i]) * k[i] / d;
-            fx[i] = wx[i] * f;
-            fy[i] = wy[i] * f;
+            let (fx, fy) = (wx[i] * f, wy[i] * f);
+            pos_x[i] = fx;
+            pos_y[i] = fy;
+            neg_x[i] = -fx;
+            neg_y[i] = -fy;
         }
     }
 }
@@ -170,40 +202,38 @@ impl ForceModel<'_> {
         if !geometry_ready {
             spring_geometry(self.spring_a, self.spring_b, self.edge_ranges, x, y, s);
         }
+        let n_edges = self.spring_a.len();
         for r in self.edge_ranges {
+            let (neg_x, pos_x) = s.signed_x.split_at_mut(n_edges);
+            let (neg_y, pos_y) = s.signed_y.split_at_mut(n_edges);
             spring_force_kernel(
                 &s.wx[r.clone()],
                 &s.wy[r.clone()],
                 &s.dist[r.clone()],
                 &self.rest[r.clone()],
                 &self.stiffness[r.clone()],
-                &mut s.spring_fx[r.clone()],
-                &mut s.spring_fy[r.clone()],
+                &mut neg_x[r.clone()],
+                &mut neg_y[r.clone()],
+                &mut pos_x[r.clone()],
+                &mut pos_y[r.clone()],
             );
         }
         let inc = self.incidence;
-        let (sfx, sfy) = (&s.spring_fx[..], &s.spring_fy[..]);
         for r in self.point_ranges {
-            for p in r.clone() {
-                let (mut gx, mut gy) = (0.0, 0.0);
-                // SAFETY: `Incidence::new` stores only spring indices below the
-                // spring count and one start offset per point plus one.
-                unsafe {
-                    let (a0, a1) = (*inc.a_start.get_unchecked(p), *inc.a_start.get_unchecked(p + 1));
-                    for k in a0..a1 {
-                        let e = *inc.a_edges.get_unchecked(k);
-                        gx -= *sfx.get_unchecked(e);
-                        gy -= *sfy.get_unchecked(e);
-                    }
-                    let (b0, b1) = (*inc.b_start.get_unchecked(p), *inc.b_start.get_unchecked(p + 1));
-                    for k in b0..b1 {
-                        let e = *inc.b_edges.get_unchecked(k);
-                        gx += *sfx.get_unchecked(e);
-                        gy += *sfy.get_unchecked(e);
+            let (sx, sy) = (&s.signed_x[..], &s.signed_y[..]);
+            match inc.degree {
+                8 => sum_terms::<8>(&inc.terms, sx, sy, &mut s.fx, &mut s.fy, r.clone()),
+                d => {
+                    for p in r.clone() {
+                        let (mut gx, mut gy) = (0.0, 0.0);
+                        for &k in &inc.terms[p * d..(p + 1) * d] {
+                            gx += sx[k];
+                            gy += sy[k];
+                        }
+                        s.fx[p] = gx;
+                        s.fy[p] = gy;
                     }
                 }
-                s.fx[p] = gx;
-                s.fy[p] = gy;
             }
         }
         for r in self.point_ranges {
