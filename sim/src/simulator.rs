@@ -235,6 +235,25 @@ impl Simulator {
 
     /// One environment step: up to 30 substeps, then a snapshot.
     pub fn step(&mut self) -> StepOutcome {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                return unsafe { self.step_avx2() };
+            }
+        }
+        self.step_impl()
+    }
+
+    /// [`Simulator::step`] compiled with AVX2 (see `physics::simd`).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn step_avx2(&mut self) -> StepOutcome {
+        self.step_impl()
+    }
+
+    #[inline(always)]
+    fn step_impl(&mut self) -> StepOutcome {
         for k in 0..SUBSTEPS_PER_STEP {
             if self.substep() {
                 return StepOutcome::Unstable { substep: k + 1 };
@@ -246,6 +265,7 @@ impl Simulator {
     }
 
     /// One physics substep (EvoGym `Environment::step`); returns the instability flag.
+    #[inline(always)]
     fn substep(&mut self) -> bool {
         let model = &*self.model;
         let unstable = contact::resolve_contacts(model, &self.points, &mut self.boxes, &mut self.contact_x, &mut self.contact_y);

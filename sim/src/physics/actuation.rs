@@ -46,12 +46,12 @@ pub(crate) fn set_goals(model: &Model, object: usize, actions: &[f64], springs: 
 
 /// `L ← d + 0.006 (G − d)` for every spring in `edges` (`update_actuators`),
 /// with the lengths `d` at the current positions already in `dist`.
-#[inline]
+#[inline(always)]
 pub(crate) fn relax_rest_lengths(dist: &[f64], s: &mut SpringState, edges: Range<usize>) {
     relax_kernel(&dist[edges.clone()], &s.goal[edges.clone()], &mut s.rest[edges]);
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn relax_kernel(dist: &[f64], goal: &[f64], rest: &mut [f64]) {
         let n = dist.len();
         let (goal, rest) = (&goal[..n], &mut rest[..n]);

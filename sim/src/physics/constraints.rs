@@ -36,6 +36,7 @@ impl ConstraintScratch {
 /// fixed points are not moved. Springs within the limits (nearly all) add an
 /// exact zero, so only the others are visited. Leaves the spring geometry at the
 /// incoming positions in `g`; returns whether any point moved.
+#[inline(always)]
 pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch, g: &mut ForceScratch) -> bool {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
@@ -83,7 +84,7 @@ pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: 
     true
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn stress_kernel_impl(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64, any: &mut bool) {
         let n = dist.len();
         let (rest, stress) = (&rest[..n], &mut stress[..n]);
@@ -98,7 +99,7 @@ super::simd::dispatch! {
 }
 
 /// `stress = d / L0` per spring; true if any is outside (lo, hi) or NaN-free bounds.
-#[inline]
+#[inline(always)]
 fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64) -> bool {
     let mut any = false;
     stress_kernel_impl(dist, rest, stress, hi, lo, &mut any);
@@ -113,6 +114,7 @@ fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f6
 /// moved nothing: the leading springs within limits are then skipped (they
 /// would compute the same lengths and correct nothing). Returns whether any
 /// point moved.
+#[inline(always)]
 pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides: &[usize], current: Option<&[f64]>) -> bool {
     let hi = 1.0 + RIGID_STRAIN_LIMIT;
     let lo = 1.0 - RIGID_STRAIN_LIMIT;

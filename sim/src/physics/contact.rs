@@ -56,14 +56,19 @@ impl TreeBoxes {
 
 /// Computes the frozen contact forces into (cx, cy) and returns whether any robot
 /// overlaps itself too much (the instability flag).
+#[inline(always)]
 pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBoxes, cx: &mut [f64], cy: &mut [f64]) -> bool {
     for (i, o) in model.objects.iter().enumerate() {
         if o.moves {
             boxes.recompute(i, o, &p.x, &p.y);
         }
     }
-    cx.fill(0.0);
-    cy.fill(0.0);
+    // Forces on points that never move are never read; only moving points'
+    // accumulators need clearing.
+    for o in model.objects.iter().filter(|o| o.moves) {
+        cx[o.points.clone()].fill(0.0);
+        cy[o.points.clone()].fill(0.0);
+    }
     let mut pass = ContactPass { model, p, cx, cy, boxes };
     let mut unstable = false;
     let n = model.objects.len();

@@ -141,7 +141,7 @@ pub(crate) fn spring_vectors(a: &[usize], b: &[usize], x: &[f64], y: &[f64], wx:
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn spring_length_kernel(wx: &[f64], wy: &[f64], dist: &mut [f64]) {
         let n = wx.len();
         let (wy, dist) = (&wy[..n], &mut dist[..n]);
@@ -152,6 +152,7 @@ super::simd::dispatch! {
 }
 
 /// Spring vectors and lengths of every spring in `ranges` at positions (x, y).
+#[inline(always)]
 pub(crate) fn spring_geometry(spring_a: &[usize], spring_b: &[usize], ranges: &[Range<usize>], x: &[f64], y: &[f64], s: &mut ForceScratch) {
     for r in ranges {
         spring_vectors(&spring_a[r.clone()], &spring_b[r.clone()], x, y, &mut s.wx[r.clone()], &mut s.wy[r.clone()]);
@@ -159,7 +160,7 @@ pub(crate) fn spring_geometry(spring_a: &[usize], spring_b: &[usize], ranges: &[
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
         neg_x: &mut [f64], neg_y: &mut [f64], pos_x: &mut [f64], pos_y: &mut [f64]) {
         let n = wx.len();
@@ -187,7 +188,7 @@ impl ForceModel<'_> {
     /// With `geometry_ready`, `s.wx`, `s.wy` and `s.dist` already hold the spring
     /// geometry at (x, y) (the rest-length update computed it at the same positions).
     #[allow(clippy::too_many_arguments)]
-    #[inline]
+    #[inline(always)]
     pub fn accelerations(
         &self,
         x: &[f64],
@@ -290,7 +291,7 @@ fn point_force_kernel(
     below
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn point_force_kernel_impl(
         fx: &mut [f64],
         fy: &mut [f64],

@@ -71,7 +71,7 @@ fn stage_update(kind: Stage, dt: f64, base: [&[f64]; 4], acc: [&[f64]; 2], sums:
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn first_stage(dt: f64, x: &[f64], y: &[f64], vx: &[f64], vy: &[f64], ax: &[f64], ay: &[f64],
         kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
         nx: &mut [f64], ny: &mut [f64], nvx: &mut [f64], nvy: &mut [f64]) {
@@ -93,7 +93,7 @@ super::simd::dispatch! {
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn middle_stage(dt: f64, h: f64, x: &[f64], y: &[f64], vx: &[f64], vy: &[f64], ax: &[f64], ay: &[f64],
         kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
         nx: &mut [f64], ny: &mut [f64], nvx: &mut [f64], nvy: &mut [f64]) {
@@ -116,7 +116,7 @@ super::simd::dispatch! {
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn last_stage(dt: f64, ax: &[f64], ay: &[f64], kx: &mut [f64], ky: &mut [f64], kvx: &mut [f64], kvy: &mut [f64],
         nvx: &[f64], nvy: &[f64]) {
         let n = ax.len();
@@ -133,6 +133,7 @@ super::simd::dispatch! {
 
 /// One RK4 step of length `dt` over the points in `fm.point_ranges`. With
 /// `geometry_ready`, `s.forces` already holds the spring geometry at `p`.
+#[inline(always)]
 pub(crate) fn rk4_step(fm: &ForceModel<'_>, fixed: &[bool], p: &mut PointState, dt: f64, s: &mut Rk4Scratch, geometry_ready: bool) {
     let Rk4Scratch { sx, sy, svx, svy, ax, ay, kx, ky, kvx, kvy, forces } = s;
     // k1 from the current state; then k2, k3, k4 from the stage buffers. The
@@ -165,7 +166,7 @@ pub(crate) fn rk4_step(fm: &ForceModel<'_>, fixed: &[bool], p: &mut PointState, 
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn apply_increment(fixed: &[bool], v: &mut [f64], sum: &[f64]) {
         let n = v.len();
         let (fixed, sum) = (&fixed[..n], &sum[..n]);
@@ -176,7 +177,7 @@ super::simd::dispatch! {
     }
 }
 
-super::simd::dispatch! {
+super::simd::kernel! {
     fn true_velocity(dt: f64, x: &[f64], last: &mut [f64], u: &mut [f64]) {
         let n = x.len();
         let (last, u) = (&mut last[..n], &mut u[..n]);
@@ -188,6 +189,7 @@ super::simd::dispatch! {
 }
 
 /// `u = (x − x̄) / dt`, then `x̄ = x` (`update_true_vel`), over `ranges`.
+#[inline(always)]
 pub(crate) fn update_true_velocity(p: &mut PointState, ranges: &[std::ops::Range<usize>], dt: f64) {
     for r in ranges {
         true_velocity(dt, &p.x[r.clone()], &mut p.x_last[r.clone()], &mut p.ux[r.clone()]);
