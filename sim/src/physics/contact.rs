@@ -24,6 +24,52 @@ const PARALLEL_DET: f64 = 0.0001;
 #[derive(Clone, Debug)]
 pub(crate) struct TreeBoxes {
     pub per_object: Vec<Vec<Aabb>>,
+    /// Corner coordinates of every leaf voxel, (x, y) for TL, TR, BR, BL.
+    pub corners: Vec<Vec<[f64; 8]>>,
+    /// Static facts about each pair of surface voxels of small objects.
+    pub self_pairs: Vec<Option<SelfPairTable>>,
+}
+
+/// For a pair of surface voxels (A, B) of one object: which corners of A are not
+/// corners of B (bit k = corner k, order TL, TR, BR, BL), the same for B, and
+/// whether the two are 8-adjacent in the grid (then they never count as an
+/// overlap for the instability test).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct PairFacts {
+    a_not_in_b: u8,
+    b_not_in_a: u8,
+    adjacent: bool,
+}
+
+/// [`PairFacts`] for every ordered leaf pair `(la, lb)`, `la < lb`, at `la * n + lb`.
+#[derive(Clone, Debug)]
+pub(crate) struct SelfPairTable {
+    n: usize,
+    facts: Vec<PairFacts>,
+}
+
+impl SelfPairTable {
+    fn new(o: &ObjectModel) -> SelfPairTable {
+        let n = o.surface.len();
+        let w = o.grid_width;
+        let mut facts = vec![PairFacts::default(); n * n];
+        let not_in = |a: &Voxel, b: &Voxel| {
+            (0..4).filter(|&k| !b.points.contains(&a.points[k])).fold(0u8, |m, k| m | (1 << k))
+        };
+        for la in 0..n {
+            for lb in la + 1..n {
+                let (va, vb) = (&o.voxels[o.surface[la]], &o.voxels[o.surface[lb]]);
+                let (c1, r1) = ((va.grid_index % w) as i64, (va.grid_index / w) as i64);
+                let (c2, r2) = ((vb.grid_index % w) as i64, (vb.grid_index / w) as i64);
+                facts[la * n + lb] = PairFacts {
+                    a_not_in_b: not_in(va, vb),
+                    b_not_in_a: not_in(vb, va),
+                    adjacent: (c1 - c2).abs() < 2 && (r1 - r2).abs() < 2,
+                };
+            }
+        }
+        SelfPairTable { n, facts }
+    }
 }
 
 impl TreeBoxes {
@@ -33,6 +79,12 @@ impl TreeBoxes {
                 .objects
                 .iter()
                 .map(|o| vec![Aabb { min_x: 0.0, min_y: 0.0, max_x: 0.0, max_y: 0.0 }; o.tree.nodes.len()])
+                .collect(),
+            corners: model.objects.iter().map(|o| vec![[0.0; 8]; o.surface.len()]).collect(),
+            self_pairs: model
+                .objects
+                .iter()
+                .map(|o| (o.surface.len() <= FAST_SELF_PAIR_MAX_VOXELS).then(|| SelfPairTable::new(o)))
                 .collect(),
         };
         for (i, o) in model.objects.iter().enumerate() {
@@ -45,9 +97,14 @@ impl TreeBoxes {
     #[inline]
     pub fn recompute(&mut self, index: usize, o: &ObjectModel, x: &[f64], y: &[f64]) {
         let boxes = &mut self.per_object[index];
+        let corners = &mut self.corners[index];
         for (n, node) in o.tree.nodes.iter().enumerate() {
             boxes[n] = match *node {
-                Node::Leaf(v) => Aabb::of_voxel(&o.voxels[v], x, y),
+                Node::Leaf(v) => {
+                    let p = o.voxels[v].points;
+                    corners[n] = [x[p[TL]], y[p[TL]], x[p[TR]], y[p[TR]], x[p[BR]], y[p[BR]], x[p[BL]], y[p[BL]]];
+                    Aabb::of_voxel(&o.voxels[v], x, y)
+                }
                 Node::Inner(a, b) => boxes[a].union(&boxes[b]),
             };
         }
@@ -84,10 +141,9 @@ pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBo
             // Fast path for a self pair: if no point of any overlapping voxel pair
             // lies in the other voxel, the pair adds no force and the traversal
             // order cannot matter; only the overlap count is needed.
-            let fast = if i == j && oi.surface.len() <= FAST_SELF_PAIR_MAX_VOXELS {
-                pass.self_pair_without_contact(i)
-            } else {
-                None
+            let fast = match &pass.boxes.self_pairs[i] {
+                Some(table) if i == j => pass.self_pair_without_contact(i, table),
+                _ => None,
             };
             let count = match fast {
                 Some(c) => c,
@@ -165,38 +221,33 @@ impl ContactPass<'_> {
     /// For object `o` against itself: `Some(count of non-adjacent overlapping
     /// ordered pairs)` if no point-in-voxel test of any overlapping pair passes,
     /// `None` if one does (the caller then runs the exact, ordered traversal).
-    fn self_pair_without_contact(&self, o: usize) -> Option<usize> {
-        let obj = &self.model.objects[o];
+    /// Runs the same inside tests as the traversal, on the corner coordinates
+    /// gathered with the boxes.
+    #[inline]
+    fn self_pair_without_contact(&self, o: usize, table: &SelfPairTable) -> Option<usize> {
         let boxes = &self.boxes.per_object[o];
-        let n = obj.surface.len();
-        let w = obj.grid_width;
+        let corners = &self.boxes.corners[o];
+        let n = table.n;
         let mut count = 0;
         // The first n tree nodes are the leaves, in surface order.
         for la in 0..n {
+            let ba = boxes[la];
             for lb in la + 1..n {
-                if !boxes[la].overlaps(&boxes[lb]) {
+                if !ba.overlaps(&boxes[lb]) {
                     continue;
                 }
-                let (va, vb) = (&obj.voxels[obj.surface[la]], &obj.voxels[obj.surface[lb]]);
-                if self.any_point_inside(va, vb) || self.any_point_inside(vb, va) {
+                let f = table.facts[la * n + lb];
+                let (ca, cb) = (&corners[la], &corners[lb]);
+                if any_corner_inside(ca, f.a_not_in_b, cb) || any_corner_inside(cb, f.b_not_in_a, ca) {
                     return None;
                 }
-                let (c1, r1) = ((va.grid_index % w) as i64, (va.grid_index / w) as i64);
-                let (c2, r2) = ((vb.grid_index % w) as i64, (vb.grid_index / w) as i64);
-                if !((c1 - c2).abs() < 2 && (r1 - r2).abs() < 2) {
+                if !f.adjacent {
                     // Reached as (A, B) and as (B, A) by the traversal.
                     count += 2;
                 }
             }
         }
         Some(count)
-    }
-
-    #[inline]
-    fn any_point_inside(&self, main: &Voxel, reference: &Voxel) -> bool {
-        main.points
-            .iter()
-            .any(|&pt| !reference.points.contains(&pt) && self.point_in_voxel(pt, reference))
     }
 
     /// `resolve_boxel_collisions(main, reference)`.
@@ -223,20 +274,7 @@ impl ContactPass<'_> {
         let at = |i: usize| unsafe { (*x.get_unchecked(i), *y.get_unchecked(i)) };
         let (px, py) = at(pt);
         let ((x0, y0), (x1, y1), (x2, y2), (x3, y3)) = (at(q[TL]), at(q[TR]), at(q[BL]), at(q[BR]));
-        let (tlx, tly) = (x0 - px, y0 - py);
-        let (trx, try_) = (x1 - px, y1 - py);
-        let (blx, bly) = (x2 - px, y2 - py);
-        let (brx, bry) = (x3 - px, y3 - py);
-        let cross = |ax: f64, ay: f64, bx: f64, by: f64| ax * by - ay * bx;
-        let a = cross(tlx, tly, trx, try_);
-        let b = cross(trx, try_, brx, bry);
-        let c = cross(brx, bry, tlx, tly);
-        if c * a >= 0.0 && c * b >= 0.0 {
-            return true;
-        }
-        let d = cross(tlx, tly, blx, bly);
-        let e = cross(blx, bly, brx, bry);
-        c * d >= 0.0 && c * e >= 0.0
+        point_in_quad(px, py, [x0, y0, x1, y1, x3, y3, x2, y2])
     }
 
     /// Segment intersection of springs e1 and e2 (inclusive ends).
@@ -338,6 +376,32 @@ impl ContactPass<'_> {
         self.cx[b] -= ffx / 2.0;
         self.cy[b] -= ffy / 2.0;
     }
+}
+
+/// `Boxel::point_in_boxel`: inclusive point-in-quad test, the quad (corners TL,
+/// TR, BR, BL as x, y pairs) split along its TL–BR diagonal.
+#[inline(always)]
+fn point_in_quad(px: f64, py: f64, q: [f64; 8]) -> bool {
+    let (tlx, tly) = (q[0] - px, q[1] - py);
+    let (trx, try_) = (q[2] - px, q[3] - py);
+    let (brx, bry) = (q[4] - px, q[5] - py);
+    let (blx, bly) = (q[6] - px, q[7] - py);
+    let cross = |ax: f64, ay: f64, bx: f64, by: f64| ax * by - ay * bx;
+    let a = cross(tlx, tly, trx, try_);
+    let b = cross(trx, try_, brx, bry);
+    let c = cross(brx, bry, tlx, tly);
+    if c * a >= 0.0 && c * b >= 0.0 {
+        return true;
+    }
+    let d = cross(tlx, tly, blx, bly);
+    let e = cross(blx, bly, brx, bry);
+    c * d >= 0.0 && c * e >= 0.0
+}
+
+/// True if any corner of `main` selected by `mask` lies in the quad `reference`.
+#[inline(always)]
+fn any_corner_inside(main: &[f64; 8], mask: u8, reference: &[f64; 8]) -> bool {
+    (0..4).any(|k| mask & (1 << k) != 0 && point_in_quad(main[2 * k], main[2 * k + 1], *reference))
 }
 
 /// Eigen's `normalized()`: v / |v| unless |v|² is 0.
