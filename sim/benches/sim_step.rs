@@ -8,7 +8,9 @@ fn sim_step(c: &mut Criterion) {
     let (mut sim, robot) = walker_bench25();
     let mut g = c.benchmark_group("walker_bench25");
     g.throughput(Throughput::Elements(100));
-    g.bench_function("100_env_steps", |b| b.iter(|| run_sine(&mut sim, robot, 100, 500)));
+    g.bench_function("100_env_steps", |b| {
+        b.iter(|| run_sine(&mut sim, robot, 100, 500))
+    });
     g.finish();
 }
 

@@ -4,7 +4,9 @@
 //! shape, but the order in which contact forces are summed does; the tree is
 //! therefore built exactly as EvoGym builds it, hash-set orders included.
 
-use crate::model::{Voxel, BL, BOT, BOT_LEFT, BOT_RIGHT, BR, LEFT, RIGHT, TL, TOP, TOP_LEFT, TOP_RIGHT, TR};
+use crate::model::{
+    Voxel, BL, BOT, BOT_LEFT, BOT_RIGHT, BR, LEFT, RIGHT, TL, TOP, TOP_LEFT, TOP_RIGHT, TR,
+};
 use crate::stdset::StdIntSet;
 
 /// Axis-aligned box (closed).
@@ -46,7 +48,10 @@ impl Aabb {
     /// Closed overlap test (touching boxes overlap).
     #[inline]
     pub fn overlaps(&self, o: &Aabb) -> bool {
-        !(self.min_x > o.max_x || self.max_x < o.min_x || self.min_y > o.max_y || self.max_y < o.min_y)
+        !(self.min_x > o.max_x
+            || self.max_x < o.min_x
+            || self.min_y > o.max_y
+            || self.max_y < o.min_y)
     }
 
     #[inline]
@@ -78,7 +83,13 @@ impl BoxTree {
 
     /// Builds the tree from the surface voxels (indices into `voxels`, in
     /// EvoGym's order) and the initial positions.
-    pub fn build(voxels: &[Voxel], surface: &[usize], grid_width: usize, x: &[f64], y: &[f64]) -> BoxTree {
+    pub fn build(
+        voxels: &[Voxel],
+        surface: &[usize],
+        grid_width: usize,
+        x: &[f64],
+        y: &[f64],
+    ) -> BoxTree {
         let w = grid_width as i64;
         let mut nodes: Vec<Node> = Vec::new();
         let mut boxes: Vec<Aabb> = Vec::new();
@@ -185,4 +196,3 @@ impl BoxTree {
         BoxTree { nodes }
     }
 }
-

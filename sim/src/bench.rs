@@ -45,7 +45,8 @@ pub fn run_sine(sim: &mut Simulator, robot: usize, steps: usize, episode: usize)
         for (i, a) in actions.iter_mut().enumerate() {
             *a = sine_action(t, i);
         }
-        sim.set_action(robot, &actions).expect("action length matches");
+        sim.set_action(robot, &actions)
+            .expect("action length matches");
         let ok = sim.step().is_stable();
         if !ok {
             unstable += 1;

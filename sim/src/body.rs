@@ -123,10 +123,11 @@ impl Body {
         for (row, r) in rows.iter().enumerate() {
             let mut mats = Vec::with_capacity(r.len());
             for (col, &code) in r.iter().enumerate() {
-                mats.push(
-                    Material::from_code(code)
-                        .ok_or(BodyError::UnknownMaterial { row, col, code })?,
-                );
+                mats.push(Material::from_code(code).ok_or(BodyError::UnknownMaterial {
+                    row,
+                    col,
+                    code,
+                })?);
             }
             out.push(mats);
         }
@@ -208,7 +209,10 @@ impl Body {
 
     /// Checks a connection list (flat top-row-first indices) against this grid:
     /// every pair must name two non-empty, 4-adjacent cells.
-    pub fn validate_connections(&self, pairs: &[(i64, i64)]) -> Result<Vec<(usize, usize)>, BodyError> {
+    pub fn validate_connections(
+        &self,
+        pairs: &[(i64, i64)],
+    ) -> Result<Vec<(usize, usize)>, BodyError> {
         let n = (self.width * self.height) as i64;
         let mut out = Vec::with_capacity(pairs.len());
         for (index, &(a, b)) in pairs.iter().enumerate() {

@@ -27,7 +27,7 @@ pub mod body;
 pub mod material;
 pub mod model;
 pub mod physics;
-mod query;
+pub mod query;
 pub mod replay;
 pub mod simulator;
 pub mod state;

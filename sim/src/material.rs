@@ -41,7 +41,9 @@ impl Material {
 
     /// Decodes EvoGym's numeric code; `None` for an unknown code.
     pub fn from_code(code: i64) -> Option<Material> {
-        usize::try_from(code).ok().and_then(|c| Material::ALL.get(c).copied())
+        usize::try_from(code)
+            .ok()
+            .and_then(|c| Material::ALL.get(c).copied())
     }
 
     /// EvoGym's numeric code.

@@ -240,7 +240,10 @@ impl Model {
                 // neighbour that already has it, as in EvoGym.
                 let tl = take_corner(&pts, [(top, BL), (left, TR), (top_left, BR)]);
                 let tl = tl.unwrap_or_else(|| {
-                    self.new_point(start_x + x as f64 * VOXEL_SIZE, max_y - y as f64 * VOXEL_SIZE)
+                    self.new_point(
+                        start_x + x as f64 * VOXEL_SIZE,
+                        max_y - y as f64 * VOXEL_SIZE,
+                    )
                 });
                 pts[i][TL] = Some(tl);
                 let tr = take_corner(&pts, [(top, BR), (right, TL), (top_right, BL)]);
@@ -323,13 +326,7 @@ impl Model {
         let points = point_start..self.n_points();
         let edges = edge_start..self.n_edges();
         let surface = self.mark_surface(&voxels);
-        let tree = BoxTree::build(
-            &voxels,
-            &surface,
-            w,
-            &self.initial_x,
-            &self.initial_y,
-        );
+        let tree = BoxTree::build(&voxels, &surface, w, &self.initial_x, &self.initial_y);
         let moves = points.clone().any(|p| !self.fixed[p]);
         self.objects.push(ObjectModel {
             name: name.to_string(),

@@ -58,6 +58,10 @@ pub(crate) fn eigen_rowwise_sum(v: &[f64]) -> f64 {
     p
 }
 
+/// The value of π EvoGym's orientation uses (`Environment.cpp`), not `f64::consts::PI`.
+#[allow(clippy::approx_constant)]
+pub const EVOGYM_PI: f64 = 3.1415926;
+
 /// EvoGym's `object_orientation_at_time` on point sets `new` and `old` (step 0).
 pub(crate) fn orientation(nx: &[f64], ny: &[f64], ox: &[f64], oy: &[f64]) -> f64 {
     let n = nx.len();
@@ -88,7 +92,7 @@ pub(crate) fn orientation(nx: &[f64], ny: &[f64], ox: &[f64], oy: &[f64]) -> f64
         mags_old.push(mb);
         crosses.push(ax * by - ay * bx);
     }
-    let pi = 3.1415926;
+    let pi = EVOGYM_PI;
     let mut angle = eigen_sum(&weighted) / eigen_sum(&mags_old);
     if eigen_sum(&crosses) > 0.0 {
         angle = 2.0 * pi - angle;
@@ -97,7 +101,14 @@ pub(crate) fn orientation(nx: &[f64], ny: &[f64], ox: &[f64], oy: &[f64]) -> f64
 }
 
 /// EvoGym's `get_floor_obs` (in voxel units) times 0.1; inputs in simulator units.
-pub(crate) fn floor_observation(x: &[f64], y: &[f64], tx: &[f64], ty: &[f64], sight_dist: usize, sight_range: f64) -> Vec<f64> {
+pub(crate) fn floor_observation(
+    x: &[f64],
+    y: &[f64],
+    tx: &[f64],
+    ty: &[f64],
+    sight_dist: usize,
+    sight_range: f64,
+) -> Vec<f64> {
     let vx: Vec<f64> = x.iter().map(|v| v / VOXEL_SIZE).collect();
     let vy: Vec<f64> = y.iter().map(|v| v / VOXEL_SIZE).collect();
     let cx = vx.iter().sum::<f64>() / vx.len() as f64;

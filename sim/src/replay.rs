@@ -76,7 +76,8 @@ impl<'a> Fields<'a> {
     }
     fn str(&self, path: &str) -> Result<&'a str, ReplayError> {
         let v = self.get(path)?;
-        v.as_str().ok_or_else(|| self.err(path, format!("expected a string, found {v}")))
+        v.as_str()
+            .ok_or_else(|| self.err(path, format!("expected a string, found {v}")))
     }
     fn uint(&self, path: &str) -> Result<usize, ReplayError> {
         let v = self.get(path)?;
@@ -86,7 +87,8 @@ impl<'a> Fields<'a> {
     }
     fn f64(&self, path: &str) -> Result<f64, ReplayError> {
         let v = self.get(path)?;
-        v.as_f64().ok_or_else(|| self.err(path, format!("expected a number, found {v}")))
+        v.as_f64()
+            .ok_or_else(|| self.err(path, format!("expected a number, found {v}")))
     }
 }
 
@@ -97,12 +99,28 @@ pub fn case_kind(case: &Value, source: &str) -> Result<CaseKind, ReplayError> {
         "construction" => Ok(CaseKind::Construction),
         "passive" => Ok(CaseKind::Passive),
         "active" => Ok(CaseKind::Active),
-        other => Err(f.err("kind", format!("{other:?} is not a simulator case (construction, passive, active)"))),
+        other => Err(f.err(
+            "kind",
+            format!("{other:?} is not a simulator case (construction, passive, active)"),
+        )),
     }
 }
 
-/// The robot of a case: body, connections (None = full) and placement.
-pub fn case_robot(case: &Value, source: &str) -> Result<(Body, Option<Vec<(usize, usize)>>, usize, usize), ReplayError> {
+/// The robot of a case.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CaseRobot {
+    /// The body, top row first.
+    pub body: Body,
+    /// Explicit connections, `None` for EvoGym's full connectivity.
+    pub connections: Option<Vec<(usize, usize)>>,
+    /// World voxel x of the body's bottom-left cell.
+    pub x: usize,
+    /// World voxel y of the body's bottom-left cell.
+    pub y: usize,
+}
+
+/// The robot of a case: body, connections and placement.
+pub fn case_robot(case: &Value, source: &str) -> Result<CaseRobot, ReplayError> {
     let f = Fields { v: case, source };
     let rows = f.get("robot.body")?;
     let rows = rows
@@ -112,14 +130,28 @@ pub fn case_robot(case: &Value, source: &str) -> Result<(Body, Option<Vec<(usize
         .enumerate()
         .map(|(r, row)| {
             row.as_array()
-                .ok_or_else(|| f.err(&format!("robot.body[{r}]"), "expected a list of material codes"))?
+                .ok_or_else(|| {
+                    f.err(
+                        &format!("robot.body[{r}]"),
+                        "expected a list of material codes",
+                    )
+                })?
                 .iter()
                 .enumerate()
                 .map(|(c, v)| {
                     // Bodies are written as ints or floats (numpy); accept integral floats.
                     v.as_i64()
-                        .or_else(|| v.as_f64().filter(|x| x.fract() == 0.0 && x.abs() < 1e9).map(|x| x as i64))
-                        .ok_or_else(|| f.err(&format!("robot.body[{r}][{c}]"), format!("expected a material code, found {v}")))
+                        .or_else(|| {
+                            v.as_f64()
+                                .filter(|x| x.fract() == 0.0 && x.abs() < 1e9)
+                                .map(|x| x as i64)
+                        })
+                        .ok_or_else(|| {
+                            f.err(
+                                &format!("robot.body[{r}][{c}]"),
+                                format!("expected a material code, found {v}"),
+                            )
+                        })
                 })
                 .collect::<Result<Vec<i64>, _>>()
         })
@@ -134,27 +166,49 @@ pub fn case_robot(case: &Value, source: &str) -> Result<(Body, Option<Vec<(usize
                     .as_array()
                     .filter(|a| a.len() == 2)
                     .and_then(|a| Some((a[0].as_i64()?, a[1].as_i64()?)))
-                    .ok_or_else(|| f.err(&format!("robot.connections[{i}]"), format!("expected a pair of grid indices, found {p}")))?;
+                    .ok_or_else(|| {
+                        f.err(
+                            &format!("robot.connections[{i}]"),
+                            format!("expected a pair of grid indices, found {p}"),
+                        )
+                    })?;
                 signed.push(pair);
             }
-            Some(body.validate_connections(&signed).map_err(|e| f.err("robot.connections", e.to_string()))?)
+            Some(
+                body.validate_connections(&signed)
+                    .map_err(|e| f.err("robot.connections", e.to_string()))?,
+            )
         }
-        other => return Err(f.err("robot.connections", format!("expected null or a list of pairs, found {other}"))),
+        other => {
+            return Err(f.err(
+                "robot.connections",
+                format!("expected null or a list of pairs, found {other}"),
+            ))
+        }
     };
     let x = f.uint("robot.placement_voxels.x")?;
     let y = f.uint("robot.placement_voxels.y")?;
-    Ok((body, connections, x, y))
+    Ok(CaseRobot {
+        body,
+        connections,
+        x,
+        y,
+    })
 }
 
 /// Builds the simulator of a case: the world plus the robot named `robot`.
-pub fn case_simulator(case: &Value, source: &str, world: &WorldSource) -> Result<Simulator, ReplayError> {
+pub fn case_simulator(
+    case: &Value,
+    source: &str,
+    world: &WorldSource,
+) -> Result<Simulator, ReplayError> {
     let f = Fields { v: case, source };
     let mut w = match world {
         WorldSource::Builtin => World::builtin(f.str("env_id")?)?,
         WorldSource::Given(w) => w.clone(),
     };
-    let (body, connections, x, y) = case_robot(case, source)?;
-    w.add_object("robot", body, connections, x, y)?;
+    let r = case_robot(case, source)?;
+    w.add_object("robot", r.body, r.connections, r.x, r.y)?;
     Ok(Simulator::new(&w)?)
 }
 
@@ -163,10 +217,15 @@ fn actions_for(f: &Fields<'_>, t: usize, n_act: usize) -> Result<Vec<f64>, Repla
     if let Some(list) = f.v.get("actions").and_then(Value::as_array) {
         if let Some(row) = list.get(t) {
             let field = format!("actions[{t}]");
-            let row = row.as_array().ok_or_else(|| f.err(&field, "expected a list of numbers"))?;
+            let row = row
+                .as_array()
+                .ok_or_else(|| f.err(&field, "expected a list of numbers"))?;
             let vals = row
                 .iter()
-                .map(|v| v.as_f64().ok_or_else(|| f.err(&field, format!("expected a number, found {v}"))))
+                .map(|v| {
+                    v.as_f64()
+                        .ok_or_else(|| f.err(&field, format!("expected a number, found {v}")))
+                })
                 .collect::<Result<Vec<f64>, _>>()?;
             return Ok(vals);
         }
@@ -181,12 +240,16 @@ fn actions_for(f: &Fields<'_>, t: usize, n_act: usize) -> Result<Vec<f64>, Repla
             let phase0 = f.f64("action_schedule.phase0")?;
             Ok((0..n_act)
                 .map(|i| {
-                    let x = (2.0 * std::f64::consts::PI * t as f64) / period + ppa * i as f64 + phase0;
+                    let x =
+                        (2.0 * std::f64::consts::PI * t as f64) / period + ppa * i as f64 + phase0;
                     (offset + amplitude * x.sin()).clamp(0.6, 1.6)
                 })
                 .collect())
         }
-        other => Err(f.err("action_schedule.type", format!("unknown schedule {other:?} (constant, sin)"))),
+        other => Err(f.err(
+            "action_schedule.type",
+            format!("unknown schedule {other:?} (constant, sin)"),
+        )),
     }
 }
 
@@ -204,7 +267,11 @@ fn round10(v: f64) -> Value {
 }
 
 /// SHA-256 of the robot's positions at every step, `[2][n]` row-major little-endian f64.
-pub fn positions_sha256(sim: &Simulator, robot: usize, steps: usize) -> Result<String, ReplayError> {
+pub fn positions_sha256(
+    sim: &Simulator,
+    robot: usize,
+    steps: usize,
+) -> Result<String, ReplayError> {
     let mut h = Sha256::new();
     for t in 0..=steps {
         let (x, y) = sim.object_positions(robot, t)?;
@@ -222,17 +289,39 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
     let mut sim = case_simulator(case, source, world)?;
     let robot = sim.object_index("robot").expect("the robot was just added");
     let mut out = Map::new();
-    for key in ["schema_version", "kind", "case_id", "env_id", "evogym_commit", "material_types", "units", "robot"] {
+    for key in [
+        "schema_version",
+        "kind",
+        "case_id",
+        "env_id",
+        "evogym_commit",
+        "material_types",
+        "units",
+        "robot",
+    ] {
         if let Some(v) = case.get(key) {
             out.insert(key.to_string(), v.clone());
         }
     }
-    out.insert("substeps_per_step".into(), json!(crate::physics::SUBSTEPS_PER_STEP));
+    out.insert(
+        "substeps_per_step".into(),
+        json!(crate::physics::SUBSTEPS_PER_STEP),
+    );
     out.insert("substep_dt".into(), json!(crate::physics::DT));
     let model = sim.shared_model();
     let robot_obj = &model.objects[robot];
-    out.insert("actuator_indices".into(), json!(robot_obj.actuator_grid_indices()));
-    out.insert("object_load_order".into(), json!(model.objects.iter().map(|o| o.name.clone()).collect::<Vec<_>>()));
+    out.insert(
+        "actuator_indices".into(),
+        json!(robot_obj.actuator_grid_indices()),
+    );
+    out.insert(
+        "object_load_order".into(),
+        json!(model
+            .objects
+            .iter()
+            .map(|o| o.name.clone())
+            .collect::<Vec<_>>()),
+    );
     out.insert("n_points_total".into(), json!(model.n_points()));
     match kind {
         CaseKind::Construction => construction_fields(&sim, robot, &mut out)?,
@@ -277,29 +366,47 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
             out.insert("robot_com_vel".into(), Value::Array(vel));
             out.insert("robot_orientation".into(), Value::Array(ort));
             let wanted: Vec<usize> = match case.get("snapshot_steps").and_then(Value::as_array) {
-                Some(list) => list.iter().filter_map(Value::as_u64).map(|u| u as usize).collect(),
+                Some(list) => list
+                    .iter()
+                    .filter_map(Value::as_u64)
+                    .map(|u| u as usize)
+                    .collect(),
                 None => (0..=done).collect(),
             };
             let wanted: Vec<usize> = wanted.into_iter().filter(|&t| t <= done).collect();
             let mut snaps = Map::new();
             for &t in &wanted {
                 let s = sim.snapshot(t)?;
-                snaps.insert(t.to_string(), json!({"positions": xy(s.x, s.y), "velocities": xy(s.vx, s.vy)}));
+                snaps.insert(
+                    t.to_string(),
+                    json!({"positions": xy(s.x, s.y), "velocities": xy(s.vx, s.vy)}),
+                );
             }
             out.insert("snapshot_steps".into(), json!(wanted));
             out.insert("snapshots".into(), Value::Object(snaps));
-            out.insert("robot_positions_sha256".into(), json!(positions_sha256(&sim, robot, done)?));
+            out.insert(
+                "robot_positions_sha256".into(),
+                json!(positions_sha256(&sim, robot, done)?),
+            );
         }
     }
     Ok(Value::Object(out))
 }
 
-fn construction_fields(sim: &Simulator, robot: usize, out: &mut Map<String, Value>) -> Result<(), ReplayError> {
+fn construction_fields(
+    sim: &Simulator,
+    robot: usize,
+    out: &mut Map<String, Value>,
+) -> Result<(), ReplayError> {
     let m = sim.model();
     let r = &m.objects[robot];
     out.insert(
         "actuator_types".into(),
-        json!(r.actuators.iter().map(|&v| r.voxels[v].material.code()).collect::<Vec<_>>()),
+        json!(r
+            .actuators
+            .iter()
+            .map(|&v| r.voxels[v].material.code())
+            .collect::<Vec<_>>()),
     );
     out.insert("n_edges_total".into(), json!(m.n_edges()));
     out.insert("n_robot_points".into(), json!(r.points.len()));
@@ -347,13 +454,26 @@ fn construction_fields(sim: &Simulator, robot: usize, out: &mut Map<String, Valu
     out.insert("point_mass".into(), json!(m.mass));
     out.insert("point_fixed".into(), json!(m.fixed));
     let edges: Vec<Value> = (0..m.n_edges())
-        .map(|e| json!([m.spring_a[e], m.spring_b[e], m.rest_length[e], m.stiffness[e]]))
+        .map(|e| {
+            json!([
+                m.spring_a[e],
+                m.spring_b[e],
+                m.rest_length[e],
+                m.stiffness[e]
+            ])
+        })
         .collect();
     out.insert("edges".into(), Value::Array(edges));
-    out.insert("edge_columns".into(), json!(["a_point", "b_point", "rest_length_m", "spring_const"]));
+    out.insert(
+        "edge_columns".into(),
+        json!(["a_point", "b_point", "rest_length_m", "spring_const"]),
+    );
     let c = sim.object_com(robot, 0)?;
     out.insert("initial_robot_com".into(), json!([c.x, c.y]));
-    out.insert("initial_robot_orientation".into(), json!(sim.object_orientation(robot, 0)?));
+    out.insert(
+        "initial_robot_orientation".into(),
+        json!(sim.object_orientation(robot, 0)?),
+    );
     Ok(())
 }
 
@@ -423,7 +543,10 @@ impl Acc {
     fn walk(&mut self, a: &Value, b: &Value, wrap: Option<f64>) {
         match (a, b) {
             (Value::Number(x), Value::Number(y)) if x.is_f64() || y.is_f64() => {
-                let (x, y) = (x.as_f64().unwrap_or(f64::NAN), y.as_f64().unwrap_or(f64::NAN));
+                let (x, y) = (
+                    x.as_f64().unwrap_or(f64::NAN),
+                    y.as_f64().unwrap_or(f64::NAN),
+                );
                 let mut d = (x - y).abs();
                 if let Some(p) = wrap {
                     d = d.min((p - d).abs());
@@ -462,11 +585,22 @@ impl Acc {
 }
 
 /// Step windows used to report per-step errors.
-const WINDOWS: [(usize, usize); 6] = [(0, 0), (1, 10), (11, 50), (51, 100), (101, 200), (201, usize::MAX)];
+const WINDOWS: [(usize, usize); 6] = [
+    (0, 0),
+    (1, 10),
+    (11, 50),
+    (51, 100),
+    (101, 200),
+    (201, usize::MAX),
+];
 
 /// Compares `ours` against `reference` field by field (construction, passive and
 /// active kinds): per-step fields are reported per step window.
-pub fn compare(reference: &Value, ours: &Value, source: &str) -> Result<Vec<FieldReport>, ReplayError> {
+pub fn compare(
+    reference: &Value,
+    ours: &Value,
+    source: &str,
+) -> Result<Vec<FieldReport>, ReplayError> {
     let kind = case_kind(reference, source)?;
     let (Some(rf), Some(of)) = (reference.as_object(), ours.as_object()) else {
         return Err(ReplayError::Field {
@@ -477,7 +611,7 @@ pub fn compare(reference: &Value, ours: &Value, source: &str) -> Result<Vec<Fiel
     };
     let mut out = Vec::new();
     // Orientation wraps at 2 · 3.1415926, EvoGym's π.
-    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * 3.1415926);
+    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * crate::query::EVOGYM_PI);
     let per_step = ["robot_com", "robot_com_vel", "robot_orientation"];
     for (key, rv) in rf {
         if METADATA.contains(&key.as_str()) {
@@ -485,7 +619,14 @@ pub fn compare(reference: &Value, ours: &Value, source: &str) -> Result<Vec<Fiel
         }
         let tol = tolerance(kind, key);
         let Some(ov) = of.get(key) else {
-            out.push(FieldReport { field: key.clone(), window: None, max_abs_error: 0.0, values: 0, mismatches: 1, tolerance: tol });
+            out.push(FieldReport {
+                field: key.clone(),
+                window: None,
+                max_abs_error: 0.0,
+                values: 0,
+                mismatches: 1,
+                tolerance: tol,
+            });
             continue;
         };
         if per_step.contains(&key.as_str()) || key == "snapshots" {
@@ -495,7 +636,9 @@ pub fn compare(reference: &Value, ours: &Value, source: &str) -> Result<Vec<Fiel
                 if key == "snapshots" {
                     if let (Some(rs), Some(os)) = (rv.as_object(), ov.as_object()) {
                         for (t, snap) in rs {
-                            let Ok(step) = t.parse::<usize>() else { continue };
+                            let Ok(step) = t.parse::<usize>() else {
+                                continue;
+                            };
                             if step < lo || step > hi {
                                 continue;
                             }
@@ -533,7 +676,14 @@ pub fn compare(reference: &Value, ours: &Value, source: &str) -> Result<Vec<Fiel
         }
         let mut acc = Acc::default();
         acc.walk(rv, ov, wrap_of(key));
-        out.push(FieldReport { field: key.clone(), window: None, max_abs_error: acc.max, values: acc.values, mismatches: acc.mismatches, tolerance: tol });
+        out.push(FieldReport {
+            field: key.clone(),
+            window: None,
+            max_abs_error: acc.max,
+            values: acc.values,
+            mismatches: acc.mismatches,
+            tolerance: tol,
+        });
     }
     Ok(out)
 }

@@ -110,6 +110,8 @@ pub struct Simulator {
     incidence: Incidence,
     /// True when the force scratch holds the spring geometry at the current positions.
     geometry_current: bool,
+    /// Use AVX2 kernels when the CPU has them.
+    wide_kernels: bool,
     /// Saved steps, `4 * n_points` values each: x, y, vx, vy.
     history: Vec<f64>,
     time: usize,
@@ -143,10 +145,23 @@ impl Simulator {
         let n = model.n_points();
         let e = model.n_edges();
         assert!(
-            [model.initial_y.len(), model.mass.len(), model.fixed.len()].iter().all(|&l| l == n)
-                && [model.spring_b.len(), model.rest_length.len(), model.stiffness.len(), model.on_surface.len()].iter().all(|&l| l == e)
+            [model.initial_y.len(), model.mass.len(), model.fixed.len()]
+                .iter()
+                .all(|&l| l == n)
+                && [
+                    model.spring_b.len(),
+                    model.rest_length.len(),
+                    model.stiffness.len(),
+                    model.on_surface.len()
+                ]
+                .iter()
+                .all(|&l| l == e)
                 && model.spring_a.iter().chain(&model.spring_b).all(|&p| p < n)
-                && model.objects.iter().flat_map(|o| &o.voxels).all(|v| v.points.iter().all(|&p| p < n) && v.edges.iter().all(|&s| s < e)),
+                && model.objects.iter().flat_map(|o| &o.voxels).all(|v| v
+                    .points
+                    .iter()
+                    .all(|&p| p < n)
+                    && v.edges.iter().all(|&s| s < e)),
             "inconsistent simulator model"
         );
         let points = PointState::at_rest(&model.initial_x, &model.initial_y);
@@ -179,12 +194,20 @@ impl Simulator {
             rigid_sides,
             incidence,
             geometry_current: false,
+            wide_kernels: true,
             history: Vec::new(),
             time: 0,
             model,
         };
         sim.save_snapshot();
         sim
+    }
+
+    /// Chooses whether steps may use the AVX2 build of the pipeline (the default)
+    /// or always the baseline one. Both give identical bits; this exists to test
+    /// that and to measure the difference.
+    pub fn set_wide_kernels(&mut self, allowed: bool) {
+        self.wide_kernels = allowed;
     }
 
     /// The static model (points, springs, objects, orders).
@@ -215,7 +238,11 @@ impl Simulator {
     /// Sets a robot's actuation targets (one value per actuator, in action order).
     /// Values are used as given; tasks clip them to [0.6, 1.6] first.
     pub fn set_action(&mut self, object: usize, actions: &[f64]) -> Result<(), SimError> {
-        let obj = self.model.objects.get(object).ok_or(SimError::UnknownObject(object))?;
+        let obj = self
+            .model
+            .objects
+            .get(object)
+            .ok_or(SimError::UnknownObject(object))?;
         if obj.actuators.is_empty() {
             return Err(SimError::NotARobot(obj.name.clone()));
         }
@@ -229,7 +256,13 @@ impl Simulator {
         if let Some((index, &value)) = actions.iter().enumerate().find(|(_, a)| !a.is_finite()) {
             return Err(SimError::NonFiniteAction { index, value });
         }
-        actuation::set_goals(&self.model, object, actions, &mut self.springs, &mut self.goal_count);
+        actuation::set_goals(
+            &self.model,
+            object,
+            actions,
+            &mut self.springs,
+            &mut self.goal_count,
+        );
         Ok(())
     }
 
@@ -237,7 +270,7 @@ impl Simulator {
     pub fn step(&mut self) -> StepOutcome {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if self.wide_kernels && std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU supports AVX2 (checked just above).
                 return unsafe { self.step_avx2() };
             }
@@ -268,11 +301,24 @@ impl Simulator {
     #[inline(always)]
     fn substep(&mut self) -> bool {
         let model = &*self.model;
-        let unstable = contact::resolve_contacts(model, &self.points, &mut self.boxes, &mut self.contact_x, &mut self.contact_y);
+        let unstable = contact::resolve_contacts(
+            model,
+            &self.points,
+            &mut self.boxes,
+            &mut self.contact_x,
+            &mut self.contact_y,
+        );
         // The spring geometry at the substep start serves both the rest-length
         // update and the first RK4 stage.
         if !self.geometry_current {
-            forces::spring_geometry(&model.spring_a, &model.spring_b, &self.edge_ranges, &self.points.x, &self.points.y, &mut self.rk4.forces);
+            forces::spring_geometry(
+                &model.spring_a,
+                &model.spring_b,
+                &self.edge_ranges,
+                &self.points.x,
+                &self.points.y,
+                &mut self.rk4.forces,
+            );
         }
         for r in &self.edge_ranges {
             actuation::relax_rest_lengths(&self.rk4.forces.dist, &mut self.springs, r.clone());
@@ -290,9 +336,16 @@ impl Simulator {
             incidence: &self.incidence,
         };
         rk4_step(&fm, &model.fixed, &mut self.points, DT, &mut self.rk4, true);
-        let moved = constraints::limit_all_springs(model, &mut self.points, &self.edge_ranges, &mut self.constraint, &mut self.rk4.forces);
+        let moved = constraints::limit_all_springs(
+            model,
+            &mut self.points,
+            &self.edge_ranges,
+            &mut self.constraint,
+            &mut self.rk4.forces,
+        );
         let lengths = (!moved).then_some(&self.rk4.forces.dist[..]);
-        let moved_rigid = constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides, lengths);
+        let moved_rigid =
+            constraints::limit_rigid_voxels(model, &mut self.points, &self.rigid_sides, lengths);
         // Pass (a) left the geometry of the post-RK4 positions in the scratch; if
         // no pass moved a point it is the geometry the next substep starts from.
         self.geometry_current = !moved && !moved_rigid;
@@ -331,7 +384,12 @@ impl Simulator {
     /// goals are kept, as in EvoGym; the next `set_action` overwrites them.
     pub fn revert(&mut self, t: usize) -> Result<(), SimError> {
         let snap = self.snapshot(t)?;
-        let (x, y, vx, vy) = (snap.x.to_vec(), snap.y.to_vec(), snap.vx.to_vec(), snap.vy.to_vec());
+        let (x, y, vx, vy) = (
+            snap.x.to_vec(),
+            snap.y.to_vec(),
+            snap.vx.to_vec(),
+            snap.vy.to_vec(),
+        );
         let p = &mut self.points;
         p.x_last.clone_from(&x);
         p.y_last.clone_from(&y);
@@ -353,7 +411,10 @@ impl Simulator {
     }
 
     fn object(&self, object: usize) -> Result<&crate::model::ObjectModel, SimError> {
-        self.model.objects.get(object).ok_or(SimError::UnknownObject(object))
+        self.model
+            .objects
+            .get(object)
+            .ok_or(SimError::UnknownObject(object))
     }
 
     /// An object's point positions at step `t` (xs, ys), in point order.
@@ -387,7 +448,10 @@ impl Simulator {
     pub fn relative_positions(&self, object: usize, t: usize) -> Result<Vec<f64>, SimError> {
         let (x, y) = self.object_positions(object, t)?;
         let c = self.object_com(object, t)?;
-        Ok(x.iter().map(|v| v - c.x).chain(y.iter().map(|v| v - c.y)).collect())
+        Ok(x.iter()
+            .map(|v| v - c.x)
+            .chain(y.iter().map(|v| v - c.y))
+            .collect())
     }
 
     /// Orientation of an object at step `t` relative to step 0, in [0, 2π),
@@ -404,7 +468,14 @@ impl Simulator {
     /// on the object's COM, the distance down to the highest point of the `terrain`
     /// objects in that column, clipped to [0, R] voxels, in simulator units
     /// (EvoGym's `get_floor_obs`, with `BenchmarkBase`'s scaling).
-    pub fn floor_observation(&self, object: usize, terrain: &[usize], t: usize, sight_dist: usize, sight_range: f64) -> Result<Vec<f64>, SimError> {
+    pub fn floor_observation(
+        &self,
+        object: usize,
+        terrain: &[usize],
+        t: usize,
+        sight_dist: usize,
+        sight_range: f64,
+    ) -> Result<Vec<f64>, SimError> {
         let (x, y) = self.object_positions(object, t)?;
         let mut tx = Vec::new();
         let mut ty = Vec::new();
@@ -413,7 +484,14 @@ impl Simulator {
             tx.extend_from_slice(a);
             ty.extend_from_slice(b);
         }
-        Ok(crate::query::floor_observation(x, y, &tx, &ty, sight_dist, sight_range))
+        Ok(crate::query::floor_observation(
+            x,
+            y,
+            &tx,
+            &ty,
+            sight_dist,
+            sight_range,
+        ))
     }
 
     /// Bounding boxes of every surface voxel of `object` at the start of the last

@@ -33,10 +33,6 @@ impl StdIntSet {
         }
     }
 
-    pub(crate) fn len(&self) -> usize {
-        self.list.len()
-    }
-
     pub(crate) fn is_empty(&self) -> bool {
         self.list.is_empty()
     }
@@ -115,7 +111,10 @@ mod tests {
         s.insert(100);
         s.insert(4);
         let got: Vec<usize> = s.iter().collect();
-        assert_eq!(got, vec![4, 12, 11, 5, 44, 3, 2, 30, 1, 0, 100, 13, 26, 10, 39, 8, 9]);
+        assert_eq!(
+            got,
+            vec![4, 12, 11, 5, 44, 3, 2, 30, 1, 0, 100, 13, 26, 10, 39, 8, 9]
+        );
         assert_eq!(s.bucket_count, 29);
     }
 }

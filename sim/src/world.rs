@@ -217,7 +217,8 @@ impl World {
         let connections = match connections {
             None => body.full_connectivity(),
             Some(c) => {
-                let signed: Vec<(i64, i64)> = c.iter().map(|&(a, b)| (a as i64, b as i64)).collect();
+                let signed: Vec<(i64, i64)> =
+                    c.iter().map(|&(a, b)| (a as i64, b as i64)).collect();
                 body.validate_connections(&signed).map_err(err_body)?
             }
         };

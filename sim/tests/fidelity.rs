@@ -10,7 +10,11 @@ use std::path::PathBuf;
 
 fn reference_dir() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/evogym");
-    assert!(dir.is_dir(), "golden data not found at {} (CI needs ../shared beside the clone)", dir.display());
+    assert!(
+        dir.is_dir(),
+        "golden data not found at {} (CI needs ../shared beside the clone)",
+        dir.display()
+    );
     dir
 }
 
@@ -35,7 +39,10 @@ fn check(path: &PathBuf) -> bool {
     for r in &reports {
         if !r.passed() {
             ok = false;
-            eprintln!("{name}: {} {:?}: max error {:e} (tolerance {:e}), {} mismatches", r.field, r.window, r.max_abs_error, r.tolerance, r.mismatches);
+            eprintln!(
+                "{name}: {} {:?}: max error {:e} (tolerance {:e}), {} mismatches",
+                r.field, r.window, r.max_abs_error, r.tolerance, r.mismatches
+            );
         }
     }
     if let Some(sha) = reference.get("robot_positions_sha256") {
@@ -48,12 +55,20 @@ fn check(path: &PathBuf) -> bool {
 
 #[test]
 fn construction_matches_exactly() {
-    let bad: Vec<_> = cases("construction").iter().filter(|p| !check(p)).cloned().collect();
+    let bad: Vec<_> = cases("construction")
+        .iter()
+        .filter(|p| !check(p))
+        .cloned()
+        .collect();
     assert!(bad.is_empty(), "construction mismatches: {bad:?}");
 }
 
 #[test]
 fn physics_trajectories_match() {
-    let bad: Vec<_> = cases("physics").iter().filter(|p| !check(p)).cloned().collect();
+    let bad: Vec<_> = cases("physics")
+        .iter()
+        .filter(|p| !check(p))
+        .cloned()
+        .collect();
     assert!(bad.is_empty(), "physics mismatches: {bad:?}");
 }

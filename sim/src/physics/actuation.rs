@@ -11,7 +11,13 @@ const CONVERGENCE: f64 = 0.006;
 /// Sets the goals of the edges driven by `actuators` (voxel indices of one
 /// object, in action order) from `actions` (`update_actuator_goals`):
 /// `G = (Σ s_j) · (L0 / n)` over the actuators driving the edge.
-pub(crate) fn set_goals(model: &Model, object: usize, actions: &[f64], springs: &mut SpringState, count: &mut Vec<u32>) {
+pub(crate) fn set_goals(
+    model: &Model,
+    object: usize,
+    actions: &[f64],
+    springs: &mut SpringState,
+    count: &mut Vec<u32>,
+) {
     let obj = &model.objects[object];
     let driven = |v: usize| {
         let vox = &obj.voxels[v];
@@ -48,7 +54,11 @@ pub(crate) fn set_goals(model: &Model, object: usize, actions: &[f64], springs: 
 /// with the lengths `d` at the current positions already in `dist`.
 #[inline(always)]
 pub(crate) fn relax_rest_lengths(dist: &[f64], s: &mut SpringState, edges: Range<usize>) {
-    relax_kernel(&dist[edges.clone()], &s.goal[edges.clone()], &mut s.rest[edges]);
+    relax_kernel(
+        &dist[edges.clone()],
+        &s.goal[edges.clone()],
+        &mut s.rest[edges],
+    );
 }
 
 super::simd::kernel! {

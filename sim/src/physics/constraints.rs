@@ -37,14 +37,26 @@ impl ConstraintScratch {
 /// exact zero, so only the others are visited. Leaves the spring geometry at the
 /// incoming positions in `g`; returns whether any point moved.
 #[inline(always)]
-pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: &[Range<usize>], s: &mut ConstraintScratch, g: &mut ForceScratch) -> bool {
+pub(crate) fn limit_all_springs(
+    model: &Model,
+    p: &mut PointState,
+    edge_ranges: &[Range<usize>],
+    s: &mut ConstraintScratch,
+    g: &mut ForceScratch,
+) -> bool {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
     spring_geometry(&model.spring_a, &model.spring_b, edge_ranges, &p.x, &p.y, g);
     s.violating.clear();
     for r in edge_ranges {
         let before = s.violating.len();
-        let any = stress_kernel(&g.dist[r.clone()], &model.rest_length[r.clone()], &mut s.stress[r.clone()], hi, lo);
+        let any = stress_kernel(
+            &g.dist[r.clone()],
+            &model.rest_length[r.clone()],
+            &mut s.stress[r.clone()],
+            hi,
+            lo,
+        );
         if any {
             for e in r.clone() {
                 let st = s.stress[e];
@@ -59,11 +71,25 @@ pub(crate) fn limit_all_springs(model: &Model, p: &mut PointState, edge_ranges: 
         return false;
     }
     for &e in &s.violating {
-        let (wx, wy, d, l0, stress) = (g.wx[e], g.wy[e], g.dist[e], model.rest_length[e], s.stress[e]);
+        let (wx, wy, d, l0, stress) = (
+            g.wx[e],
+            g.wy[e],
+            g.dist[e],
+            model.rest_length[e],
+            s.stress[e],
+        );
         let over = (d - l0 * hi) / (d * 2.0);
         let under = (d - l0 * lo) / (d * 2.0);
-        let (ox, oy) = if stress > hi { (wx * over, wy * over) } else { (0.0, 0.0) };
-        let (ux, uy) = if stress < lo { (wx * under, wy * under) } else { (0.0, 0.0) };
+        let (ox, oy) = if stress > hi {
+            (wx * over, wy * over)
+        } else {
+            (0.0, 0.0)
+        };
+        let (ux, uy) = if stress < lo {
+            (wx * under, wy * under)
+        } else {
+            (0.0, 0.0)
+        };
         s.cx[e] = (ox + ux) * 0.8;
         s.cy[e] = (oy + uy) * 0.8;
     }
@@ -115,7 +141,12 @@ fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f6
 /// would compute the same lengths and correct nothing). Returns whether any
 /// point moved.
 #[inline(always)]
-pub(crate) fn limit_rigid_voxels(model: &Model, p: &mut PointState, rigid_sides: &[usize], current: Option<&[f64]>) -> bool {
+pub(crate) fn limit_rigid_voxels(
+    model: &Model,
+    p: &mut PointState,
+    rigid_sides: &[usize],
+    current: Option<&[f64]>,
+) -> bool {
     let hi = 1.0 + RIGID_STRAIN_LIMIT;
     let lo = 1.0 - RIGID_STRAIN_LIMIT;
     let first = match current {

@@ -54,7 +54,9 @@ impl SelfPairTable {
         let w = o.grid_width;
         let mut facts = vec![PairFacts::default(); n * n];
         let not_in = |a: &Voxel, b: &Voxel| {
-            (0..4).filter(|&k| !b.points.contains(&a.points[k])).fold(0u8, |m, k| m | (1 << k))
+            (0..4)
+                .filter(|&k| !b.points.contains(&a.points[k]))
+                .fold(0u8, |m, k| m | (1 << k))
         };
         for la in 0..n {
             for lb in la + 1..n {
@@ -78,13 +80,29 @@ impl TreeBoxes {
             per_object: model
                 .objects
                 .iter()
-                .map(|o| vec![Aabb { min_x: 0.0, min_y: 0.0, max_x: 0.0, max_y: 0.0 }; o.tree.nodes.len()])
+                .map(|o| {
+                    vec![
+                        Aabb {
+                            min_x: 0.0,
+                            min_y: 0.0,
+                            max_x: 0.0,
+                            max_y: 0.0
+                        };
+                        o.tree.nodes.len()
+                    ]
+                })
                 .collect(),
-            corners: model.objects.iter().map(|o| vec![[0.0; 8]; o.surface.len()]).collect(),
+            corners: model
+                .objects
+                .iter()
+                .map(|o| vec![[0.0; 8]; o.surface.len()])
+                .collect(),
             self_pairs: model
                 .objects
                 .iter()
-                .map(|o| (o.surface.len() <= FAST_SELF_PAIR_MAX_VOXELS).then(|| SelfPairTable::new(o)))
+                .map(|o| {
+                    (o.surface.len() <= FAST_SELF_PAIR_MAX_VOXELS).then(|| SelfPairTable::new(o))
+                })
                 .collect(),
         };
         for (i, o) in model.objects.iter().enumerate() {
@@ -102,7 +120,10 @@ impl TreeBoxes {
             boxes[n] = match *node {
                 Node::Leaf(v) => {
                     let p = o.voxels[v].points;
-                    corners[n] = [x[p[TL]], y[p[TL]], x[p[TR]], y[p[TR]], x[p[BR]], y[p[BR]], x[p[BL]], y[p[BL]]];
+                    corners[n] = [
+                        x[p[TL]], y[p[TL]], x[p[TR]], y[p[TR]], x[p[BR]], y[p[BR]], x[p[BL]],
+                        y[p[BL]],
+                    ];
                     Aabb::of_voxel(&o.voxels[v], x, y)
                 }
                 Node::Inner(a, b) => boxes[a].union(&boxes[b]),
@@ -114,7 +135,13 @@ impl TreeBoxes {
 /// Computes the frozen contact forces into (cx, cy) and returns whether any robot
 /// overlaps itself too much (the instability flag).
 #[inline(always)]
-pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBoxes, cx: &mut [f64], cy: &mut [f64]) -> bool {
+pub(crate) fn resolve_contacts(
+    model: &Model,
+    p: &PointState,
+    boxes: &mut TreeBoxes,
+    cx: &mut [f64],
+    cy: &mut [f64],
+) -> bool {
     for (i, o) in model.objects.iter().enumerate() {
         if o.moves {
             boxes.recompute(i, o, &p.x, &p.y);
@@ -126,7 +153,13 @@ pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBo
         cx[o.points.clone()].fill(0.0);
         cy[o.points.clone()].fill(0.0);
     }
-    let mut pass = ContactPass { model, p, cx, cy, boxes };
+    let mut pass = ContactPass {
+        model,
+        p,
+        cx,
+        cy,
+        boxes,
+    };
     let mut unstable = false;
     let n = model.objects.len();
     for i in 0..n {
@@ -149,7 +182,13 @@ pub(crate) fn resolve_contacts(model: &Model, p: &PointState, boxes: &mut TreeBo
                 Some(c) => c,
                 None => {
                     let mut count = 0usize;
-                    pass.traverse(i, oi.tree.root(), j, oj.tree.root(), self_count.then_some(&mut count));
+                    pass.traverse(
+                        i,
+                        oi.tree.root(),
+                        j,
+                        oj.tree.root(),
+                        self_count.then_some(&mut count),
+                    );
                     count
                 }
             };
@@ -174,13 +213,23 @@ struct ContactPass<'a> {
 }
 
 impl ContactPass<'_> {
-    fn traverse(&mut self, oa: usize, na: usize, ob: usize, nb: usize, mut count: Option<&mut usize>) {
+    fn traverse(
+        &mut self,
+        oa: usize,
+        na: usize,
+        ob: usize,
+        nb: usize,
+        mut count: Option<&mut usize>,
+    ) {
         let ba = self.boxes.per_object[oa][na];
         let bb = self.boxes.per_object[ob][nb];
         if !ba.overlaps(&bb) {
             return;
         }
-        let (ta, tb) = (&self.model.objects[oa].tree.nodes, &self.model.objects[ob].tree.nodes);
+        let (ta, tb) = (
+            &self.model.objects[oa].tree.nodes,
+            &self.model.objects[ob].tree.nodes,
+        );
         match (ta[na], tb[nb]) {
             (Node::Leaf(va), Node::Leaf(vb)) => {
                 let (obj_a, obj_b) = (&self.model.objects[oa], &self.model.objects[ob]);
@@ -238,7 +287,9 @@ impl ContactPass<'_> {
                 }
                 let f = table.facts[la * n + lb];
                 let (ca, cb) = (&corners[la], &corners[lb]);
-                if any_corner_inside(ca, f.a_not_in_b, cb) || any_corner_inside(cb, f.b_not_in_a, ca) {
+                if any_corner_inside(ca, f.a_not_in_b, cb)
+                    || any_corner_inside(cb, f.b_not_in_a, ca)
+                {
                     return None;
                 }
                 if !f.adjacent {
@@ -282,7 +333,12 @@ impl ContactPass<'_> {
     fn intersecting(&self, e1: usize, e2: usize) -> bool {
         let (x, y) = (&self.p.x, &self.p.y);
         let m = self.model;
-        let (a1, b1, a2, b2) = (m.spring_a[e1], m.spring_b[e1], m.spring_a[e2], m.spring_b[e2]);
+        let (a1, b1, a2, b2) = (
+            m.spring_a[e1],
+            m.spring_b[e1],
+            m.spring_a[e2],
+            m.spring_b[e2],
+        );
         let (d1x, d1y) = (x[b1] - x[a1], y[b1] - y[a1]);
         let (d2x, d2y) = (x[b2] - x[a2], y[b2] - y[a2]);
         let det = -d1x * d2y + d2x * d1y;
@@ -315,7 +371,12 @@ impl ContactPass<'_> {
     fn resolve_point(&mut self, pt: usize, main: &Voxel, reference: &Voxel) {
         let mut main_edges = [0usize; 8];
         let mut n_main = 0;
-        let corners = [(TL, E_TOP, E_LEFT), (TR, E_TOP, E_RIGHT), (BL, E_BOT, E_LEFT), (BR, E_BOT, E_RIGHT)];
+        let corners = [
+            (TL, E_TOP, E_LEFT),
+            (TR, E_TOP, E_RIGHT),
+            (BL, E_BOT, E_LEFT),
+            (BR, E_BOT, E_RIGHT),
+        ];
         for (corner, e1, e2) in corners {
             if pt == main.points[corner] {
                 main_edges[n_main] = main.edges[e1];
@@ -328,13 +389,16 @@ impl ContactPass<'_> {
             if !self.model.on_surface[re] {
                 continue;
             }
-            if !main_edges[..n_main].iter().any(|&me| self.intersecting(me, re)) {
+            if !main_edges[..n_main]
+                .iter()
+                .any(|&me| self.intersecting(me, re))
+            {
                 continue;
             }
             let score = self.distance_to_line(pt, re);
-            match best {
-                Some((_, s)) if !(score < s) => {}
-                _ => best = Some((re, score)),
+            // Strictly smaller replaces: the first of equal scores wins.
+            if best.is_none_or(|(_, s)| score < s) {
+                best = Some((re, score));
             }
         }
         let Some((edge, dist)) = best else { return };
@@ -342,15 +406,25 @@ impl ContactPass<'_> {
         let (a, b) = (self.model.spring_a[edge], self.model.spring_b[edge]);
         // Edge::get_normal: normalize(R90(b - a)); EvoGym normalizes it again.
         let (nx, ny) = normalized(-(y[b] - y[a]), x[b] - x[a]);
-        let (fnx, fny) = (nx * OBJECT_PENALTY * (BASE_PENETRATION + dist), ny * OBJECT_PENALTY * (BASE_PENETRATION + dist));
+        let (fnx, fny) = (
+            nx * OBJECT_PENALTY * (BASE_PENETRATION + dist),
+            ny * OBJECT_PENALTY * (BASE_PENETRATION + dist),
+        );
         let (unx, uny) = normalized(nx, ny);
         let (ux, uy) = (&self.p.ux, &self.p.uy);
         let dp = unx * ux[pt] + uny * uy[pt];
         let da = unx * ux[a] + uny * uy[a];
         let db = unx * ux[b] + uny * uy[b];
-        let (d1x, d1y) = (unx * -1.0 * dp * CONTACT_DAMPING, uny * -1.0 * dp * CONTACT_DAMPING);
-        let (d2x, d2y) = (unx * 1.0 * da * CONTACT_DAMPING, uny * 1.0 * da * CONTACT_DAMPING);
-        let (d3x, d3y) = (unx * 1.0 * db * CONTACT_DAMPING, uny * 1.0 * db * CONTACT_DAMPING);
+        // Negation is exact, so -u equals EvoGym's u * (-1).
+        let (d1x, d1y) = (-unx * dp * CONTACT_DAMPING, -uny * dp * CONTACT_DAMPING);
+        let (d2x, d2y) = (
+            unx * 1.0 * da * CONTACT_DAMPING,
+            uny * 1.0 * da * CONTACT_DAMPING,
+        );
+        let (d3x, d3y) = (
+            unx * 1.0 * db * CONTACT_DAMPING,
+            uny * 1.0 * db * CONTACT_DAMPING,
+        );
         self.cx[pt] += fnx + d1x;
         self.cy[pt] += fny + d1y;
         self.cx[a] -= fnx / 2.0 + d2x / 2.0;
@@ -367,8 +441,8 @@ impl ContactPass<'_> {
             ty *= -1.0;
         }
         let th = (s / (DYNAMIC_FRICTION * normal_mag)).tanh();
-        let ffx = FRICTION * tx * -1.0 * DYNAMIC_FRICTION * normal_mag * th;
-        let ffy = FRICTION * ty * -1.0 * DYNAMIC_FRICTION * normal_mag * th;
+        let ffx = -(FRICTION * tx) * DYNAMIC_FRICTION * normal_mag * th;
+        let ffy = -(FRICTION * ty) * DYNAMIC_FRICTION * normal_mag * th;
         self.cx[pt] += ffx;
         self.cy[pt] += ffy;
         self.cx[a] -= ffx / 2.0;

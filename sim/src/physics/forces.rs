@@ -47,7 +47,12 @@ pub(crate) struct Incidence {
 
 impl Incidence {
     /// Incidence of the springs in `edge_ranges` over `n_points` points.
-    pub fn new(spring_a: &[usize], spring_b: &[usize], edge_ranges: &[Range<usize>], n_points: usize) -> Incidence {
+    pub fn new(
+        spring_a: &[usize],
+        spring_b: &[usize],
+        edge_ranges: &[Range<usize>],
+        n_points: usize,
+    ) -> Incidence {
         let n_edges = spring_a.len();
         let mut lists = vec![Vec::new(); n_points];
         for r in edge_ranges {
@@ -74,7 +79,14 @@ impl Incidence {
 
 /// Sums each point's terms (see [`Incidence`]) for the points in `r`.
 #[inline(always)]
-fn sum_terms<const D: usize>(terms: &[usize], sx: &[f64], sy: &[f64], fx: &mut [f64], fy: &mut [f64], r: Range<usize>) {
+fn sum_terms<const D: usize>(
+    terms: &[usize],
+    sx: &[f64],
+    sy: &[f64],
+    fx: &mut [f64],
+    fy: &mut [f64],
+    r: Range<usize>,
+) {
     for p in r {
         let t = &terms[p * D..p * D + D];
         let (mut gx, mut gy) = (0.0, 0.0);
@@ -127,7 +139,14 @@ impl ForceScratch {
 /// Every index in `a` and `b` must be below `x.len()` and `y.len()`;
 /// [`crate::Simulator::from_model`] checks this once for every spring.
 #[inline(always)]
-pub(crate) fn spring_vectors(a: &[usize], b: &[usize], x: &[f64], y: &[f64], wx: &mut [f64], wy: &mut [f64]) {
+pub(crate) fn spring_vectors(
+    a: &[usize],
+    b: &[usize],
+    x: &[f64],
+    y: &[f64],
+    wx: &mut [f64],
+    wy: &mut [f64],
+) {
     let n = a.len();
     let (b, wx, wy) = (&b[..n], &mut wx[..n], &mut wy[..n]);
     for i in 0..n {
@@ -153,9 +172,23 @@ super::simd::kernel! {
 
 /// Spring vectors and lengths of every spring in `ranges` at positions (x, y).
 #[inline(always)]
-pub(crate) fn spring_geometry(spring_a: &[usize], spring_b: &[usize], ranges: &[Range<usize>], x: &[f64], y: &[f64], s: &mut ForceScratch) {
+pub(crate) fn spring_geometry(
+    spring_a: &[usize],
+    spring_b: &[usize],
+    ranges: &[Range<usize>],
+    x: &[f64],
+    y: &[f64],
+    s: &mut ForceScratch,
+) {
     for r in ranges {
-        spring_vectors(&spring_a[r.clone()], &spring_b[r.clone()], x, y, &mut s.wx[r.clone()], &mut s.wy[r.clone()]);
+        spring_vectors(
+            &spring_a[r.clone()],
+            &spring_b[r.clone()],
+            x,
+            y,
+            &mut s.wx[r.clone()],
+            &mut s.wy[r.clone()],
+        );
         spring_length_kernel(&s.wx[r.clone()], &s.wy[r.clone()], &mut s.dist[r.clone()]);
     }
 }

@@ -58,15 +58,26 @@ enum Stage {
 /// `stage`), folded into the sums; then `stage` is overwritten with the next
 /// stage state built from the base state (x, y, vx, vy).
 #[inline(always)]
-fn stage_update(kind: Stage, dt: f64, base: [&[f64]; 4], acc: [&[f64]; 2], sums: [&mut [f64]; 4], stage: [&mut [f64]; 4]) {
+fn stage_update(
+    kind: Stage,
+    dt: f64,
+    base: [&[f64]; 4],
+    acc: [&[f64]; 2],
+    sums: [&mut [f64]; 4],
+    stage: [&mut [f64]; 4],
+) {
     let [x, y, vx, vy] = base;
     let [ax, ay] = acc;
     let [kx, ky, kvx, kvy] = sums;
     let [nx, ny, nvx, nvy] = stage;
     match kind {
         Stage::First => first_stage(dt, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
-        Stage::Half => middle_stage(dt, 0.5, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
-        Stage::Full => middle_stage(dt, 1.0, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy),
+        Stage::Half => middle_stage(
+            dt, 0.5, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy,
+        ),
+        Stage::Full => middle_stage(
+            dt, 1.0, x, y, vx, vy, ax, ay, kx, ky, kvx, kvy, nx, ny, nvx, nvy,
+        ),
         Stage::Last => last_stage(dt, ax, ay, kx, ky, kvx, kvy, nvx, nvy),
     }
 }
@@ -134,8 +145,27 @@ super::simd::kernel! {
 /// One RK4 step of length `dt` over the points in `fm.point_ranges`. With
 /// `geometry_ready`, `s.forces` already holds the spring geometry at `p`.
 #[inline(always)]
-pub(crate) fn rk4_step(fm: &ForceModel<'_>, fixed: &[bool], p: &mut PointState, dt: f64, s: &mut Rk4Scratch, geometry_ready: bool) {
-    let Rk4Scratch { sx, sy, svx, svy, ax, ay, kx, ky, kvx, kvy, forces } = s;
+pub(crate) fn rk4_step(
+    fm: &ForceModel<'_>,
+    fixed: &[bool],
+    p: &mut PointState,
+    dt: f64,
+    s: &mut Rk4Scratch,
+    geometry_ready: bool,
+) {
+    let Rk4Scratch {
+        sx,
+        sy,
+        svx,
+        svy,
+        ax,
+        ay,
+        kx,
+        ky,
+        kvx,
+        kvy,
+        forces,
+    } = s;
     // k1 from the current state; then k2, k3, k4 from the stage buffers. The
     // sums accumulate as ((k1 + 2 k2) + 2 k3) + k4, EvoGym's order.
     for kind in [Stage::First, Stage::Half, Stage::Full, Stage::Last] {
@@ -149,10 +179,25 @@ pub(crate) fn rk4_step(fm: &ForceModel<'_>, fixed: &[bool], p: &mut PointState, 
             stage_update(
                 kind,
                 dt,
-                [&p.x[r.clone()], &p.y[r.clone()], &p.vx[r.clone()], &p.vy[r.clone()]],
+                [
+                    &p.x[r.clone()],
+                    &p.y[r.clone()],
+                    &p.vx[r.clone()],
+                    &p.vy[r.clone()],
+                ],
                 [&ax[r.clone()], &ay[r.clone()]],
-                [&mut kx[r.clone()], &mut ky[r.clone()], &mut kvx[r.clone()], &mut kvy[r.clone()]],
-                [&mut sx[r.clone()], &mut sy[r.clone()], &mut svx[r.clone()], &mut svy[r.clone()]],
+                [
+                    &mut kx[r.clone()],
+                    &mut ky[r.clone()],
+                    &mut kvx[r.clone()],
+                    &mut kvy[r.clone()],
+                ],
+                [
+                    &mut sx[r.clone()],
+                    &mut sy[r.clone()],
+                    &mut svx[r.clone()],
+                    &mut svy[r.clone()],
+                ],
             );
         }
     }
@@ -192,7 +237,17 @@ super::simd::kernel! {
 #[inline(always)]
 pub(crate) fn update_true_velocity(p: &mut PointState, ranges: &[std::ops::Range<usize>], dt: f64) {
     for r in ranges {
-        true_velocity(dt, &p.x[r.clone()], &mut p.x_last[r.clone()], &mut p.ux[r.clone()]);
-        true_velocity(dt, &p.y[r.clone()], &mut p.y_last[r.clone()], &mut p.uy[r.clone()]);
+        true_velocity(
+            dt,
+            &p.x[r.clone()],
+            &mut p.x_last[r.clone()],
+            &mut p.ux[r.clone()],
+        );
+        true_velocity(
+            dt,
+            &p.y[r.clone()],
+            &mut p.y_last[r.clone()],
+            &mut p.uy[r.clone()],
+        );
     }
 }
