@@ -41,8 +41,8 @@ pub(crate) struct ForceModel<'a> {
 pub(crate) struct Incidence {
     /// Terms per point.
     degree: usize,
-    /// `terms[p * degree..(p + 1) * degree]` for point p.
-    terms: Vec<usize>,
+    /// `terms[p * degree..(p + 1) * degree]` for point p (u32: half the bytes).
+    terms: Vec<u32>,
 }
 
 impl Incidence {
@@ -68,10 +68,11 @@ impl Incidence {
         let degree = lists.iter().map(Vec::len).max().unwrap_or(0);
         let zero = 2 * n_edges;
         let mut terms = Vec::with_capacity(n_points * degree);
+        let index = |k: usize| u32::try_from(k).expect("fewer than 2^31 springs");
         for l in lists {
             let pad = degree - l.len();
-            terms.extend(l);
-            terms.extend(std::iter::repeat_n(zero, pad));
+            terms.extend(l.into_iter().map(index));
+            terms.extend(std::iter::repeat_n(index(zero), pad));
         }
         Incidence { degree, terms }
     }
@@ -80,7 +81,7 @@ impl Incidence {
 /// Sums each point's terms (see [`Incidence`]) for the points in `r`.
 #[inline(always)]
 fn sum_terms<const D: usize>(
-    terms: &[usize],
+    terms: &[u32],
     sx: &[f64],
     sy: &[f64],
     fx: &mut [f64],
@@ -91,6 +92,7 @@ fn sum_terms<const D: usize>(
         let t = &terms[p * D..p * D + D];
         let (mut gx, mut gy) = (0.0, 0.0);
         for &k in t {
+            let k = k as usize;
             debug_assert!(k < sx.len() && k < sy.len());
             // SAFETY: `Incidence::new` only stores indices below 2E + 1, the
             // length of the signed force arrays.
@@ -261,8 +263,8 @@ impl ForceModel<'_> {
                     for p in r.clone() {
                         let (mut gx, mut gy) = (0.0, 0.0);
                         for &k in &inc.terms[p * d..(p + 1) * d] {
-                            gx += sx[k];
-                            gy += sy[k];
+                            gx += sx[k as usize];
+                            gy += sy[k as usize];
                         }
                         s.fx[p] = gx;
                         s.fy[p] = gy;
