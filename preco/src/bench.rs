@@ -36,11 +36,23 @@ pub enum BenchCommand {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
-        BenchCommand::Sim { steps, batch, batch_steps, repeats, json } => bench_sim(steps, batch, batch_steps, repeats.max(1), json),
+        BenchCommand::Sim {
+            steps,
+            batch,
+            batch_steps,
+            repeats,
+            json,
+        } => bench_sim(steps, batch, batch_steps, repeats.max(1), json),
     }
 }
 
-fn bench_sim(steps: usize, batch: usize, batch_steps: usize, repeats: usize, as_json: bool) -> Result<ExitCode> {
+fn bench_sim(
+    steps: usize,
+    batch: usize,
+    batch_steps: usize,
+    repeats: usize,
+    as_json: bool,
+) -> Result<ExitCode> {
     let (proto, robot) = walker_bench25();
     let model = proto.model();
     let (n_points, n_springs) = (model.n_points(), model.n_edges());

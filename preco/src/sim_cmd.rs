@@ -32,17 +32,26 @@ pub enum SimCommand {
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
 }
 
 /// Writes `text` to `path` atomically (temporary file in the same folder, then rename).
 pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let name = path.file_name().context("output path has no file name")?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 
@@ -65,7 +74,10 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
             let r = read_json(&reference)?;
             let o = read_json(&ours)?;
             let reports = compare(&r, &o, &reference.display().to_string())?;
-            println!("{:<28} {:>13} {:>12} {:>10} {:>8} {:>10}  status", "field", "steps", "max |error|", "tolerance", "values", "mismatch");
+            println!(
+                "{:<28} {:>13} {:>12} {:>10} {:>8} {:>10}  status",
+                "field", "steps", "max |error|", "tolerance", "values", "mismatch"
+            );
             let mut ok = true;
             for rep in &reports {
                 let window = match rep.window {
@@ -86,11 +98,21 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
                     if pass { "ok" } else { "FAIL" }
                 );
             }
-            if let (Some(a), Some(b)) = (r.get("robot_positions_sha256"), o.get("robot_positions_sha256")) {
-                println!("robot trajectory bit-exact (SHA-256): {}", if a == b { "yes" } else { "no" });
+            if let (Some(a), Some(b)) = (
+                r.get("robot_positions_sha256"),
+                o.get("robot_positions_sha256"),
+            ) {
+                println!(
+                    "robot trajectory bit-exact (SHA-256): {}",
+                    if a == b { "yes" } else { "no" }
+                );
             }
             println!("{}", if ok { "PASS" } else { "FAIL: beyond tolerance" });
-            Ok(if ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
+            Ok(if ok {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            })
         }
     }
 }

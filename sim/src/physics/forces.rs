@@ -196,13 +196,13 @@ pub(crate) fn spring_geometry(
 }
 
 super::simd::kernel! {
-    fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
+    fn spring_force_kernel(fresh_lengths: bool, wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
         neg_x: &mut [f64], neg_y: &mut [f64], pos_x: &mut [f64], pos_y: &mut [f64]) {
         let n = wx.len();
         let (wy, dist, rest, k) = (&wy[..n], &dist[..n], &rest[..n], &k[..n]);
         let (neg_x, neg_y, pos_x, pos_y) = (&mut neg_x[..n], &mut neg_y[..n], &mut pos_x[..n], &mut pos_y[..n]);
         for i in 0..n {
-            let d = dist[i];
+            let d = if fresh_lengths { (wx[i] * wx[i] + wy[i] * wy[i]).sqrt() } else { dist[i] };
             let f = (d - rest[i]) * k[i] / d;
             let (fx, fy) = (wx[i] * f, wy[i] * f);
             pos_x[i] = fx;
@@ -235,14 +235,24 @@ impl ForceModel<'_> {
         s: &mut ForceScratch,
         geometry_ready: bool,
     ) {
-        if !geometry_ready {
-            spring_geometry(self.spring_a, self.spring_b, self.edge_ranges, x, y, s);
-        }
         let n_edges = self.spring_a.len();
         for r in self.edge_ranges {
+            if !geometry_ready {
+                spring_vectors(
+                    &self.spring_a[r.clone()],
+                    &self.spring_b[r.clone()],
+                    x,
+                    y,
+                    &mut s.wx[r.clone()],
+                    &mut s.wy[r.clone()],
+                );
+            }
             let (neg_x, pos_x) = s.signed_x.split_at_mut(n_edges);
             let (neg_y, pos_y) = s.signed_y.split_at_mut(n_edges);
+            // Lengths are recomputed from w when they are not ready: the same
+            // operations as `spring_length_kernel`, fused into one pass.
             spring_force_kernel(
+                !geometry_ready,
                 &s.wx[r.clone()],
                 &s.wy[r.clone()],
                 &s.dist[r.clone()],

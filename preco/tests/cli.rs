@@ -1,0 +1,288 @@
+//! Integration tests of the `preco` binary: `preco sim replay` and
+//! `preco sim compare` on EvoGym's golden data (`../shared/reference/evogym`,
+//! read in place), their exit codes (0 pass, 1 beyond tolerance, 2 error) and
+//! their error messages for bad input.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// A file of the golden data, e.g. `physics/passive_speed_bot.json`.
+fn reference(rel: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/evogym");
+    assert!(
+        dir.is_dir(),
+        "golden data not found at {} (the tests need ../shared beside the clone)",
+        dir.display()
+    );
+    dir.join(rel)
+}
+
+/// A fresh folder under the system temporary folder, removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> TempDir {
+        static COUNTER: AtomicUsize = AtomicUsize::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!(
+            "preco-cli-{name}-{}-{n}-{nanos}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).expect("create temporary folder");
+        TempDir(dir)
+    }
+
+    fn path(&self, file: &str) -> PathBuf {
+        self.0.join(file)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Runs `preco` with `args`; logging kept to warnings so stderr holds the error.
+fn preco<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    Command::new(env!("CARGO_BIN_EXE_preco"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run the preco binary")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts the exit code, showing both streams when it differs.
+fn assert_code(o: &Output, code: i32, what: &str) {
+    assert_eq!(
+        o.status.code(),
+        Some(code),
+        "{what}: expected exit code {code}\n--- stdout\n{}\n--- stderr\n{}",
+        stdout(o),
+        stderr(o)
+    );
+}
+
+/// `preco sim replay CASE --out OUT [--world WORLD]`, expected to succeed.
+fn replay_ok(case: &Path, out: &Path, world: Option<&Path>) {
+    let mut args = vec![
+        "sim".into(),
+        "replay".into(),
+        case.as_os_str().to_owned(),
+        "--out".into(),
+        out.as_os_str().to_owned(),
+    ];
+    if let Some(w) = world {
+        args.push("--world".into());
+        args.push(w.as_os_str().to_owned());
+    }
+    let o = preco(&args);
+    assert_code(&o, 0, &format!("replay {}", case.display()));
+    assert!(out.is_file(), "replay wrote no {}", out.display());
+}
+
+fn compare(reference: &Path, ours: &Path) -> Output {
+    preco([
+        "sim".as_ref(),
+        "compare".as_ref(),
+        reference.as_os_str(),
+        ours.as_os_str(),
+    ])
+}
+
+fn read_json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).expect("read JSON file");
+    serde_json::from_str(&text).expect("valid JSON")
+}
+
+fn write_json(path: &Path, v: &Value) {
+    std::fs::write(path, serde_json::to_string(v).expect("serialise")).expect("write JSON file");
+}
+
+/// Replays a broken case; it must exit 2 without writing the output and with
+/// every fragment of `expect` in its error message.
+fn replay_fails(case: &Path, world: Option<&Path>, tmp: &TempDir, expect: &[&str]) {
+    let out = tmp.path("out.json");
+    let mut args = vec![
+        "sim".into(),
+        "replay".into(),
+        case.as_os_str().to_owned(),
+        "--out".into(),
+        out.as_os_str().to_owned(),
+    ];
+    if let Some(w) = world {
+        args.push("--world".into());
+        args.push(w.as_os_str().to_owned());
+    }
+    let o = preco(&args);
+    assert_code(&o, 2, &format!("replay of bad input {}", case.display()));
+    let err = stderr(&o);
+    for fragment in expect {
+        assert!(
+            err.contains(fragment),
+            "error message lacks {fragment:?}:\n{err}"
+        );
+    }
+    assert!(!out.exists(), "a failed replay wrote {}", out.display());
+}
+
+/// `passive_speed_bot` with `edit` applied, written to `tmp/name`.
+fn edited_case(tmp: &TempDir, name: &str, edit: impl FnOnce(&mut Value)) -> PathBuf {
+    let mut case = read_json(&reference("physics/passive_speed_bot.json"));
+    edit(&mut case);
+    let path = tmp.path(name);
+    write_json(&path, &case);
+    path
+}
+
+#[test]
+fn replay_passive_case_is_bit_exact() {
+    let tmp = TempDir::new("passive");
+    let case = reference("physics/passive_speed_bot.json");
+    let out = tmp.path("passive_speed_bot.out.json");
+    replay_ok(&case, &out, None);
+    let o = compare(&case, &out);
+    assert_code(&o, 0, "compare passive_speed_bot");
+    let text = stdout(&o);
+    assert!(text.contains("PASS"), "no PASS in:\n{text}");
+    assert!(
+        text.contains("bit-exact (SHA-256): yes"),
+        "trajectory not bit-exact:\n{text}"
+    );
+}
+
+#[test]
+fn replay_construction_case_matches() {
+    let tmp = TempDir::new("construction");
+    let case = reference("construction/construction_cut.json");
+    let out = tmp.path("construction_cut.out.json");
+    replay_ok(&case, &out, None);
+    let o = compare(&case, &out);
+    assert_code(&o, 0, "compare construction_cut");
+    let text = stdout(&o);
+    assert!(text.contains("PASS"), "no PASS in:\n{text}");
+    assert!(!text.contains("FAIL"), "a field failed:\n{text}");
+}
+
+#[test]
+fn world_file_gives_the_same_result_as_the_builtin_terrain() {
+    let tmp = TempDir::new("world");
+    let case = reference("physics/passive_speed_bot.json");
+    let builtin = tmp.path("builtin.json");
+    let from_file = tmp.path("from_file.json");
+    replay_ok(&case, &builtin, None);
+    replay_ok(&case, &from_file, Some(&reference("worlds/Walker-v0.json")));
+    let a = std::fs::read(&builtin).expect("read builtin result");
+    let b = std::fs::read(&from_file).expect("read world-file result");
+    assert!(
+        a == b,
+        "the Walker-v0 world file and the built-in terrain give different results"
+    );
+}
+
+#[test]
+fn compare_fails_on_a_tampered_snapshot() {
+    let tmp = TempDir::new("tamper");
+    let case = reference("physics/passive_speed_bot.json");
+    let out = tmp.path("tampered.json");
+    replay_ok(&case, &out, None);
+    let mut v = read_json(&out);
+    let x = v
+        .pointer_mut("/snapshots/10/positions/0/0")
+        .expect("snapshot 10 has positions");
+    let moved = x.as_f64().expect("a position is a number") + 1e-3;
+    *x = serde_json::json!(moved);
+    write_json(&out, &v);
+    let o = compare(&case, &out);
+    assert_code(&o, 1, "compare against a tampered file");
+    let text = stdout(&o);
+    assert!(text.contains("FAIL"), "no FAIL in:\n{text}");
+}
+
+#[test]
+fn missing_case_file_is_an_error() {
+    let tmp = TempDir::new("missing");
+    let case = tmp.path("no_such_case.json");
+    replay_fails(&case, None, &tmp, &["no_such_case.json"]);
+}
+
+#[test]
+fn case_that_is_not_json_is_an_error() {
+    let tmp = TempDir::new("notjson");
+    let case = tmp.path("not_json.json");
+    std::fs::write(&case, "this is not JSON").expect("write case");
+    replay_fails(&case, None, &tmp, &["not_json.json", "not valid JSON"]);
+}
+
+#[test]
+fn unknown_material_code_is_an_error() {
+    let tmp = TempDir::new("material");
+    let case = edited_case(&tmp, "material9.json", |c| {
+        c["robot"]["body"][0][0] = 9.into();
+    });
+    replay_fails(&case, None, &tmp, &["material9.json", "robot.body", "9"]);
+}
+
+#[test]
+fn unknown_case_kind_is_an_error() {
+    let tmp = TempDir::new("kind");
+    let case = edited_case(&tmp, "banana.json", |c| {
+        c["kind"] = "banana".into();
+    });
+    replay_fails(&case, None, &tmp, &["banana.json", "kind", "banana"]);
+}
+
+#[test]
+fn unknown_env_id_lists_the_terrains() {
+    let tmp = TempDir::new("env");
+    let case = edited_case(&tmp, "unknown_env.json", |c| {
+        c["env_id"] = "Nowhere-v9".into();
+    });
+    replay_fails(
+        &case,
+        None,
+        &tmp,
+        &["Nowhere-v9", "Walker-v0", "Thrower-v0", "PlatformJumper-v0"],
+    );
+}
+
+#[test]
+fn malformed_world_file_is_an_error() {
+    let tmp = TempDir::new("badworld");
+    let world = tmp.path("broken_world.json");
+    std::fs::write(&world, "{\"grid_width\": 3,").expect("write world");
+    let case = reference("physics/passive_speed_bot.json");
+    replay_fails(
+        &case,
+        Some(&world),
+        &tmp,
+        &["broken_world.json", "invalid JSON"],
+    );
+}
+
+#[test]
+fn robot_overlapping_the_terrain_is_an_error() {
+    let tmp = TempDir::new("overlap");
+    let case = edited_case(&tmp, "overlap.json", |c| {
+        c["robot"]["placement_voxels"]["y"] = 0.into();
+    });
+    replay_fails(&case, None, &tmp, &["overlap", "ground"]);
+}
