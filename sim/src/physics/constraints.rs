@@ -1,7 +1,7 @@
 //! Strain limiting after integration (`resolve_edge_constraints`): positions are
 //! projected, velocities are not touched (the true velocity picks it up).
 
-use super::forces::{spring_geometry, ForceScratch};
+use super::forces::{spring_vectors, ForceScratch};
 use crate::model::Model;
 use crate::state::PointState;
 use std::ops::Range;
@@ -46,12 +46,21 @@ pub(crate) fn limit_all_springs(
 ) -> bool {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
-    spring_geometry(&model.spring_a, &model.spring_b, edge_ranges, &p.x, &p.y, g);
     s.violating.clear();
     for r in edge_ranges {
+        spring_vectors(
+            &model.spring_a[r.clone()],
+            &model.spring_b[r.clone()],
+            &p.x,
+            &p.y,
+            &mut g.wx[r.clone()],
+            &mut g.wy[r.clone()],
+        );
         let before = s.violating.len();
         let any = stress_kernel(
-            &g.dist[r.clone()],
+            &g.wx[r.clone()],
+            &g.wy[r.clone()],
+            &mut g.dist[r.clone()],
             &model.rest_length[r.clone()],
             &mut s.stress[r.clone()],
             hi,
@@ -111,12 +120,15 @@ pub(crate) fn limit_all_springs(
 }
 
 super::simd::kernel! {
-    fn stress_kernel_impl(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64, any: &mut bool) {
-        let n = dist.len();
-        let (rest, stress) = (&rest[..n], &mut stress[..n]);
+    fn stress_kernel_impl(wx: &[f64], wy: &[f64], dist: &mut [f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64, any: &mut bool) {
+        let n = wx.len();
+        let (wy, dist, rest, stress) = (&wy[..n], &mut dist[..n], &rest[..n], &mut stress[..n]);
         let mut out = false;
         for i in 0..n {
-            let st = dist[i] / rest[i];
+            // The length as `spring_length_kernel` computes it, kept for reuse.
+            let d = (wx[i] * wx[i] + wy[i] * wy[i]).sqrt();
+            dist[i] = d;
+            let st = d / rest[i];
             stress[i] = st;
             out |= (st > hi) | (st < lo);
         }
@@ -124,11 +136,12 @@ super::simd::kernel! {
     }
 }
 
-/// `stress = d / L0` per spring; true if any is outside (lo, hi) or NaN-free bounds.
+/// Spring lengths `d = |w|` and `stress = d / L0`; true if any stress is
+/// outside [lo, hi].
 #[inline(always)]
-fn stress_kernel(dist: &[f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64) -> bool {
+fn stress_kernel(wx: &[f64], wy: &[f64], dist: &mut [f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64) -> bool {
     let mut any = false;
-    stress_kernel_impl(dist, rest, stress, hi, lo, &mut any);
+    stress_kernel_impl(wx, wy, dist, rest, stress, hi, lo, &mut any);
     any
 }
 
