@@ -310,18 +310,20 @@ impl Simulator {
         );
         // The spring geometry at the substep start serves both the rest-length
         // update and the first RK4 stage.
-        if !self.geometry_current {
-            forces::spring_geometry(
-                &model.spring_a,
-                &model.spring_b,
-                &self.edge_ranges,
-                &self.points.x,
-                &self.points.y,
-                &mut self.rk4.forces,
-            );
-        }
+        let g = &mut self.rk4.forces;
         for r in &self.edge_ranges {
-            actuation::relax_rest_lengths(&self.rk4.forces.dist, &mut self.springs, r.clone());
+            let r = r.clone();
+            if !self.geometry_current {
+                forces::spring_vectors(
+                    &model.spring_a[r.clone()],
+                    &model.spring_b[r.clone()],
+                    &self.points.x,
+                    &self.points.y,
+                    &mut g.wx[r.clone()],
+                    &mut g.wy[r.clone()],
+                );
+            }
+            actuation::relax_rest_lengths(!self.geometry_current, g, &mut self.springs, r);
         }
         let fm = ForceModel {
             spring_a: &model.spring_a,

@@ -1,6 +1,7 @@
 //! Actuation: goals from actions, and the per-substep rest-length relaxation.
 
 use crate::model::{Model, E_BOT, E_LEFT, E_RIGHT, E_TOP};
+use super::forces::ForceScratch;
 use crate::state::SpringState;
 use crate::Material;
 use std::ops::Range;
@@ -50,23 +51,30 @@ pub(crate) fn set_goals(
     }
 }
 
-/// `L ← d + 0.006 (G − d)` for every spring in `edges` (`update_actuators`),
-/// with the lengths `d` at the current positions already in `dist`.
+/// `L ← d + 0.006 (G − d)` for every spring in `edges` (`update_actuators`).
+/// The spring vectors at the current positions are in `g`; the lengths too
+/// unless `fresh_lengths`, in which case they are computed and stored there
+/// for the first RK4 stage.
 #[inline(always)]
-pub(crate) fn relax_rest_lengths(dist: &[f64], s: &mut SpringState, edges: Range<usize>) {
+pub(crate) fn relax_rest_lengths(fresh_lengths: bool, g: &mut ForceScratch, s: &mut SpringState, edges: Range<usize>) {
     relax_kernel(
-        &dist[edges.clone()],
+        fresh_lengths,
+        &g.wx[edges.clone()],
+        &g.wy[edges.clone()],
+        &mut g.dist[edges.clone()],
         &s.goal[edges.clone()],
         &mut s.rest[edges],
     );
 }
 
 super::simd::kernel! {
-    fn relax_kernel(dist: &[f64], goal: &[f64], rest: &mut [f64]) {
+    fn relax_kernel(fresh_lengths: bool, wx: &[f64], wy: &[f64], dist: &mut [f64], goal: &[f64], rest: &mut [f64]) {
         let n = dist.len();
-        let (goal, rest) = (&goal[..n], &mut rest[..n]);
+        let (wx, wy, goal, rest) = (&wx[..n], &wy[..n], &goal[..n], &mut rest[..n]);
         for i in 0..n {
-            let d = dist[i];
+            // Spring length |w| (the same expression everywhere).
+            let d = if fresh_lengths { (wx[i] * wx[i] + wy[i] * wy[i]).sqrt() } else { dist[i] };
+            dist[i] = d;
             rest[i] = d + (goal[i] - d) * CONVERGENCE;
         }
     }

@@ -125,7 +125,7 @@ super::simd::kernel! {
         let (wy, dist, rest, stress) = (&wy[..n], &mut dist[..n], &rest[..n], &mut stress[..n]);
         let mut out = false;
         for i in 0..n {
-            // The length as `spring_length_kernel` computes it, kept for reuse.
+            // Spring length |w| (the same expression everywhere), kept for reuse.
             let d = (wx[i] * wx[i] + wy[i] * wy[i]).sqrt();
             dist[i] = d;
             let st = d / rest[i];

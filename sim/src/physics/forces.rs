@@ -163,39 +163,6 @@ pub(crate) fn spring_vectors(
 }
 
 super::simd::kernel! {
-    fn spring_length_kernel(wx: &[f64], wy: &[f64], dist: &mut [f64]) {
-        let n = wx.len();
-        let (wy, dist) = (&wy[..n], &mut dist[..n]);
-        for i in 0..n {
-            dist[i] = (wx[i] * wx[i] + wy[i] * wy[i]).sqrt();
-        }
-    }
-}
-
-/// Spring vectors and lengths of every spring in `ranges` at positions (x, y).
-#[inline(always)]
-pub(crate) fn spring_geometry(
-    spring_a: &[usize],
-    spring_b: &[usize],
-    ranges: &[Range<usize>],
-    x: &[f64],
-    y: &[f64],
-    s: &mut ForceScratch,
-) {
-    for r in ranges {
-        spring_vectors(
-            &spring_a[r.clone()],
-            &spring_b[r.clone()],
-            x,
-            y,
-            &mut s.wx[r.clone()],
-            &mut s.wy[r.clone()],
-        );
-        spring_length_kernel(&s.wx[r.clone()], &s.wy[r.clone()], &mut s.dist[r.clone()]);
-    }
-}
-
-super::simd::kernel! {
     fn spring_force_kernel(fresh_lengths: bool, wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
         neg_x: &mut [f64], neg_y: &mut [f64], pos_x: &mut [f64], pos_y: &mut [f64]) {
         let n = wx.len();
@@ -249,8 +216,7 @@ impl ForceModel<'_> {
             }
             let (neg_x, pos_x) = s.signed_x.split_at_mut(n_edges);
             let (neg_y, pos_y) = s.signed_y.split_at_mut(n_edges);
-            // Lengths are recomputed from w when they are not ready: the same
-            // operations as `spring_length_kernel`, fused into one pass.
+            // Lengths |w| are computed here unless the rest-length update already did.
             spring_force_kernel(
                 !geometry_ready,
                 &s.wx[r.clone()],
