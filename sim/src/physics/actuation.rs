@@ -1,7 +1,7 @@
 //! Actuation: goals from actions, and the per-substep rest-length relaxation.
 
-use crate::model::{Model, E_BOT, E_LEFT, E_RIGHT, E_TOP};
 use super::forces::ForceScratch;
+use crate::model::{Model, E_BOT, E_LEFT, E_RIGHT, E_TOP};
 use crate::state::SpringState;
 use crate::Material;
 use std::ops::Range;
@@ -56,7 +56,12 @@ pub(crate) fn set_goals(
 /// unless `fresh_lengths`, in which case they are computed and stored there
 /// for the first RK4 stage.
 #[inline(always)]
-pub(crate) fn relax_rest_lengths(fresh_lengths: bool, g: &mut ForceScratch, s: &mut SpringState, edges: Range<usize>) {
+pub(crate) fn relax_rest_lengths(
+    fresh_lengths: bool,
+    g: &mut ForceScratch,
+    s: &mut SpringState,
+    edges: Range<usize>,
+) {
     relax_kernel(
         fresh_lengths,
         &g.wx[edges.clone()],

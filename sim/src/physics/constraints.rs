@@ -139,7 +139,15 @@ super::simd::kernel! {
 /// Spring lengths `d = |w|` and `stress = d / L0`; true if any stress is
 /// outside [lo, hi].
 #[inline(always)]
-fn stress_kernel(wx: &[f64], wy: &[f64], dist: &mut [f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64) -> bool {
+fn stress_kernel(
+    wx: &[f64],
+    wy: &[f64],
+    dist: &mut [f64],
+    rest: &[f64],
+    stress: &mut [f64],
+    hi: f64,
+    lo: f64,
+) -> bool {
     let mut any = false;
     stress_kernel_impl(wx, wy, dist, rest, stress, hi, lo, &mut any);
     any

@@ -88,8 +88,9 @@ fn sum_terms<const D: usize>(
     fy: &mut [f64],
     r: Range<usize>,
 ) {
-    for p in r {
-        let t = &terms[p * D..p * D + D];
+    let (rows, _) = terms[r.start * D..r.end * D].as_chunks::<D>();
+    let (fx, fy) = (&mut fx[r.clone()], &mut fy[r]);
+    for ((t, gx_out), gy_out) in rows.iter().zip(fx.iter_mut()).zip(fy.iter_mut()) {
         let (mut gx, mut gy) = (0.0, 0.0);
         for &k in t {
             let k = k as usize;
@@ -101,8 +102,8 @@ fn sum_terms<const D: usize>(
                 gy += *sy.get_unchecked(k);
             }
         }
-        fx[p] = gx;
-        fy[p] = gy;
+        *gx_out = gx;
+        *gy_out = gy;
     }
 }
 
