@@ -272,7 +272,7 @@ impl ContactPass<'_> {
     /// `None` if one does (the caller then runs the exact, ordered traversal).
     /// Runs the same inside tests as the traversal, on the corner coordinates
     /// gathered with the boxes.
-    #[inline]
+    #[inline(always)]
     fn self_pair_without_contact(&self, o: usize, table: &SelfPairTable) -> Option<usize> {
         let boxes = &self.boxes.per_object[o];
         let corners = &self.boxes.corners[o];
