@@ -26,7 +26,7 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 1000)]
         batch_steps: usize,
         /// Repetitions; the best is reported (these machines are noisy).
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = 5)]
         repeats: usize,
         /// Print one JSON object instead of a table.
         #[arg(long)]

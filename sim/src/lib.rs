@@ -21,6 +21,8 @@
 //! assert!(com.y > 0.1);
 //! ```
 
+#![warn(missing_docs)]
+
 mod bbtree;
 pub mod bench;
 pub mod body;

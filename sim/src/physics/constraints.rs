@@ -18,6 +18,13 @@ pub(crate) struct ConstraintScratch {
     cy: Vec<f64>,
     stress: Vec<f64>,
     violating: Vec<usize>,
+    d2: Vec<f64>,
+    /// Squared lengths strictly between which a spring is certainly within
+    /// ±25 %: (0.75·L0)²·(1 + 1e-9) and (1.25·L0)²·(1 − 1e-9). The margin
+    /// dwarfs the few ulps of rounding in d², √ and d / L0, so a spring inside
+    /// these bounds gets no correction in EvoGym's exact test either.
+    safe_lo2: Vec<f64>,
+    safe_hi2: Vec<f64>,
 }
 
 impl ConstraintScratch {
@@ -27,7 +34,16 @@ impl ConstraintScratch {
             cy: vec![0.0; n_edges],
             stress: vec![0.0; n_edges],
             violating: Vec::new(),
+            d2: vec![0.0; n_edges],
+            safe_lo2: Vec::new(),
+            safe_hi2: Vec::new(),
         }
+    }
+
+    fn prepare(&mut self, model: &Model) {
+        let sq = |v: f64| v * v;
+        self.safe_lo2 = model.rest_length.iter().map(|&l| sq((1.0 - STRAIN_LIMIT) * l) * (1.0 + 1e-9)).collect();
+        self.safe_hi2 = model.rest_length.iter().map(|&l| sq((1.0 + STRAIN_LIMIT) * l) * (1.0 - 1e-9)).collect();
     }
 }
 
@@ -46,6 +62,9 @@ pub(crate) fn limit_all_springs(
 ) -> bool {
     let hi = 1.0 + STRAIN_LIMIT;
     let lo = 1.0 - STRAIN_LIMIT;
+    if s.safe_lo2.len() != model.n_edges() {
+        s.prepare(model);
+    }
     s.violating.clear();
     for r in edge_ranges {
         spring_vectors(
@@ -56,27 +75,35 @@ pub(crate) fn limit_all_springs(
             &mut g.wx[r.clone()],
             &mut g.wy[r.clone()],
         );
-        let before = s.violating.len();
-        let any = stress_kernel(
+        let any_unsure = screen_kernel(
             &g.wx[r.clone()],
             &g.wy[r.clone()],
-            &mut g.dist[r.clone()],
-            &model.rest_length[r.clone()],
-            &mut s.stress[r.clone()],
-            hi,
-            lo,
+            &mut s.d2[r.clone()],
+            &s.safe_lo2[r.clone()],
+            &s.safe_hi2[r.clone()],
         );
-        if any {
+        if any_unsure {
             for e in r.clone() {
-                let st = s.stress[e];
+                let d2 = s.d2[e];
+                if d2 > s.safe_lo2[e] && d2 < s.safe_hi2[e] {
+                    continue;
+                }
+                // Exactly EvoGym's test on the few springs near or past a limit.
+                let d = d2.sqrt();
+                g.dist[e] = d;
+                let st = d / model.rest_length[e];
+                s.stress[e] = st;
                 if st > hi || st < lo {
                     s.violating.push(e);
                 }
             }
         }
-        debug_assert!(s.violating.len() >= before);
     }
     if s.violating.is_empty() {
+        // Nothing moves: complete the lengths so the geometry can be reused.
+        for r in edge_ranges {
+            lengths_kernel(&s.d2[r.clone()], &mut g.dist[r.clone()]);
+        }
         return false;
     }
     for &e in &s.violating {
@@ -120,37 +147,36 @@ pub(crate) fn limit_all_springs(
 }
 
 super::simd::kernel! {
-    fn stress_kernel_impl(wx: &[f64], wy: &[f64], dist: &mut [f64], rest: &[f64], stress: &mut [f64], hi: f64, lo: f64, any: &mut bool) {
+    fn screen_kernel_impl(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64], any: &mut bool) {
         let n = wx.len();
-        let (wy, dist, rest, stress) = (&wy[..n], &mut dist[..n], &rest[..n], &mut stress[..n]);
+        let (wy, d2, lo2, hi2) = (&wy[..n], &mut d2[..n], &lo2[..n], &hi2[..n]);
         let mut out = false;
         for i in 0..n {
-            // Spring length |w| (the same expression everywhere), kept for reuse.
-            let d = (wx[i] * wx[i] + wy[i] * wy[i]).sqrt();
-            dist[i] = d;
-            let st = d / rest[i];
-            stress[i] = st;
-            out |= (st > hi) | (st < lo);
+            let v = wx[i] * wx[i] + wy[i] * wy[i];
+            d2[i] = v;
+            out |= !((v > lo2[i]) & (v < hi2[i]));
         }
         *any = out;
     }
 }
 
-/// Spring lengths `d = |w|` and `stress = d / L0`; true if any stress is
-/// outside [lo, hi].
+/// Squared lengths `|w|²` (the same expression as every length uses before
+/// its square root); true if any spring is not safely inside the limits.
 #[inline(always)]
-fn stress_kernel(
-    wx: &[f64],
-    wy: &[f64],
-    dist: &mut [f64],
-    rest: &[f64],
-    stress: &mut [f64],
-    hi: f64,
-    lo: f64,
-) -> bool {
+fn screen_kernel(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64]) -> bool {
     let mut any = false;
-    stress_kernel_impl(wx, wy, dist, rest, stress, hi, lo, &mut any);
+    screen_kernel_impl(wx, wy, d2, lo2, hi2, &mut any);
     any
+}
+
+super::simd::kernel! {
+    fn lengths_kernel(d2: &[f64], dist: &mut [f64]) {
+        let n = d2.len();
+        let dist = &mut dist[..n];
+        for i in 0..n {
+            dist[i] = d2[i].sqrt();
+        }
+    }
 }
 
 /// Pass (b): the four axis springs (top, right, bottom, left) of every RIGID
