@@ -42,8 +42,16 @@ impl ConstraintScratch {
 
     fn prepare(&mut self, model: &Model) {
         let sq = |v: f64| v * v;
-        self.safe_lo2 = model.rest_length.iter().map(|&l| sq((1.0 - STRAIN_LIMIT) * l) * (1.0 + 1e-9)).collect();
-        self.safe_hi2 = model.rest_length.iter().map(|&l| sq((1.0 + STRAIN_LIMIT) * l) * (1.0 - 1e-9)).collect();
+        self.safe_lo2 = model
+            .rest_length
+            .iter()
+            .map(|&l| sq((1.0 - STRAIN_LIMIT) * l) * (1.0 + 1e-9))
+            .collect();
+        self.safe_hi2 = model
+            .rest_length
+            .iter()
+            .map(|&l| sq((1.0 + STRAIN_LIMIT) * l) * (1.0 - 1e-9))
+            .collect();
     }
 }
 
@@ -214,8 +222,14 @@ pub(crate) fn limit_rigid_voxels(
         let (a, b) = (model.spring_a[e], model.spring_b[e]);
         let wx = p.x[a] - p.x[b];
         let wy = p.y[a] - p.y[b];
-        let d = (wx * wx + wy * wy).sqrt();
+        let d2 = wx * wx + wy * wy;
         let l0 = model.rest_length[e];
+        // Certainly within ±3 % (same margin argument as `ConstraintScratch`'s
+        // bounds): EvoGym's exact test would correct nothing.
+        if d2 > (lo * l0) * (lo * l0) * (1.0 + 1e-9) && d2 < (hi * l0) * (hi * l0) * (1.0 - 1e-9) {
+            continue;
+        }
+        let d = d2.sqrt();
         let stress = d / l0;
         let m = if stress >= hi {
             (d - l0 * hi) / (d * 2.0)
