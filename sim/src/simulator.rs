@@ -112,6 +112,8 @@ pub struct Simulator {
     geometry_current: bool,
     /// Use AVX2 kernels when the CPU has them.
     wide_kernels: bool,
+    /// Every point mass is 1.0 (EvoGym's only value), so F / m is F.
+    unit_mass: bool,
     /// Saved steps, `4 * n_points` values each: x, y, vx, vy.
     history: Vec<f64>,
     time: usize,
@@ -195,6 +197,7 @@ impl Simulator {
             incidence,
             geometry_current: false,
             wide_kernels: true,
+            unit_mass: model.mass.iter().all(|&m| m == 1.0),
             history: Vec::new(),
             time: 0,
             model,
@@ -331,6 +334,7 @@ impl Simulator {
             stiffness: &model.stiffness,
             rest: &self.springs.rest,
             mass: &model.mass,
+            unit_mass: self.unit_mass,
             contact_x: &self.contact_x,
             contact_y: &self.contact_y,
             edge_ranges: &self.edge_ranges,

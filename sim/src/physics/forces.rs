@@ -19,6 +19,9 @@ pub(crate) struct ForceModel<'a> {
     pub stiffness: &'a [f64],
     pub rest: &'a [f64],
     pub mass: &'a [f64],
+    /// True when every mass is 1.0 (always, in EvoGym): F / 1.0 is F exactly,
+    /// so the division is skipped.
+    pub unit_mass: bool,
     pub contact_x: &'a [f64],
     pub contact_y: &'a [f64],
     /// Springs that can influence a moving point.
@@ -252,6 +255,7 @@ impl ForceModel<'_> {
         for r in self.point_ranges {
             let r = r.clone();
             let below = point_force_kernel(
+                self.unit_mass,
                 &mut s.fx[r.clone()],
                 &mut s.fy[r.clone()],
                 &vx[r.clone()],
@@ -287,6 +291,7 @@ impl ForceModel<'_> {
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn point_force_kernel(
+    unit_mass: bool,
     fx: &mut [f64],
     fy: &mut [f64],
     vx: &[f64],
@@ -299,12 +304,15 @@ fn point_force_kernel(
     ay: &mut [f64],
 ) -> bool {
     let mut below = false;
-    point_force_kernel_impl(fx, fy, vx, vy, y, mass, cx, cy, ax, ay, &mut below);
+    point_force_kernel_impl(
+        unit_mass, fx, fy, vx, vy, y, mass, cx, cy, ax, ay, &mut below,
+    );
     below
 }
 
 super::simd::kernel! {
     fn point_force_kernel_impl(
+        unit_mass: bool,
         fx: &mut [f64],
         fy: &mut [f64],
         vx: &[f64],
@@ -326,8 +334,13 @@ super::simd::kernel! {
             let gy = fy[i] + vy[i] * -VISCOUS_DRAG + mass[i] * -GRAVITY + cy[i];
             fx[i] = gx;
             fy[i] = gy;
-            ax[i] = (gx + 0.0) / mass[i];
-            ay[i] = gy / mass[i];
+            if unit_mass {
+                ax[i] = gx + 0.0;
+                ay[i] = gy;
+            } else {
+                ax[i] = (gx + 0.0) / mass[i];
+                ay[i] = gy / mass[i];
+            }
             any |= y[i] < 0.0;
         }
         *below = any;
