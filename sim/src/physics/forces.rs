@@ -32,20 +32,23 @@ pub(crate) struct ForceModel<'a> {
     pub incidence: &'a Incidence,
 }
 
-/// For every point, the terms of its spring-force sum in EvoGym's order: the
-/// springs it is the a-end of (subtracted, in spring order), then those it is
-/// the b-end of (added, in spring order). Subtracting f and adding −f round
-/// identically, so each term is an index into [`ForceScratch::signed_x`]
-/// (`−f` at `e`, `+f` at `E + e`). Every point gets the same number of terms,
-/// padded with an index to a constant +0.0: a running sum started at +0.0 can
-/// never be −0.0, and adding +0.0 to anything else is an identity, so the
-/// padding changes no bit.
+/// For every point, its spring forces in EvoGym's summation order: starting
+/// from +0.0, the forces of the springs it is the a-end of are subtracted (in
+/// spring order), then those of the springs it is the b-end of are added (in
+/// spring order). Each point gets the same number of a-terms and of b-terms,
+/// padded with an index to a constant +0.0: a running sum started at +0.0 is
+/// never −0.0, and subtracting or adding +0.0 to anything else is an identity,
+/// so the padding changes no bit.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Incidence {
-    /// Terms per point.
-    degree: usize,
-    /// `terms[p * degree..(p + 1) * degree]` for point p (u32: half the bytes).
-    terms: Vec<u32>,
+    /// a-terms per point.
+    a_degree: usize,
+    /// b-terms per point.
+    b_degree: usize,
+    /// `a_terms[p * a_degree..(p + 1) * a_degree]`: springs whose a-end is p.
+    a_terms: Vec<u32>,
+    /// Likewise for b-ends.
+    b_terms: Vec<u32>,
 }
 
 impl Incidence {
@@ -57,56 +60,94 @@ impl Incidence {
         n_points: usize,
     ) -> Incidence {
         let n_edges = spring_a.len();
-        let mut lists = vec![Vec::new(); n_points];
-        for r in edge_ranges {
-            for e in r.clone() {
-                lists[spring_a[e]].push(e);
-            }
-        }
-        for r in edge_ranges {
-            for e in r.clone() {
-                lists[spring_b[e]].push(n_edges + e);
-            }
-        }
-        let degree = lists.iter().map(Vec::len).max().unwrap_or(0);
-        let zero = 2 * n_edges;
-        let mut terms = Vec::with_capacity(n_points * degree);
         let index = |k: usize| u32::try_from(k).expect("fewer than 2^31 springs");
-        for l in lists {
-            let pad = degree - l.len();
-            terms.extend(l.into_iter().map(index));
-            terms.extend(std::iter::repeat_n(index(zero), pad));
+        let build = |ends: &[usize]| {
+            let mut lists = vec![Vec::new(); n_points];
+            for r in edge_ranges {
+                for e in r.clone() {
+                    lists[ends[e]].push(index(e));
+                }
+            }
+            let degree = lists.iter().map(Vec::len).max().unwrap_or(0);
+            let mut terms = Vec::with_capacity(n_points * degree);
+            for l in lists {
+                let pad = degree - l.len();
+                terms.extend_from_slice(&l);
+                // Index E holds the constant +0.0.
+                terms.extend(std::iter::repeat_n(index(n_edges), pad));
+            }
+            (degree, terms)
+        };
+        let (a_degree, a_terms) = build(spring_a);
+        let (b_degree, b_terms) = build(spring_b);
+        Incidence {
+            a_degree,
+            b_degree,
+            a_terms,
+            b_terms,
         }
-        Incidence { degree, terms }
     }
 }
 
-/// Sums each point's terms (see [`Incidence`]) for the points in `r`.
+/// Sums each point's spring forces (see [`Incidence`]) for the points in `r`.
 #[inline(always)]
-fn sum_terms<const D: usize>(
-    terms: &[u32],
+fn sum_terms<const A: usize, const B: usize>(
+    inc: &Incidence,
     sx: &[f64],
     sy: &[f64],
     fx: &mut [f64],
     fy: &mut [f64],
     r: Range<usize>,
 ) {
-    let (rows, _) = terms[r.start * D..r.end * D].as_chunks::<D>();
+    let (a_rows, _) = inc.a_terms[r.start * A..r.end * A].as_chunks::<A>();
+    let (b_rows, _) = inc.b_terms[r.start * B..r.end * B].as_chunks::<B>();
     let (fx, fy) = (&mut fx[r.clone()], &mut fy[r]);
-    for ((t, gx_out), gy_out) in rows.iter().zip(fx.iter_mut()).zip(fy.iter_mut()) {
+    for (((ta, tb), gx_out), gy_out) in a_rows
+        .iter()
+        .zip(b_rows)
+        .zip(fx.iter_mut())
+        .zip(fy.iter_mut())
+    {
         let (mut gx, mut gy) = (0.0, 0.0);
-        for &k in t {
-            let k = k as usize;
-            debug_assert!(k < sx.len() && k < sy.len());
-            // SAFETY: `Incidence::new` only stores indices below 2E + 1, the
-            // length of the signed force arrays.
-            unsafe {
-                gx += *sx.get_unchecked(k);
-                gy += *sy.get_unchecked(k);
+        // SAFETY: `Incidence::new` only stores indices up to E, and the force
+        // arrays have E + 1 entries.
+        unsafe {
+            for &k in ta {
+                gx -= *sx.get_unchecked(k as usize);
+                gy -= *sy.get_unchecked(k as usize);
+            }
+            for &k in tb {
+                gx += *sx.get_unchecked(k as usize);
+                gy += *sy.get_unchecked(k as usize);
             }
         }
         *gx_out = gx;
         *gy_out = gy;
+    }
+}
+
+/// [`sum_terms`] for any numbers of terms.
+fn sum_terms_any(
+    inc: &Incidence,
+    sx: &[f64],
+    sy: &[f64],
+    fx: &mut [f64],
+    fy: &mut [f64],
+    r: Range<usize>,
+) {
+    let (da, db) = (inc.a_degree, inc.b_degree);
+    for p in r {
+        let (mut gx, mut gy) = (0.0, 0.0);
+        for &k in &inc.a_terms[p * da..(p + 1) * da] {
+            gx -= sx[k as usize];
+            gy -= sy[k as usize];
+        }
+        for &k in &inc.b_terms[p * db..(p + 1) * db] {
+            gx += sx[k as usize];
+            gy += sy[k as usize];
+        }
+        fx[p] = gx;
+        fy[p] = gy;
     }
 }
 
@@ -117,11 +158,11 @@ pub(crate) struct ForceScratch {
     pub wy: Vec<f64>,
     /// Spring lengths |w| of the current stage.
     pub dist: Vec<f64>,
-    /// Spring forces on their a-ends (`−f`, first E) and b-ends (`+f`, next E),
-    /// then one constant +0.0 (see [`Incidence`]).
-    pub signed_x: Vec<f64>,
+    /// Spring forces f (as added to the b-ends), then one constant +0.0 (see
+    /// [`Incidence`]).
+    pub spring_fx: Vec<f64>,
     /// Likewise for y.
-    pub signed_y: Vec<f64>,
+    pub spring_fy: Vec<f64>,
     pub fx: Vec<f64>,
     pub fy: Vec<f64>,
 }
@@ -132,8 +173,8 @@ impl ForceScratch {
             wx: vec![0.0; n_edges],
             wy: vec![0.0; n_edges],
             dist: vec![0.0; n_edges],
-            signed_x: vec![0.0; 2 * n_edges + 1],
-            signed_y: vec![0.0; 2 * n_edges + 1],
+            spring_fx: vec![0.0; n_edges + 1],
+            spring_fy: vec![0.0; n_edges + 1],
             fx: vec![0.0; n_points],
             fy: vec![0.0; n_points],
         }
@@ -168,18 +209,16 @@ pub(crate) fn spring_vectors(
 
 super::simd::kernel! {
     fn spring_force_kernel(fresh_lengths: bool, wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
-        neg_x: &mut [f64], neg_y: &mut [f64], pos_x: &mut [f64], pos_y: &mut [f64]) {
+        out_x: &mut [f64], out_y: &mut [f64]) {
         let n = wx.len();
         let (wy, dist, rest, k) = (&wy[..n], &dist[..n], &rest[..n], &k[..n]);
-        let (neg_x, neg_y, pos_x, pos_y) = (&mut neg_x[..n], &mut neg_y[..n], &mut pos_x[..n], &mut pos_y[..n]);
+        let (out_x, out_y) = (&mut out_x[..n], &mut out_y[..n]);
         for i in 0..n {
             let d = if fresh_lengths { (wx[i] * wx[i] + wy[i] * wy[i]).sqrt() } else { dist[i] };
             let f = (d - rest[i]) * k[i] / d;
             let (fx, fy) = (wx[i] * f, wy[i] * f);
-            pos_x[i] = fx;
-            pos_y[i] = fy;
-            neg_x[i] = -fx;
-            neg_y[i] = -fy;
+            out_x[i] = fx;
+            out_y[i] = fy;
         }
     }
 }
@@ -206,7 +245,6 @@ impl ForceModel<'_> {
         s: &mut ForceScratch,
         geometry_ready: bool,
     ) {
-        let n_edges = self.spring_a.len();
         for r in self.edge_ranges {
             if !geometry_ready {
                 spring_vectors(
@@ -218,8 +256,6 @@ impl ForceModel<'_> {
                     &mut s.wy[r.clone()],
                 );
             }
-            let (neg_x, pos_x) = s.signed_x.split_at_mut(n_edges);
-            let (neg_y, pos_y) = s.signed_y.split_at_mut(n_edges);
             // Lengths |w| are computed here unless the rest-length update already did.
             spring_force_kernel(
                 !geometry_ready,
@@ -228,28 +264,24 @@ impl ForceModel<'_> {
                 &s.dist[r.clone()],
                 &self.rest[r.clone()],
                 &self.stiffness[r.clone()],
-                &mut neg_x[r.clone()],
-                &mut neg_y[r.clone()],
-                &mut pos_x[r.clone()],
-                &mut pos_y[r.clone()],
+                &mut s.spring_fx[r.clone()],
+                &mut s.spring_fy[r.clone()],
             );
         }
         let inc = self.incidence;
         for r in self.point_ranges {
-            let (sx, sy) = (&s.signed_x[..], &s.signed_y[..]);
-            match inc.degree {
-                8 => sum_terms::<8>(&inc.terms, sx, sy, &mut s.fx, &mut s.fy, r.clone()),
-                d => {
-                    for p in r.clone() {
-                        let (mut gx, mut gy) = (0.0, 0.0);
-                        for &k in &inc.terms[p * d..(p + 1) * d] {
-                            gx += sx[k as usize];
-                            gy += sy[k as usize];
-                        }
-                        s.fx[p] = gx;
-                        s.fy[p] = gy;
-                    }
-                }
+            let (sx, sy, fx, fy) = (
+                &s.spring_fx[..],
+                &s.spring_fy[..],
+                &mut s.fx[..],
+                &mut s.fy[..],
+            );
+            match (inc.a_degree, inc.b_degree) {
+                (4, 4) => sum_terms::<4, 4>(inc, sx, sy, fx, fy, r.clone()),
+                (4, 5) => sum_terms::<4, 5>(inc, sx, sy, fx, fy, r.clone()),
+                (5, 4) => sum_terms::<5, 4>(inc, sx, sy, fx, fy, r.clone()),
+                (5, 5) => sum_terms::<5, 5>(inc, sx, sy, fx, fy, r.clone()),
+                _ => sum_terms_any(inc, sx, sy, fx, fy, r.clone()),
             }
         }
         for r in self.point_ranges {
