@@ -100,6 +100,46 @@ pub(crate) fn orientation(nx: &[f64], ny: &[f64], ox: &[f64], oy: &[f64]) -> f64
     angle
 }
 
+/// numpy's `mean(axis=1)` over an object's (2, n) array as EvoGym hands it over
+/// (column-major from Eigen, so numpy adds the columns one after another), of
+/// the values divided by 0.1 (EvoGym's voxel units).
+pub(crate) fn voxel_mean(v: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for &x in v {
+        s += x / VOXEL_SIZE;
+    }
+    s / v.len() as f64
+}
+
+/// numpy's `mean(axis=1)` of one row of an object's (2, n) array as EvoGym
+/// hands it over: column-major from Eigen, so numpy adds the columns one after
+/// another, then divides by n.
+pub fn numpy_row_mean(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |s, x| s + x) / v.len() as f64
+}
+
+/// EvoGym's `BenchmarkBase.object_pos_at_time` / `object_vel_at_time`: each
+/// value through voxel units and back, `(v / 0.1) · 0.1` (not always `v`).
+pub fn voxel_round_trip(v: &[f64]) -> Vec<f64> {
+    v.iter().map(|x| (x / VOXEL_SIZE) * VOXEL_SIZE).collect()
+}
+
+/// EvoGym's `get_vel_com_obs` / `get_pos_com_obs` as the tasks compute them:
+/// the voxel-unit mean times 0.1.
+pub(crate) fn com_observation(x: &[f64], y: &[f64]) -> [f64; 2] {
+    [voxel_mean(x) * VOXEL_SIZE, voxel_mean(y) * VOXEL_SIZE]
+}
+
+/// EvoGym's `get_relative_pos_obs` as the tasks compute it: in voxel units,
+/// each point minus the mean, times 0.1; all xs, then all ys.
+pub(crate) fn relative_observation(x: &[f64], y: &[f64]) -> Vec<f64> {
+    let (cx, cy) = (voxel_mean(x), voxel_mean(y));
+    x.iter()
+        .map(|v| (v / VOXEL_SIZE - cx) * VOXEL_SIZE)
+        .chain(y.iter().map(|v| (v / VOXEL_SIZE - cy) * VOXEL_SIZE))
+        .collect()
+}
+
 /// EvoGym's `get_floor_obs` (in voxel units) times 0.1; inputs in simulator units.
 pub(crate) fn floor_observation(
     x: &[f64],
@@ -109,10 +149,7 @@ pub(crate) fn floor_observation(
     sight_dist: usize,
     sight_range: f64,
 ) -> Vec<f64> {
-    let vx: Vec<f64> = x.iter().map(|v| v / VOXEL_SIZE).collect();
-    let vy: Vec<f64> = y.iter().map(|v| v / VOXEL_SIZE).collect();
-    let cx = vx.iter().sum::<f64>() / vx.len() as f64;
-    let cy = vy.iter().sum::<f64>() / vy.len() as f64;
+    let (cx, cy) = (voxel_mean(x), voxel_mean(y));
     let d = sight_dist as f64;
     let kept: Vec<(f64, f64)> = tx
         .iter()

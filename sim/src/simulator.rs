@@ -460,6 +460,32 @@ impl Simulator {
             .collect())
     }
 
+    /// The centre-of-mass velocity observation of EvoGym's tasks
+    /// (`get_vel_com_obs`): computed in voxel units and scaled back, which can
+    /// differ from [`Simulator::object_com_velocity`] in the last bits.
+    pub fn com_velocity_observation(&self, object: usize, t: usize) -> Result<[f64; 2], SimError> {
+        let (x, y) = self.object_velocities(object, t)?;
+        Ok(crate::query::com_observation(x, y))
+    }
+
+    /// The centre-of-mass position observation of EvoGym's tasks (`get_pos_com_obs`).
+    pub fn com_position_observation(&self, object: usize, t: usize) -> Result<[f64; 2], SimError> {
+        let (x, y) = self.object_positions(object, t)?;
+        Ok(crate::query::com_observation(x, y))
+    }
+
+    /// The relative-position observation of EvoGym's tasks
+    /// (`get_relative_pos_obs`): every point minus the centre of mass, all xs
+    /// then all ys, computed in voxel units and scaled back.
+    pub fn relative_position_observation(
+        &self,
+        object: usize,
+        t: usize,
+    ) -> Result<Vec<f64>, SimError> {
+        let (x, y) = self.object_positions(object, t)?;
+        Ok(crate::query::relative_observation(x, y))
+    }
+
     /// Orientation of an object at step `t` relative to step 0, in [0, 2π),
     /// counter-clockwise, exactly as EvoGym computes it
     /// (`Environment::object_orientation_at_time`, including its 0.99999 clamps
