@@ -155,7 +155,9 @@ pub(crate) fn limit_all_springs(
 }
 
 super::simd::kernel! {
-    fn screen_kernel_impl(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64], any: &mut bool) {
+    /// Squared lengths `|w|²` (the expression every length takes the root of);
+    /// true if any spring is not safely inside the limits.
+    fn screen_kernel(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64]) -> bool {
         let n = wx.len();
         let (wy, d2, lo2, hi2) = (&wy[..n], &mut d2[..n], &lo2[..n], &hi2[..n]);
         let mut out = false;
@@ -164,17 +166,8 @@ super::simd::kernel! {
             d2[i] = v;
             out |= !((v > lo2[i]) & (v < hi2[i]));
         }
-        *any = out;
+        out
     }
-}
-
-/// Squared lengths `|w|²` (the same expression as every length uses before
-/// its square root); true if any spring is not safely inside the limits.
-#[inline(always)]
-fn screen_kernel(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64]) -> bool {
-    let mut any = false;
-    screen_kernel_impl(wx, wy, d2, lo2, hi2, &mut any);
-    any
 }
 
 super::simd::kernel! {

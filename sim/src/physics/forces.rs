@@ -316,34 +316,12 @@ impl ForceModel<'_> {
     }
 }
 
-/// Drag, gravity and contact added to the spring forces (left in `fx`, `fy`
-/// for the ground pass), and the accelerations of points above the ground.
-/// For those EvoGym adds a ground force of -0.0 in y (an identity) and +0.0 in
-/// x (which turns a -0.0 into +0.0). Returns whether any point is below y = 0.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn point_force_kernel(
-    unit_mass: bool,
-    fx: &mut [f64],
-    fy: &mut [f64],
-    vx: &[f64],
-    vy: &[f64],
-    y: &[f64],
-    mass: &[f64],
-    cx: &[f64],
-    cy: &[f64],
-    ax: &mut [f64],
-    ay: &mut [f64],
-) -> bool {
-    let mut below = false;
-    point_force_kernel_impl(
-        unit_mass, fx, fy, vx, vy, y, mass, cx, cy, ax, ay, &mut below,
-    );
-    below
-}
-
 super::simd::kernel! {
-    fn point_force_kernel_impl(
+    /// Drag, gravity and contact added to the spring forces (left in `fx`, `fy`
+    /// for the ground pass), and the accelerations of points above the ground.
+    /// For those EvoGym adds a ground force of -0.0 in y (an identity) and +0.0 in
+    /// x (which turns a -0.0 into +0.0). Returns whether any point is below y = 0.
+    fn point_force_kernel(
         unit_mass: bool,
         fx: &mut [f64],
         fy: &mut [f64],
@@ -355,8 +333,7 @@ super::simd::kernel! {
         cy: &[f64],
         ax: &mut [f64],
         ay: &mut [f64],
-        below: &mut bool,
-    ) {
+    ) -> bool {
         let n = fx.len();
         let (fy, vx, vy, y, mass, cx, cy, ax, ay) =
             (&mut fy[..n], &vx[..n], &vy[..n], &y[..n], &mass[..n], &cx[..n], &cy[..n], &mut ax[..n], &mut ay[..n]);
@@ -375,6 +352,6 @@ super::simd::kernel! {
             }
             any |= y[i] < 0.0;
         }
-        *below = any;
+        any
     }
 }

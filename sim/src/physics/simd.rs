@@ -9,10 +9,11 @@
 /// Declares an element-wise kernel: an always-inlined function, so that it is
 /// compiled for whichever instruction set its caller was compiled for.
 macro_rules! kernel {
-    (fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
         #[inline(always)]
         #[allow(clippy::too_many_arguments)]
-        fn $name($($arg: $ty),*) $body
+        fn $name($($arg: $ty),*) $(-> $ret)? $body
     };
 }
 pub(crate) use kernel;
