@@ -1,5 +1,23 @@
-//! Tasks and the design-and-control MDP (issue 3; not yet implemented).
+//! # preco-envs
 //!
-//! This crate will hold the 13 EvoGym tasks on top of [`preco-sim`] and the
-//! co-design MDP. It is an empty placeholder so the workspace shows the
-//! architecture from the start.
+//! EvoGym's benchmark tasks on top of [`preco_sim`]: observation, reward,
+//! termination and truncation exactly as EvoGym computes them (checked against
+//! EvoGym's recorded episodes). The co-design MDP (design step, per-voxel
+//! observations, masks) builds on these tasks.
+//!
+//! ```
+//! use preco_envs::{TaskEnv, TaskId};
+//! use preco_sim::Body;
+//! let body = Body::from_codes(&[vec![3, 3, 3], vec![3, 3, 3], vec![3, 3, 3]]).unwrap();
+//! let mut env = TaskEnv::new(TaskId::from_name("Walker-v0").unwrap(), body, None).unwrap();
+//! let obs = env.reset();
+//! assert_eq!(obs.len(), env.observation_len());
+//! let step = env.step(&vec![1.2; env.n_actuators()]).unwrap();
+//! assert!(!step.terminated && !step.truncated);
+//! ```
+
+#![warn(missing_docs)]
+
+pub mod task;
+
+pub use task::{EnvError, StepResult, TaskEnv, TaskId};
