@@ -18,6 +18,7 @@
 
 #![warn(missing_docs)]
 
+pub mod replay;
 pub mod task;
 
 pub use task::{EnvError, StepResult, TaskEnv, TaskId};

@@ -1,10 +1,12 @@
 //! `preco`: the command line of the preco co-design system.
 //!
 //! Today it holds the simulator tools (`preco sim replay`, `preco sim compare`)
-//! and benchmarks (`preco bench sim`); training and the services join it as
+//! and benchmarks (`preco bench sim`), and the EvoGym tasks (`preco env run`,
+//! `preco env replay`); training and the services join it as
 //! their crates land.
 
 mod bench;
+mod env_cmd;
 mod sim_cmd;
 
 use anyhow::Result;
@@ -23,6 +25,9 @@ enum Command {
     /// Simulator tools: replay and compare EvoGym reference cases, run a robot.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
+    /// EvoGym tasks: run an episode, replay an `env` reference case.
+    #[command(subcommand)]
+    Env(env_cmd::EnvCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -47,6 +52,7 @@ fn main() -> std::process::ExitCode {
 fn run(cli: Cli) -> Result<std::process::ExitCode> {
     match cli.command {
         Command::Sim(c) => sim_cmd::run(c),
+        Command::Env(c) => env_cmd::run(c),
         Command::Bench(c) => bench::run(c),
     }
 }

@@ -31,7 +31,8 @@ pub enum SimCommand {
     },
 }
 
-fn read_json(path: &Path) -> Result<Value> {
+/// Reads and parses a JSON file, naming it in errors.
+pub fn read_json(path: &Path) -> Result<Value> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))

@@ -4,6 +4,7 @@
 //! their error messages for bad input.
 
 use serde_json::Value;
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -285,4 +286,83 @@ fn robot_overlapping_the_terrain_is_an_error() {
         c["robot"]["placement_voxels"]["y"] = 0.into();
     });
     replay_fails(&case, None, &tmp, &["overlap", "ground"]);
+}
+
+#[test]
+fn env_replay_matches_evogym_episodes() {
+    let tmp = TempDir::new("env-replay");
+    for case in [
+        "env/env_Walker-v0_cut.json",
+        "env/env_PlatformJumper-v0_vbot.json",
+    ] {
+        let reference = reference(case);
+        let out = tmp.path("out.json");
+        let o = preco([
+            OsStr::new("env"),
+            OsStr::new("replay"),
+            reference.as_os_str(),
+            OsStr::new("--out"),
+            out.as_os_str(),
+        ]);
+        assert_code(&o, 0, "env replay");
+        let o = compare(&reference, &out);
+        assert_code(&o, 0, "compare env case");
+        assert!(stdout(&o).contains("PASS"), "{}", stdout(&o));
+        assert_eq!(
+            read_json(&out)["obs_sha256"],
+            read_json(&reference)["obs_sha256"]
+        );
+    }
+}
+
+#[test]
+fn env_run_reports_an_episode_and_rejects_bad_input() {
+    let tmp = TempDir::new("env-run");
+    let robot = tmp.path("robot.json");
+    std::fs::write(
+        &robot,
+        r#"{"body": [[3, 3, 3], [3, 1, 3], [3, 0, 3]], "connections": null}"#,
+    )
+    .unwrap();
+    let o = preco([
+        "env",
+        "run",
+        "--task",
+        "Walker-v0",
+        "--robot",
+        robot.to_str().unwrap(),
+        "--actions",
+        "neutral",
+    ]);
+    assert_code(&o, 0, "env run");
+    assert!(stdout(&o).contains("500 steps"), "{}", stdout(&o));
+    let o = preco([
+        "env",
+        "run",
+        "--task",
+        "Walker-v9",
+        "--robot",
+        robot.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "unknown task");
+    assert!(
+        stderr(&o).contains("valid tasks") && stderr(&o).contains("Thrower-v0"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::write(&robot, r#"{"body": [[3, 7]]}"#).unwrap();
+    let o = preco([
+        "env",
+        "run",
+        "--task",
+        "Walker-v0",
+        "--robot",
+        robot.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "bad material");
+    assert!(
+        stderr(&o).contains("body") && stderr(&o).contains('7'),
+        "{}",
+        stderr(&o)
+    );
 }

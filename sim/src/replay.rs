@@ -43,6 +43,8 @@ pub enum CaseKind {
     Passive,
     /// Open-loop sine actions.
     Active,
+    /// A whole task episode (replayed by `preco-envs`, compared here).
+    Env,
 }
 
 /// Where the world of a case comes from.
@@ -99,9 +101,10 @@ pub fn case_kind(case: &Value, source: &str) -> Result<CaseKind, ReplayError> {
         "construction" => Ok(CaseKind::Construction),
         "passive" => Ok(CaseKind::Passive),
         "active" => Ok(CaseKind::Active),
+        "env" => Ok(CaseKind::Env),
         other => Err(f.err(
             "kind",
-            format!("{other:?} is not a simulator case (construction, passive, active)"),
+            format!("{other:?} is not a reference case kind (construction, passive, active, env)"),
         )),
     }
 }
@@ -213,6 +216,15 @@ pub fn case_simulator(
 }
 
 /// Actions of step `t`: the case's stored `actions` when present, else the schedule.
+pub fn case_actions(
+    case: &Value,
+    source: &str,
+    t: usize,
+    n_act: usize,
+) -> Result<Vec<f64>, ReplayError> {
+    actions_for(&Fields { v: case, source }, t, n_act)
+}
+
 fn actions_for(f: &Fields<'_>, t: usize, n_act: usize) -> Result<Vec<f64>, ReplayError> {
     if let Some(list) = f.v.get("actions").and_then(Value::as_array) {
         if let Some(row) = list.get(t) {
@@ -257,7 +269,8 @@ fn xy(x: &[f64], y: &[f64]) -> Value {
     json!([x, y])
 }
 
-fn round10(v: f64) -> Value {
+/// A number rounded to 10 significant digits, as the reference writes "10d" fields.
+pub fn round10(v: f64) -> Value {
     // 10 significant digits, as the reference writes "10d" fields.
     if v == 0.0 || !v.is_finite() {
         return json!(v);
@@ -286,6 +299,12 @@ pub fn positions_sha256(
 pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, ReplayError> {
     let kind = case_kind(case, source)?;
     let f = Fields { v: case, source };
+    if kind == CaseKind::Env {
+        return Err(f.err(
+            "kind",
+            "an env case is a task episode: replay it with `preco env replay`",
+        ));
+    }
     let mut sim = case_simulator(case, source, world)?;
     let robot = sim.object_index("robot").expect("the robot was just added");
     let mut out = Map::new();
@@ -325,6 +344,7 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
     out.insert("n_points_total".into(), json!(model.n_points()));
     match kind {
         CaseKind::Construction => construction_fields(&sim, robot, &mut out)?,
+        CaseKind::Env => unreachable!("env cases returned above"),
         CaseKind::Passive | CaseKind::Active => {
             let steps = f.uint("steps")?;
             let n_act = robot_obj.actuators.len();
@@ -512,7 +532,9 @@ impl FieldReport {
 pub fn tolerance(kind: CaseKind, field: &str) -> f64 {
     match kind {
         CaseKind::Construction => 0.0,
-        CaseKind::Passive | CaseKind::Active => match field {
+        // Env cases store observations, rewards and COMs as 10d too; their
+        // magnitudes stay below 10, where one unit in the 10th digit is 1e-9.
+        CaseKind::Passive | CaseKind::Active | CaseKind::Env => match field {
             "actions" => 0.0,
             _ => 1e-9,
         },
@@ -612,7 +634,15 @@ pub fn compare(
     let mut out = Vec::new();
     // Orientation wraps at 2 · 3.1415926, EvoGym's π.
     let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * crate::query::EVOGYM_PI);
-    let per_step = ["robot_com", "robot_com_vel", "robot_orientation"];
+    let per_step = [
+        "robot_com",
+        "robot_com_vel",
+        "robot_orientation",
+        "obs",
+        "reward",
+        "terminated",
+        "truncated",
+    ];
     for (key, rv) in rf {
         if METADATA.contains(&key.as_str()) {
             continue;

@@ -1,0 +1,134 @@
+//! `preco env …`: run EvoGym tasks and replay EvoGym `env` reference cases.
+
+use crate::sim_cmd::{read_json, write_atomic};
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+use preco_envs::replay::replay_env;
+use preco_envs::{TaskEnv, TaskId};
+use preco_sim::bench::sine_action;
+use preco_sim::Body;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+/// Task subcommands.
+#[derive(Subcommand)]
+pub enum EnvCommand {
+    /// Recompute an `env` reference case (a whole episode) and write the same schema.
+    Replay {
+        /// The case file.
+        case: PathBuf,
+        /// Where to write the result.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run one episode of a task and print the return, the length and steps/s.
+    Run {
+        /// EvoGym task id, e.g. Walker-v0.
+        #[arg(long)]
+        task: String,
+        /// Robot JSON: {"body": [[...]], "connections": null | [[a, b], ...]}.
+        #[arg(long)]
+        robot: PathBuf,
+        /// `sine` (the reference schedule), `neutral` (all 1.0) or a JSON file
+        /// with one action vector per step.
+        #[arg(long, default_value = "sine")]
+        actions: String,
+    },
+}
+
+/// A robot file: a body and its connections (`None` = full connectivity).
+struct RobotFile {
+    body: Body,
+    connections: Option<Vec<(usize, usize)>>,
+}
+
+/// Reads a robot file: a body (rows of material codes, top row first) and
+/// optional connections.
+fn read_robot(path: &Path) -> Result<RobotFile> {
+    let v = read_json(path)?;
+    let name = path.display();
+    let rows: Vec<Vec<i64>> = serde_json::from_value(
+        v.get("body")
+            .cloned()
+            .with_context(|| format!("{name}: missing field body"))?,
+    )
+    .with_context(|| format!("{name}: field body must be a list of rows of material codes"))?;
+    let body = Body::from_codes(&rows).with_context(|| format!("{name}: field body"))?;
+    let connections = match v.get("connections") {
+        None | Some(serde_json::Value::Null) => None,
+        Some(c) => {
+            let pairs: Vec<(i64, i64)> = serde_json::from_value(c.clone()).with_context(|| {
+                format!("{name}: field connections must be a list of [a, b] pairs")
+            })?;
+            Some(
+                body.validate_connections(&pairs)
+                    .with_context(|| format!("{name}: field connections"))?,
+            )
+        }
+    };
+    Ok(RobotFile { body, connections })
+}
+
+pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
+    match cmd {
+        EnvCommand::Replay { case, out } => {
+            let value = read_json(&case)?;
+            let result = replay_env(&value, &case.display().to_string())?;
+            write_atomic(&out, &serde_json::to_string(&result)?)?;
+            tracing::info!(case = %case.display(), out = %out.display(), "replayed");
+            Ok(ExitCode::SUCCESS)
+        }
+        EnvCommand::Run {
+            task,
+            robot,
+            actions,
+        } => {
+            let task = TaskId::from_name(&task)?;
+            let r = read_robot(&robot)?;
+            let mut env = TaskEnv::new(task, r.body, r.connections).with_context(|| {
+                format!("{}: robot does not fit {}", robot.display(), task.name())
+            })?;
+            let n = env.n_actuators();
+            let file: Option<Vec<Vec<f64>>> = match actions.as_str() {
+                "sine" | "neutral" => None,
+                path => Some(
+                    serde_json::from_value(read_json(Path::new(path))?)
+                        .with_context(|| format!("{path}: expected a list of action vectors"))?,
+                ),
+            };
+            env.reset();
+            let started = Instant::now();
+            let (mut total, mut steps) = (0.0, 0);
+            loop {
+                let a: Vec<f64> = match (&file, actions.as_str()) {
+                    (Some(list), _) => match list.get(steps) {
+                        Some(a) => a.clone(),
+                        None => break,
+                    },
+                    (None, "neutral") => vec![1.0; n],
+                    _ => (0..n).map(|i| sine_action(steps, i)).collect(),
+                };
+                if a.len() != n {
+                    bail!(
+                        "{actions}: step {steps} has {} values, the robot has {n} actuators",
+                        a.len()
+                    );
+                }
+                let s = env.step(&a)?;
+                total += s.reward;
+                steps += 1;
+                if s.terminated || s.truncated {
+                    break;
+                }
+            }
+            let secs = started.elapsed().as_secs_f64();
+            println!(
+                "task {}: return {total:.6}, {steps} steps, {:.0} steps/s",
+                task.name(),
+                steps as f64 / secs
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
