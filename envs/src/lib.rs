@@ -18,7 +18,13 @@
 
 #![warn(missing_docs)]
 
+pub mod codesign;
 pub mod replay;
+pub mod robot;
 pub mod task;
 
-pub use task::{EnvError, StepResult, TaskEnv, TaskId};
+pub use codesign::{
+    CodesignConfig, CodesignEnv, CodesignObs, CodesignStep, DesignEncoding, Stage, TokenOrder,
+};
+pub use robot::{is_valid_design, sample_robot};
+pub use task::{EnvError, StepResult, TaskEnv, TaskId, TaskRules};

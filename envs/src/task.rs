@@ -187,11 +187,23 @@ pub struct StepResult {
     pub truncated: bool,
 }
 
+/// Which variant of EvoGym's task rules applies.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TaskRules {
+    /// EvoGym's own environments (the default).
+    #[default]
+    EvoGym,
+    /// ModularEvoGym's modular mode (CuCo, PreCo): identical except that
+    /// UpStepper-v0's "rotated past 90°" termination and −3 are disabled.
+    Modular,
+}
+
 /// A task with a robot in it: EvoGym's `gym.make(id, body=…)` with the
 /// gymnasium time limit.
 #[derive(Clone, Debug)]
 pub struct TaskEnv {
     task: TaskId,
+    rules: TaskRules,
     sim: Simulator,
     robot: usize,
     package: Option<usize>,
@@ -245,12 +257,38 @@ impl TaskEnv {
             .collect();
         Ok(TaskEnv {
             task,
+            rules: TaskRules::EvoGym,
             sim,
             robot,
             package,
             terrain,
             steps: 0,
         })
+    }
+
+    /// The same task under another rule variant.
+    pub fn with_rules(mut self, rules: TaskRules) -> TaskEnv {
+        self.rules = rules;
+        self
+    }
+
+    /// Index of the robot object in the simulator.
+    pub fn robot(&self) -> usize {
+        self.robot
+    }
+
+    /// The task part of the observation without the relative positions
+    /// (ModularEvoGym's `get_other_obs`): COM velocity, then orientation and
+    /// floor, or the package observation, as the task has them.
+    pub fn task_observation(&self) -> Vec<f64> {
+        let n = 2 * self.sim.model().objects[self.robot].points.len();
+        let full = self.observation();
+        match self.task.layout() {
+            Layout::Walk => full[..2].to_vec(),
+            Layout::Oriented => full[..3].to_vec(),
+            Layout::Terrain => [&full[..3], &full[3 + n..]].concat(),
+            Layout::Package => full[..6].to_vec(),
+        }
     }
 
     /// The task.
@@ -422,11 +460,13 @@ impl TaskEnv {
             TaskId::BridgeWalker => goal(&mut reward, &mut done, 60.0, 1.0),
             TaskId::UpStepper => {
                 goal(&mut reward, &mut done, 69.0, 2.0);
-                fail(
-                    &mut reward,
-                    &mut done,
-                    upright(PI / 2.0 - PI / 12.0, 3.0 * PI / 2.0 + PI / 12.0),
-                );
+                if self.rules == TaskRules::EvoGym {
+                    fail(
+                        &mut reward,
+                        &mut done,
+                        upright(PI / 2.0 - PI / 12.0, 3.0 * PI / 2.0 + PI / 12.0),
+                    );
+                }
             }
             TaskId::DownStepper => {
                 goal(&mut reward, &mut done, 74.0, 2.0);

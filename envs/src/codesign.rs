@@ -1,0 +1,495 @@
+//! The unified design-and-control MDP of PreCo / ModularEvoGym
+//! (`shared/docs/modular-codesign.md` §1): an episode is `design_steps` design
+//! steps (one material per cell of a W×H grid) followed by control steps (one
+//! real value per cell), both through [`CodesignEnv::step`].
+
+use crate::robot::is_valid_design;
+use crate::task::{EnvError, TaskEnv, TaskId, TaskRules};
+use preco_sim::{Body, Material, SimError};
+
+/// Order of the per-voxel control tokens.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TokenOrder {
+    /// Token k is grid cell k; empty cells are padding (masked). The default:
+    /// each actuator is driven by its own voxel's token (docs/decisions.md D9).
+    #[default]
+    Grid,
+    /// ModularEvoGym's order: non-empty cells first, then the empty ones,
+    /// while actions are still read by grid index (its token/actuator mismatch).
+    Compacted,
+}
+
+/// How a design cell's 3×3 neighbourhood is encoded.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum DesignEncoding {
+    /// PreCo: one-hot of 5 materials per neighbour, 45 values per cell.
+    #[default]
+    OneHot,
+    /// ModularEvoGym / CuCo: the 9 raw material codes.
+    Raw,
+}
+
+/// Configuration of the MDP.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CodesignConfig {
+    /// Design grid width (3 to 7 in practice; any size that fits the task).
+    pub width: usize,
+    /// Design grid height.
+    pub height: usize,
+    /// Design steps per episode (PreCo: 1; CuCo: 10).
+    pub design_steps: usize,
+    /// With several design steps, CuCo's growth gate from a rigid centre seed:
+    /// only cells next to a non-empty one take their sampled material.
+    pub growth_gate: bool,
+    /// Token order of the control observation.
+    pub token_order: TokenOrder,
+    /// Design observation encoding.
+    pub design_encoding: DesignEncoding,
+}
+
+impl Default for CodesignConfig {
+    fn default() -> Self {
+        CodesignConfig {
+            width: 5,
+            height: 5,
+            design_steps: 1,
+            growth_gate: false,
+            token_order: TokenOrder::Grid,
+            design_encoding: DesignEncoding::OneHot,
+        }
+    }
+}
+
+/// Where an episode is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Choosing materials; observation flag 0.0.
+    Design,
+    /// Driving the actuators; observation flag 1.0.
+    Control,
+}
+
+/// One observation of the MDP (ModularEvoGym's observation dictionary).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CodesignObs {
+    /// Design or control.
+    pub stage: Stage,
+    /// Per cell (grid order) its 3×3 neighbourhood in the canvas with an empty
+    /// border, `N × 45` one-hot or `N × 9` raw.
+    pub design: Vec<f32>,
+    /// Per token: 4 corner x, 4 corner y (TL, TR, BL, BR, relative to the
+    /// robot's COM), material code; `N × 9`. Zero during design.
+    pub modular: Vec<f64>,
+    /// The task part (COM velocity, orientation, floor or package); zero during design.
+    pub other: Vec<f64>,
+    /// Per grid cell: 0 at actuators, 1 elsewhere.
+    pub act_mask: Vec<u8>,
+    /// Per token: 1 for padding (empty cells).
+    pub obs_mask: Vec<u8>,
+}
+
+/// What one step returned.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CodesignStep {
+    /// Observation after the step.
+    pub obs: CodesignObs,
+    /// Reward (0 for design steps).
+    pub reward: f64,
+    /// The episode ended (task rule, or an invalid design).
+    pub terminated: bool,
+    /// The time limit (design steps included) was reached.
+    pub truncated: bool,
+    /// False when this design step produced an invalid body.
+    pub design_success: bool,
+}
+
+/// The MDP for one task.
+#[derive(Clone, Debug)]
+pub struct CodesignEnv {
+    task: TaskId,
+    config: CodesignConfig,
+    canvas: Body,
+    stage: Stage,
+    design_done: usize,
+    steps: usize,
+    env: Option<TaskEnv>,
+}
+
+impl CodesignEnv {
+    /// A new episode-ready environment (in the design stage).
+    pub fn new(task: TaskId, config: CodesignConfig) -> CodesignEnv {
+        let mut e = CodesignEnv {
+            task,
+            config,
+            canvas: Body::empty(config.width, config.height),
+            stage: Stage::Design,
+            design_done: 0,
+            steps: 0,
+            env: None,
+        };
+        e.reset();
+        e
+    }
+
+    /// Number of cells N.
+    pub fn n_cells(&self) -> usize {
+        self.config.width * self.config.height
+    }
+
+    /// The task.
+    pub fn task(&self) -> TaskId {
+        self.task
+    }
+
+    /// The current design canvas.
+    pub fn design(&self) -> &Body {
+        &self.canvas
+    }
+
+    /// Back to the design stage with the initial canvas (all empty, or the
+    /// rigid centre seed with the growth gate).
+    pub fn reset(&mut self) -> CodesignObs {
+        self.canvas = Body::empty(self.config.width, self.config.height);
+        if self.config.growth_gate {
+            self.canvas.set(
+                self.config.height / 2,
+                self.config.width / 2,
+                Material::Rigid,
+            );
+        }
+        self.stage = Stage::Design;
+        self.design_done = 0;
+        self.steps = 0;
+        self.env = None;
+        self.observation()
+    }
+
+    /// Design stage: `action` holds one material code (0..=4) per cell in grid
+    /// order. Control stage: one real value per cell; the values at actuator
+    /// cells (grid order) plus 1 become the actuation targets, clipped to
+    /// [0.6, 1.6].
+    pub fn step(&mut self, action: &[f64]) -> Result<CodesignStep, EnvError> {
+        let n = self.n_cells();
+        if action.len() != n {
+            return Err(SimError::ActionLength {
+                robot: "design space".into(),
+                expected: n,
+                got: action.len(),
+            }
+            .into());
+        }
+        if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(SimError::NonFiniteAction { index, value }.into());
+        }
+        self.steps += 1;
+        let truncated = self.steps >= self.task.max_episode_steps();
+        match self.stage {
+            Stage::Design => self.design_step(action, truncated),
+            Stage::Control => {
+                let env = self.env.as_mut().expect("control stage has a task");
+                let body = &self.canvas;
+                let actuation: Vec<f64> = action
+                    .iter()
+                    .zip(body.cells())
+                    .filter(|(_, m)| m.is_actuator())
+                    .map(|(a, _)| a + 1.0)
+                    .collect();
+                let s = env.step(&actuation)?;
+                Ok(CodesignStep {
+                    obs: self.observation(),
+                    reward: s.reward,
+                    terminated: s.terminated,
+                    truncated,
+                    design_success: true,
+                })
+            }
+        }
+    }
+
+    fn design_step(&mut self, action: &[f64], truncated: bool) -> Result<CodesignStep, EnvError> {
+        let (w, h) = (self.config.width, self.config.height);
+        let mut next = self.canvas.clone();
+        for r in 0..h {
+            for c in 0..w {
+                let code = action[r * w + c];
+                let m = if code.fract() == 0.0 {
+                    Material::from_code(code as i64).filter(|m| *m != Material::Fixed)
+                } else {
+                    None
+                };
+                let Some(m) = m else {
+                    return Err(EnvError::Action(SimError::NonFiniteAction {
+                        index: r * w + c,
+                        value: code,
+                    }));
+                };
+                if self.config.growth_gate && !self.has_neighbour(r, c) {
+                    continue;
+                }
+                next.set(r, c, m);
+            }
+        }
+        self.canvas = next;
+        self.design_done += 1;
+        if !is_valid_design(&self.canvas) {
+            return Ok(CodesignStep {
+                obs: self.observation(),
+                reward: 0.0,
+                terminated: true,
+                truncated,
+                design_success: false,
+            });
+        }
+        if self.design_done == self.config.design_steps {
+            let env =
+                TaskEnv::new(self.task, self.canvas.clone(), None)?.with_rules(TaskRules::Modular);
+            self.env = Some(env);
+            self.stage = Stage::Control;
+        }
+        Ok(CodesignStep {
+            obs: self.observation(),
+            reward: 0.0,
+            terminated: false,
+            truncated,
+            design_success: true,
+        })
+    }
+
+    /// True if the 3×3 window around (r, c) holds a non-empty cell (CuCo's gate).
+    fn has_neighbour(&self, r: usize, c: usize) -> bool {
+        let (w, h) = (self.config.width as i64, self.config.height as i64);
+        (-1..=1).any(|dr| {
+            (-1..=1).any(|dc| {
+                let (rr, cc) = (r as i64 + dr, c as i64 + dc);
+                rr >= 0
+                    && cc >= 0
+                    && rr < h
+                    && cc < w
+                    && self.canvas.get(rr as usize, cc as usize) != Material::Empty
+            })
+        })
+    }
+
+    /// The observation of the current state.
+    pub fn observation(&self) -> CodesignObs {
+        let (w, h, n) = (self.config.width, self.config.height, self.n_cells());
+        let cell = |r: i64, c: i64| -> u8 {
+            if r < 0 || c < 0 || r >= h as i64 || c >= w as i64 {
+                0
+            } else {
+                self.canvas.get(r as usize, c as usize).code()
+            }
+        };
+        let per = match self.config.design_encoding {
+            DesignEncoding::OneHot => 45,
+            DesignEncoding::Raw => 9,
+        };
+        let mut design = vec![0.0f32; n * per];
+        for r in 0..h {
+            for c in 0..w {
+                let base = (r * w + c) * per;
+                for (k, (dr, dc)) in (-1..=1)
+                    .flat_map(|dr| (-1..=1).map(move |dc| (dr, dc)))
+                    .enumerate()
+                {
+                    let m = cell(r as i64 + dr, c as i64 + dc);
+                    match self.config.design_encoding {
+                        DesignEncoding::OneHot => design[base + 5 * k + m as usize] = 1.0,
+                        DesignEncoding::Raw => design[base + k] = f32::from(m),
+                    }
+                }
+            }
+        }
+        let act_mask: Vec<u8> = self
+            .canvas
+            .cells()
+            .iter()
+            .map(|m| u8::from(!m.is_actuator()))
+            .collect();
+        let (modular, other, obs_mask) = match (&self.env, self.stage) {
+            (Some(env), Stage::Control) => self.control_tokens(env),
+            _ => (
+                vec![0.0; n * 9],
+                Vec::new(),
+                self.canvas
+                    .cells()
+                    .iter()
+                    .map(|m| u8::from(*m == Material::Empty))
+                    .collect(),
+            ),
+        };
+        CodesignObs {
+            stage: self.stage,
+            design,
+            modular,
+            other,
+            act_mask,
+            obs_mask,
+        }
+    }
+
+    fn control_tokens(&self, env: &TaskEnv) -> (Vec<f64>, Vec<f64>, Vec<u8>) {
+        let n = self.n_cells();
+        let sim = env.sim();
+        let robot = env.robot();
+        let t = sim.time();
+        let (x, y) = sim.object_positions(robot, t).expect("robot exists");
+        let com = sim.object_com(robot, t).expect("robot exists");
+        let obj = &sim.model().objects[robot];
+        let p0 = obj.points.start;
+        let mut tokens: Vec<[f64; 9]> = vec![[0.0; 9]; n];
+        for v in &obj.voxels {
+            // Voxel corners are stored TL, TR, BR, BL; tokens use TL, TR, BL, BR.
+            let order = [v.points[0], v.points[1], v.points[3], v.points[2]];
+            let tok = &mut tokens[v.grid_index];
+            for (k, &p) in order.iter().enumerate() {
+                tok[k] = x[p - p0] - com.x;
+                tok[4 + k] = y[p - p0] - com.y;
+            }
+            tok[8] = f64::from(v.material.code());
+        }
+        let empty: Vec<bool> = self
+            .canvas
+            .cells()
+            .iter()
+            .map(|m| *m == Material::Empty)
+            .collect();
+        let order: Vec<usize> = match self.config.token_order {
+            TokenOrder::Grid => (0..n).collect(),
+            TokenOrder::Compacted => (0..n)
+                .filter(|&i| !empty[i])
+                .chain((0..n).filter(|&i| empty[i]))
+                .collect(),
+        };
+        let modular = order.iter().flat_map(|&i| tokens[i]).collect();
+        let obs_mask = order.iter().map(|&i| u8::from(empty[i])).collect();
+        (modular, env.task_observation(), obs_mask)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn body_action(rows: &[[u8; 5]; 5]) -> Vec<f64> {
+        rows.iter().flatten().map(|&m| f64::from(m)).collect()
+    }
+
+    #[test]
+    fn one_design_step_then_control() {
+        let mut env = CodesignEnv::new(TaskId::Walker, CodesignConfig::default());
+        let obs = env.reset();
+        assert_eq!(obs.stage, Stage::Design);
+        assert_eq!(obs.design.len(), 25 * 45);
+        // An empty canvas: every neighbour is material 0.
+        assert!(obs
+            .design
+            .chunks(5)
+            .all(|oh| oh == [1.0, 0.0, 0.0, 0.0, 0.0]));
+        let a = body_action(&[
+            [0, 0, 0, 0, 0],
+            [2, 3, 3, 3, 1],
+            [1, 3, 3, 3, 1],
+            [3, 1, 0, 1, 3],
+            [3, 0, 0, 0, 3],
+        ]);
+        let s = env.step(&a).unwrap();
+        assert!(s.design_success && !s.terminated && s.reward == 0.0);
+        assert_eq!(s.obs.stage, Stage::Control);
+        assert_eq!(s.obs.act_mask.iter().filter(|&&m| m == 0).count(), 10);
+        assert_eq!(s.obs.other.len(), 2);
+        // Grid order: empty cells are padding tokens of zeros.
+        assert_eq!(s.obs.obs_mask[0], 1);
+        assert!(s.obs.modular[..9].iter().all(|&v| v == 0.0));
+        assert_eq!(s.obs.modular[5 * 9 + 8], 2.0);
+        let mut steps = 1;
+        loop {
+            let s = env.step(&[0.2; 25]).unwrap();
+            steps += 1;
+            if s.terminated || s.truncated {
+                assert!(s.truncated, "flat walking for 499 steps does not end early");
+                break;
+            }
+        }
+        // The time limit counts the design step.
+        assert_eq!(steps, TaskId::Walker.max_episode_steps());
+    }
+
+    #[test]
+    fn invalid_design_terminates_with_zero_reward() {
+        let mut env = CodesignEnv::new(TaskId::Walker, CodesignConfig::default());
+        let passive = [[1u8; 5]; 5];
+        let s = env.step(&body_action(&passive)).unwrap();
+        assert!(s.terminated && !s.design_success && s.reward == 0.0);
+        let mut split = [[0u8; 5]; 5];
+        split[0][0] = 3;
+        split[4][4] = 3;
+        env.reset();
+        assert!(!env.step(&body_action(&split)).unwrap().design_success);
+        env.reset();
+        assert!(env.step(&[7.0; 25]).is_err(), "material 7 does not exist");
+        assert!(env.step(&[1.0; 3]).is_err());
+        assert!(env.step(&[f64::NAN; 25]).is_err());
+    }
+
+    #[test]
+    fn compacted_order_puts_voxels_first() {
+        let config = CodesignConfig {
+            token_order: TokenOrder::Compacted,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        let a = body_action(&[
+            [0, 0, 0, 0, 0],
+            [2, 3, 3, 3, 1],
+            [1, 3, 3, 3, 1],
+            [3, 1, 0, 1, 3],
+            [3, 0, 0, 0, 3],
+        ]);
+        let s = env.step(&a).unwrap();
+        let non_empty = 16;
+        assert!(s.obs.obs_mask[..non_empty].iter().all(|&m| m == 0));
+        assert!(s.obs.obs_mask[non_empty..].iter().all(|&m| m == 1));
+        assert_eq!(
+            s.obs.modular[8], 2.0,
+            "first token is the first non-empty cell (soft)"
+        );
+    }
+
+    #[test]
+    fn growth_gate_grows_one_ring_per_step() {
+        let config = CodesignConfig {
+            design_steps: 2,
+            growth_gate: true,
+            width: 5,
+            height: 5,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        let s = env.step(&[3.0; 25]).unwrap();
+        assert!(s.design_success);
+        assert_eq!(
+            env.design().voxel_count(),
+            9,
+            "only the centre's 3x3 window grows"
+        );
+        let s = env.step(&[3.0; 25]).unwrap();
+        assert_eq!(env.design().voxel_count(), 25);
+        assert_eq!(s.obs.stage, Stage::Control);
+    }
+
+    #[test]
+    fn design_sizes_from_3_to_7() {
+        for size in 3..=7 {
+            let config = CodesignConfig {
+                width: size,
+                height: size,
+                ..CodesignConfig::default()
+            };
+            let mut env = CodesignEnv::new(TaskId::Walker, config);
+            let s = env.step(&vec![3.0; size * size]).unwrap();
+            assert!(s.design_success);
+            assert_eq!(s.obs.modular.len(), size * size * 9);
+        }
+    }
+}
