@@ -18,11 +18,13 @@
 
 #![warn(missing_docs)]
 
+pub mod batch;
 pub mod codesign;
 pub mod replay;
 pub mod robot;
 pub mod task;
 
+pub use batch::BatchEnv;
 pub use codesign::{
     CodesignConfig, CodesignEnv, CodesignObs, CodesignStep, DesignEncoding, Stage, TokenOrder,
 };

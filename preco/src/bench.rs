@@ -2,7 +2,11 @@
 
 use anyhow::Result;
 use clap::Subcommand;
-use preco_sim::bench::{run_sine, walker_bench25};
+use preco_envs::{sample_robot, TaskEnv, TaskId};
+use preco_sim::bench::{bench25, run_sine, sine_action, walker_bench25};
+use preco_sim::Body;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde_json::json;
 use std::process::ExitCode;
@@ -32,6 +36,20 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Env steps/s per task on one core (observation and reward included), for
+    /// bench25 and for a random valid robot, and the cost of building an
+    /// observation relative to a physics step.
+    Env {
+        /// Environment steps per task and robot.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        /// Seed of the random robot.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
@@ -43,6 +61,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             repeats,
             json,
         } => bench_sim(steps, batch, batch_steps, repeats.max(1), json),
+        BenchCommand::Env { steps, seed, json } => bench_env(steps, seed, json),
     }
 }
 
@@ -96,6 +115,79 @@ fn bench_sim(
         println!("workload: bench25 in Walker-v0 ({n_points} points, {n_springs} springs), sine schedule, 30 substeps/step");
         println!("single core : {single:>10.0} env steps/s  ({ratio:.1}x EvoGym's {EVOGYM_STEPS_PER_SEC} steps/s)");
         println!("batch of {batch:<3}: {batch_rate:>10.0} env steps/s on {threads} threads");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// One task and robot: env steps/s, and observation time over physics-step time.
+fn bench_task(task: TaskId, body: Body, steps: usize) -> Result<(f64, f64)> {
+    let mut env = TaskEnv::new(task, body, None)?;
+    let n = env.n_actuators();
+    env.reset();
+    let mut actions = vec![0.0; n];
+    let t = Instant::now();
+    let mut k = 0;
+    for _ in 0..steps {
+        for (i, a) in actions.iter_mut().enumerate() {
+            *a = sine_action(k, i);
+        }
+        let s = env.step(&actions)?;
+        k += 1;
+        if s.terminated || s.truncated {
+            env.reset();
+            k = 0;
+        }
+    }
+    let per_step = t.elapsed().as_secs_f64() / steps as f64;
+    let reps = 2000;
+    let t = Instant::now();
+    let mut sink = 0.0;
+    for _ in 0..reps {
+        sink += env.observation()[0];
+    }
+    std::hint::black_box(sink);
+    let per_obs = t.elapsed().as_secs_f64() / reps as f64;
+    Ok((1.0 / per_step, per_obs / per_step))
+}
+
+fn bench_env(steps: usize, seed: u64, as_json: bool) -> Result<ExitCode> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let random = sample_robot(5, 5, &preco_envs::robot::DEFAULT_WEIGHTS, || {
+        rng.gen::<f64>()
+    });
+    let mut rows = Vec::new();
+    for task in TaskId::ALL {
+        let (b_rate, b_obs) = bench_task(task, bench25(), steps)?;
+        let (r_rate, r_obs) = bench_task(task, random.clone(), steps)?;
+        rows.push(json!({
+            "task": task.name(),
+            "bench25_steps_per_sec": b_rate,
+            "bench25_obs_fraction": b_obs,
+            "random_steps_per_sec": r_rate,
+            "random_obs_fraction": r_obs,
+        }));
+    }
+    if as_json {
+        println!(
+            "{}",
+            json!({"random_robot": random.to_codes(), "tasks": rows})
+        );
+    } else {
+        println!("random robot (seed {seed}): {:?}", random.to_codes());
+        println!(
+            "{:<22} {:>14} {:>9} {:>14} {:>9}",
+            "task", "bench25 st/s", "obs/step", "random st/s", "obs/step"
+        );
+        for r in &rows {
+            println!(
+                "{:<22} {:>14.0} {:>8.1}% {:>14.0} {:>8.1}%",
+                r["task"].as_str().unwrap_or(""),
+                r["bench25_steps_per_sec"].as_f64().unwrap_or(0.0),
+                100.0 * r["bench25_obs_fraction"].as_f64().unwrap_or(0.0),
+                r["random_steps_per_sec"].as_f64().unwrap_or(0.0),
+                100.0 * r["random_obs_fraction"].as_f64().unwrap_or(0.0),
+            );
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
