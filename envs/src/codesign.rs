@@ -113,9 +113,44 @@ pub struct CodesignEnv {
     design_done: usize,
     steps: usize,
     env: Option<TaskEnv>,
+    /// Control-only mode: this fixed body, no design steps.
+    fixed_body: Option<Body>,
 }
 
 impl CodesignEnv {
+    /// Control-only mode (ModularEvoGym's fixed-robot `modular_reset`): every
+    /// episode starts in the control stage with `body`, which must have the
+    /// design space's size and be a valid design.
+    pub fn control_only(
+        task: TaskId,
+        config: CodesignConfig,
+        body: Body,
+    ) -> Result<CodesignEnv, EnvError> {
+        if (body.width(), body.height()) != (config.width, config.height) {
+            return Err(EnvError::RobotDoesNotFit {
+                width: body.width(),
+                height: body.height(),
+                space_width: config.width,
+                space_height: config.height,
+            });
+        }
+        if !is_valid_design(&body) {
+            return Err(EnvError::InvalidDesign);
+        }
+        let mut e = CodesignEnv {
+            task,
+            config,
+            canvas: body.clone(),
+            stage: Stage::Control,
+            design_done: 0,
+            steps: 0,
+            env: None,
+            fixed_body: Some(body),
+        };
+        e.reset_checked()?;
+        Ok(e)
+    }
+
     /// A new episode-ready environment (in the design stage).
     pub fn new(task: TaskId, config: CodesignConfig) -> CodesignEnv {
         let mut e = CodesignEnv {
@@ -126,6 +161,7 @@ impl CodesignEnv {
             design_done: 0,
             steps: 0,
             env: None,
+            fixed_body: None,
         };
         e.reset();
         e
@@ -149,6 +185,26 @@ impl CodesignEnv {
     /// Back to the design stage with the initial canvas (all empty, or the
     /// rigid centre seed with the growth gate).
     pub fn reset(&mut self) -> CodesignObs {
+        self.reset_checked()
+            .expect("a body that was placed once can be placed again")
+    }
+
+    fn reset_checked(&mut self) -> Result<CodesignObs, EnvError> {
+        self.steps = 0;
+        if let Some(body) = &self.fixed_body {
+            match &mut self.env {
+                Some(env) => {
+                    env.reset();
+                }
+                None => {
+                    self.env = Some(
+                        TaskEnv::new(self.task, body.clone(), None)?.with_rules(TaskRules::Modular),
+                    )
+                }
+            }
+            self.stage = Stage::Control;
+            return Ok(self.observation());
+        }
         self.canvas = Body::empty(self.config.width, self.config.height);
         if self.config.growth_gate {
             self.canvas.set(
@@ -159,9 +215,8 @@ impl CodesignEnv {
         }
         self.stage = Stage::Design;
         self.design_done = 0;
-        self.steps = 0;
         self.env = None;
-        self.observation()
+        Ok(self.observation())
     }
 
     /// Design stage: `action` holds one material code (0..=4) per cell in grid
@@ -476,6 +531,40 @@ mod tests {
         let s = env.step(&[3.0; 25]).unwrap();
         assert_eq!(env.design().voxel_count(), 25);
         assert_eq!(s.obs.stage, Stage::Control);
+    }
+
+    #[test]
+    fn control_only_mode_checks_the_robot() {
+        let body = Body::from_codes(&[vec![3, 3, 3], vec![3, 1, 3], vec![3, 0, 3]]).unwrap();
+        let small = CodesignConfig {
+            width: 3,
+            height: 3,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::control_only(TaskId::Walker, small, body.clone()).unwrap();
+        let obs = env.reset();
+        assert_eq!(obs.stage, Stage::Control);
+        let s = env.step(&[0.1; 9]).unwrap();
+        assert!(s.reward != 0.0);
+        let e =
+            CodesignEnv::control_only(TaskId::Walker, CodesignConfig::default(), body).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                EnvError::RobotDoesNotFit {
+                    width: 3,
+                    height: 3,
+                    space_width: 5,
+                    space_height: 5
+                }
+            ),
+            "{e}"
+        );
+        let passive = Body::from_codes(&[vec![1, 1, 1], vec![1, 1, 1], vec![1, 1, 1]]).unwrap();
+        assert!(matches!(
+            CodesignEnv::control_only(TaskId::Walker, small, passive),
+            Err(EnvError::InvalidDesign)
+        ));
     }
 
     #[test]

@@ -24,6 +24,25 @@ pub enum EnvError {
     /// The robot has no actuator.
     #[error("the robot has no actuator, so it is not a robot")]
     NoActuator,
+    /// A robot larger or smaller than the design space.
+    #[error(
+        "the robot is {width}x{height} voxels but the design space is {space_width}x{space_height}"
+    )]
+    RobotDoesNotFit {
+        /// Robot width.
+        width: usize,
+        /// Robot height.
+        height: usize,
+        /// Design-space width.
+        space_width: usize,
+        /// Design-space height.
+        space_height: usize,
+    },
+    /// A body that breaks EvoGym's validity rule.
+    #[error(
+        "invalid design: the voxels must form one 4-connected piece with at least one actuator"
+    )]
+    InvalidDesign,
     /// A bad action (wrong length, NaN or infinite value).
     #[error(transparent)]
     Action(#[from] SimError),
