@@ -80,7 +80,8 @@ pub struct CodesignObs {
     /// Per token: 4 corner x, 4 corner y (TL, TR, BL, BR, relative to the
     /// robot's COM), material code; `N × 9`. Zero during design.
     pub modular: Vec<f64>,
-    /// The task part (COM velocity, orientation, floor or package); zero during design.
+    /// The task part (COM velocity, orientation, floor or package); zeros of
+    /// the same length during design.
     pub other: Vec<f64>,
     /// Per grid cell: 0 at actuators, 1 elsewhere.
     pub act_mask: Vec<u8>,
@@ -365,7 +366,7 @@ impl CodesignEnv {
             (Some(env), Stage::Control) => self.control_tokens(env),
             _ => (
                 vec![0.0; n * 9],
-                Vec::new(),
+                vec![0.0; self.task.task_observation_len()],
                 self.canvas
                     .cells()
                     .iter()
@@ -436,6 +437,7 @@ mod tests {
         let obs = env.reset();
         assert_eq!(obs.stage, Stage::Design);
         assert_eq!(obs.design.len(), 25 * 45);
+        assert_eq!(obs.other, vec![0.0; 2]);
         // An empty canvas: every neighbour is material 0.
         assert!(obs
             .design

@@ -155,6 +155,16 @@ impl TaskId {
         }
     }
 
+    /// Length of the task part of the observation ([`TaskEnv::task_observation`]).
+    pub fn task_observation_len(self) -> usize {
+        match self.layout() {
+            Layout::Walk => 2,
+            Layout::Oriented => 3,
+            Layout::Terrain => 3 + 2 * SIGHT_DIST + 1,
+            Layout::Package => 6,
+        }
+    }
+
     fn layout(self) -> Layout {
         match self {
             TaskId::Walker | TaskId::Climber => Layout::Walk,

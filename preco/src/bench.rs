@@ -119,27 +119,59 @@ fn bench_sim(
     Ok(ExitCode::SUCCESS)
 }
 
-/// One task and robot: env steps/s, and observation time over physics-step time.
-fn bench_task(task: TaskId, body: Body, steps: usize) -> Result<(f64, f64)> {
+/// One task and robot: env steps/s; the time the task adds to the physics
+/// (action checks, observation, reward) over the physics-step time, comparing
+/// each round of env steps with the same steps replayed on a bare copy of the
+/// simulator (same states, same resets), fastest round of each (this machine
+/// is noisy); and the time of one observation over the physics-step time.
+fn bench_task(task: TaskId, body: Body, steps: usize) -> Result<(f64, f64, f64)> {
     let mut env = TaskEnv::new(task, body, None)?;
     let n = env.n_actuators();
     env.reset();
+    let robot = env.robot();
+    let rounds = 10;
+    let per_round = (steps / rounds).max(1);
     let mut actions = vec![0.0; n];
-    let t = Instant::now();
-    let mut k = 0;
-    for _ in 0..steps {
-        for (i, a) in actions.iter_mut().enumerate() {
-            *a = sine_action(k, i);
+    let (mut best_env, mut best_phys) = (f64::MAX, f64::MAX);
+    let (mut k, mut total_env) = (0, 0.0);
+    for _ in 0..rounds {
+        let mut sim = env.sim().clone();
+        let mut resets = Vec::new();
+        let k_start = k;
+        let t = Instant::now();
+        for step in 0..per_round {
+            for (i, a) in actions.iter_mut().enumerate() {
+                *a = sine_action(k, i);
+            }
+            let s = env.step(&actions)?;
+            k += 1;
+            if s.terminated || s.truncated {
+                env.reset();
+                resets.push(step);
+                k = 0;
+            }
         }
-        let s = env.step(&actions)?;
-        k += 1;
-        if s.terminated || s.truncated {
-            env.reset();
-            k = 0;
+        let dt = t.elapsed().as_secs_f64();
+        total_env += dt;
+        best_env = best_env.min(dt / per_round as f64);
+        let mut kk = k_start;
+        let t = Instant::now();
+        for step in 0..per_round {
+            for (i, a) in actions.iter_mut().enumerate() {
+                // The tasks clip to [0.6, 1.6]; the sine schedule already is.
+                *a = sine_action(kk, i);
+            }
+            sim.set_action(robot, &actions)?;
+            sim.step();
+            kk += 1;
+            if resets.contains(&step) {
+                sim.reset();
+                kk = 0;
+            }
         }
+        best_phys = best_phys.min(t.elapsed().as_secs_f64() / per_round as f64);
     }
-    let per_step = t.elapsed().as_secs_f64() / steps as f64;
-    let reps = 2000;
+    let reps = 1000;
     let t = Instant::now();
     let mut sink = 0.0;
     for _ in 0..reps {
@@ -147,7 +179,11 @@ fn bench_task(task: TaskId, body: Body, steps: usize) -> Result<(f64, f64)> {
     }
     std::hint::black_box(sink);
     let per_obs = t.elapsed().as_secs_f64() / reps as f64;
-    Ok((1.0 / per_step, per_obs / per_step))
+    Ok((
+        (per_round * rounds) as f64 / total_env,
+        ((best_env - best_phys) / best_phys).max(0.0),
+        per_obs / best_phys,
+    ))
 }
 
 fn bench_env(steps: usize, seed: u64, as_json: bool) -> Result<ExitCode> {
@@ -157,14 +193,16 @@ fn bench_env(steps: usize, seed: u64, as_json: bool) -> Result<ExitCode> {
     });
     let mut rows = Vec::new();
     for task in TaskId::ALL {
-        let (b_rate, b_obs) = bench_task(task, bench25(), steps)?;
-        let (r_rate, r_obs) = bench_task(task, random.clone(), steps)?;
+        let (b_rate, b_task, b_obs) = bench_task(task, bench25(), steps)?;
+        let (r_rate, r_task, r_obs) = bench_task(task, random.clone(), steps)?;
         rows.push(json!({
             "task": task.name(),
             "bench25_steps_per_sec": b_rate,
-            "bench25_obs_fraction": b_obs,
+            "bench25_task_overhead": b_task,
+            "bench25_observation_fraction": b_obs,
             "random_steps_per_sec": r_rate,
-            "random_obs_fraction": r_obs,
+            "random_task_overhead": r_task,
+            "random_observation_fraction": r_obs,
         }));
     }
     if as_json {
@@ -175,17 +213,20 @@ fn bench_env(steps: usize, seed: u64, as_json: bool) -> Result<ExitCode> {
     } else {
         println!("random robot (seed {seed}): {:?}", random.to_codes());
         println!(
-            "{:<22} {:>14} {:>9} {:>14} {:>9}",
-            "task", "bench25 st/s", "obs/step", "random st/s", "obs/step"
+            "{:<22} {:>13} {:>10} {:>9} {:>13} {:>10} {:>9}",
+            "task", "bench25 st/s", "task/phys", "obs/phys", "random st/s", "task/phys", "obs/phys"
         );
+        let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap_or(0.0);
         for r in &rows {
             println!(
-                "{:<22} {:>14.0} {:>8.1}% {:>14.0} {:>8.1}%",
+                "{:<22} {:>13.0} {:>9.1}% {:>8.1}% {:>13.0} {:>9.1}% {:>8.1}%",
                 r["task"].as_str().unwrap_or(""),
-                r["bench25_steps_per_sec"].as_f64().unwrap_or(0.0),
-                100.0 * r["bench25_obs_fraction"].as_f64().unwrap_or(0.0),
-                r["random_steps_per_sec"].as_f64().unwrap_or(0.0),
-                100.0 * r["random_obs_fraction"].as_f64().unwrap_or(0.0),
+                f(r, "bench25_steps_per_sec"),
+                100.0 * f(r, "bench25_task_overhead"),
+                100.0 * f(r, "bench25_observation_fraction"),
+                f(r, "random_steps_per_sec"),
+                100.0 * f(r, "random_task_overhead"),
+                100.0 * f(r, "random_observation_fraction"),
             );
         }
     }
