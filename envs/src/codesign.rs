@@ -104,6 +104,14 @@ pub struct CodesignStep {
     pub design_success: bool,
 }
 
+/// The buildable material a design action value names (0..=4), if any.
+fn material_of(code: f64) -> Option<Material> {
+    if code.fract() != 0.0 {
+        return None;
+    }
+    Material::from_code(code as i64).filter(|m| *m != Material::Fixed)
+}
+
 /// The MDP for one task.
 #[derive(Clone, Debug)]
 pub struct CodesignEnv {
@@ -237,6 +245,15 @@ impl CodesignEnv {
         if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
             return Err(SimError::NonFiniteAction { index, value }.into());
         }
+        if self.stage == Stage::Design {
+            if let Some((index, &value)) = action
+                .iter()
+                .enumerate()
+                .find(|(_, &a)| material_of(a).is_none())
+            {
+                return Err(EnvError::UnknownMaterial { index, value });
+            }
+        }
         self.steps += 1;
         let truncated = self.steps >= self.task.max_episode_steps();
         match self.stage {
@@ -268,17 +285,7 @@ impl CodesignEnv {
         for r in 0..h {
             for c in 0..w {
                 let code = action[r * w + c];
-                let m = if code.fract() == 0.0 {
-                    Material::from_code(code as i64).filter(|m| *m != Material::Fixed)
-                } else {
-                    None
-                };
-                let Some(m) = m else {
-                    return Err(EnvError::Action(SimError::NonFiniteAction {
-                        index: r * w + c,
-                        value: code,
-                    }));
-                };
+                let m = material_of(code).expect("checked in step");
                 if self.config.growth_gate && !self.has_neighbour(r, c) {
                     continue;
                 }
@@ -484,7 +491,13 @@ mod tests {
         env.reset();
         assert!(!env.step(&body_action(&split)).unwrap().design_success);
         env.reset();
-        assert!(env.step(&[7.0; 25]).is_err(), "material 7 does not exist");
+        assert!(
+            matches!(
+                env.step(&[7.0; 25]),
+                Err(EnvError::UnknownMaterial { index: 0, .. })
+            ),
+            "material 7 does not exist"
+        );
         assert!(env.step(&[1.0; 3]).is_err());
         assert!(env.step(&[f64::NAN; 25]).is_err());
     }

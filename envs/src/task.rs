@@ -38,6 +38,14 @@ pub enum EnvError {
         /// Design-space height.
         space_height: usize,
     },
+    /// A design action naming no buildable material (valid: 0..=4).
+    #[error("design action {index} is {value}, not a material code 0..=4")]
+    UnknownMaterial {
+        /// Cell index in grid order.
+        index: usize,
+        /// The value given.
+        value: f64,
+    },
     /// A body that breaks EvoGym's validity rule.
     #[error(
         "invalid design: the voxels must form one 4-connected piece with at least one actuator"
