@@ -2,8 +2,8 @@
 //! writing the same schema (`shared/reference/evogym/README.md`, kind `env`).
 
 use crate::task::{EnvError, TaskEnv, TaskId};
-use preco_sim::replay::{case_actions, case_robot, round10, ReplayError};
-use serde_json::{json, Map, Value};
+use preco_sim::replay::{case_actions, case_header, case_robot, round10, ReplayError};
+use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use thiserror::Error;
 
@@ -73,27 +73,7 @@ pub fn replay_env(case: &Value, source: &str) -> Result<Value, EnvReplayError> {
     }
     let mut env = TaskEnv::new(task, robot.body, robot.connections).map_err(env_err)?;
     let n_act = env.n_actuators();
-    let mut out = Map::new();
-    for key in [
-        "schema_version",
-        "kind",
-        "case_id",
-        "env_id",
-        "evogym_commit",
-        "material_types",
-        "units",
-        "robot",
-        "action_schedule",
-    ] {
-        if let Some(v) = case.get(key) {
-            out.insert(key.into(), v.clone());
-        }
-    }
-    out.insert(
-        "substeps_per_step".into(),
-        json!(preco_sim::physics::SUBSTEPS_PER_STEP),
-    );
-    out.insert("substep_dt".into(), json!(preco_sim::physics::DT));
+    let mut out = case_header(case);
     out.insert("max_episode_steps".into(), json!(task.max_episode_steps()));
     out.insert("n_actuators".into(), json!(n_act));
     out.insert("obs_dim".into(), json!(env.observation_len()));

@@ -279,6 +279,33 @@ pub fn round10(v: f64) -> Value {
     json!(s.parse::<f64>().unwrap_or(v))
 }
 
+/// The descriptive fields every replayed case copies from its input (ids,
+/// robot, schedule, units), plus our substep count and length.
+pub fn case_header(case: &Value) -> Map<String, Value> {
+    let mut out = Map::new();
+    for key in [
+        "schema_version",
+        "kind",
+        "case_id",
+        "env_id",
+        "evogym_commit",
+        "material_types",
+        "units",
+        "robot",
+        "action_schedule",
+    ] {
+        if let Some(v) = case.get(key) {
+            out.insert(key.to_string(), v.clone());
+        }
+    }
+    out.insert(
+        "substeps_per_step".into(),
+        json!(crate::physics::SUBSTEPS_PER_STEP),
+    );
+    out.insert("substep_dt".into(), json!(crate::physics::DT));
+    out
+}
+
 /// SHA-256 of the robot's positions at every step, `[2][n]` row-major little-endian f64.
 pub fn positions_sha256(
     sim: &Simulator,
@@ -307,26 +334,7 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
     }
     let mut sim = case_simulator(case, source, world)?;
     let robot = sim.object_index("robot").expect("the robot was just added");
-    let mut out = Map::new();
-    for key in [
-        "schema_version",
-        "kind",
-        "case_id",
-        "env_id",
-        "evogym_commit",
-        "material_types",
-        "units",
-        "robot",
-    ] {
-        if let Some(v) = case.get(key) {
-            out.insert(key.to_string(), v.clone());
-        }
-    }
-    out.insert(
-        "substeps_per_step".into(),
-        json!(crate::physics::SUBSTEPS_PER_STEP),
-    );
-    out.insert("substep_dt".into(), json!(crate::physics::DT));
+    let mut out = case_header(case);
     let model = sim.shared_model();
     let robot_obj = &model.objects[robot];
     out.insert(
@@ -354,9 +362,6 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
             }
             out.insert("n_points_per_object".into(), Value::Object(per_object));
             out.insert("steps".into(), json!(steps));
-            if let Some(s) = case.get("action_schedule") {
-                out.insert("action_schedule".into(), s.clone());
-            }
             let mut actions = Vec::new();
             let mut unstable = Vec::new();
             for t in 0..steps {
