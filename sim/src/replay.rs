@@ -283,17 +283,7 @@ pub fn round10(v: f64) -> Value {
 /// robot, schedule, units), plus our substep count and length.
 pub fn case_header(case: &Value) -> Map<String, Value> {
     let mut out = Map::new();
-    for key in [
-        "schema_version",
-        "kind",
-        "case_id",
-        "env_id",
-        "evogym_commit",
-        "material_types",
-        "units",
-        "robot",
-        "action_schedule",
-    ] {
+    for key in METADATA {
         if let Some(v) = case.get(key) {
             out.insert(key.to_string(), v.clone());
         }
@@ -546,7 +536,8 @@ pub fn tolerance(kind: CaseKind, field: &str) -> f64 {
     }
 }
 
-/// Fields that describe the case rather than results, skipped by [`compare`].
+/// Fields that describe the case rather than results: copied by
+/// [`case_header`], skipped by [`compare`].
 const METADATA: [&str; 9] = [
     "schema_version",
     "kind",

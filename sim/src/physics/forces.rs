@@ -108,22 +108,33 @@ fn sum_terms<const A: usize, const B: usize>(
         .zip(fx.iter_mut())
         .zip(fy.iter_mut())
     {
-        let (mut gx, mut gy) = (0.0, 0.0);
-        // SAFETY: `Incidence::new` only stores indices up to E, and the force
-        // arrays have E + 1 entries.
-        unsafe {
-            for &k in ta {
-                gx -= *sx.get_unchecked(k as usize);
-                gy -= *sy.get_unchecked(k as usize);
-            }
-            for &k in tb {
-                gx += *sx.get_unchecked(k as usize);
-                gy += *sy.get_unchecked(k as usize);
-            }
-        }
+        let (gx, gy) = sum_point(ta, tb, sx, sy);
         *gx_out = gx;
         *gy_out = gy;
     }
+}
+
+/// One point's sum: from +0.0, subtract its a-end forces, then add its b-end forces.
+#[inline(always)]
+fn sum_point(a_terms: &[u32], b_terms: &[u32], sx: &[f64], sy: &[f64]) -> (f64, f64) {
+    debug_assert!(a_terms
+        .iter()
+        .chain(b_terms)
+        .all(|&k| (k as usize) < sx.len().min(sy.len())));
+    let (mut gx, mut gy) = (0.0, 0.0);
+    // SAFETY: `Incidence::new` only stores indices up to E, and the force
+    // arrays have E + 1 entries.
+    unsafe {
+        for &k in a_terms {
+            gx -= *sx.get_unchecked(k as usize);
+            gy -= *sy.get_unchecked(k as usize);
+        }
+        for &k in b_terms {
+            gx += *sx.get_unchecked(k as usize);
+            gy += *sy.get_unchecked(k as usize);
+        }
+    }
+    (gx, gy)
 }
 
 /// [`sum_terms`] for any numbers of terms.
@@ -137,17 +148,9 @@ fn sum_terms_any(
 ) {
     let (da, db) = (inc.a_degree, inc.b_degree);
     for p in r {
-        let (mut gx, mut gy) = (0.0, 0.0);
-        for &k in &inc.a_terms[p * da..(p + 1) * da] {
-            gx -= sx[k as usize];
-            gy -= sy[k as usize];
-        }
-        for &k in &inc.b_terms[p * db..(p + 1) * db] {
-            gx += sx[k as usize];
-            gy += sy[k as usize];
-        }
-        fx[p] = gx;
-        fy[p] = gy;
+        let ta = &inc.a_terms[p * da..(p + 1) * da];
+        let tb = &inc.b_terms[p * db..(p + 1) * db];
+        (fx[p], fy[p]) = sum_point(ta, tb, sx, sy);
     }
 }
 
