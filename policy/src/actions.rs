@@ -1,0 +1,160 @@
+//! Acting (sampling or deterministic) and re-evaluating stored actions.
+
+use crate::config::N_MATERIALS;
+use crate::dist;
+use crate::input::{ObsBatch, PolicyInput};
+use crate::model::Policy;
+use crate::PolicyError;
+use candle_core::{Tensor, D};
+use rand::Rng;
+
+/// How [`Policy::act`] picks actions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActMode {
+    /// Sample materials and Gaussian control actions (training).
+    Sample,
+    /// Argmax materials and mean control actions (evaluation).
+    Deterministic,
+}
+
+/// Actions for a batch of observations, in the batch's row order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Acted {
+    /// Per row N values: material codes (design rows) or the unclipped
+    /// control samples (control rows).
+    pub actions: Vec<Vec<f32>>,
+    /// Per row the log-probability of its action.
+    pub log_probs: Vec<f32>,
+    /// Per row the critic's state value.
+    pub values: Vec<f32>,
+}
+
+/// Log-probabilities, entropies and values of stored actions, with the graph
+/// recorded for the PPO loss; rows in [`PolicyInput`] order.
+#[derive(Debug)]
+pub struct Evaluation {
+    /// `[B]` log-probabilities.
+    pub log_probs: Tensor,
+    /// `[B]` entropies (categorical summed over cells for design rows;
+    /// Gaussian summed over actuators, a constant, for control rows).
+    pub entropy: Tensor,
+    /// `[B]` state values.
+    pub values: Tensor,
+}
+
+impl Policy {
+    /// Chooses actions for every row of `batch`.
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        batch: &ObsBatch,
+        mode: ActMode,
+        rng: &mut R,
+    ) -> Result<Acted, PolicyError> {
+        let n = self.config().n_cells;
+        let std = f64::from(self.config().action_std);
+        let input = PolicyInput::new(batch, None, self.device())?;
+        let out = self.forward_detached(&input)?;
+        let logits = out.design_logits.flatten_all()?.to_vec1::<f32>()?;
+        let means = out.control_mean.flatten_all()?.to_vec1::<f32>()?;
+        let values = out.values.to_vec1::<f32>()?;
+        let rows = batch.len();
+        let mut acted = Acted {
+            actions: vec![Vec::new(); rows],
+            log_probs: vec![0.0; rows],
+            values: vec![0.0; rows],
+        };
+        for (j, &row) in input.order.iter().enumerate() {
+            acted.values[row] = values[j];
+            let mut action = Vec::with_capacity(n);
+            let mut logp = 0.0f64;
+            if j < input.n_design {
+                for cell in 0..n {
+                    let l = &logits[(j * n + cell) * N_MATERIALS..][..N_MATERIALS];
+                    let m = match mode {
+                        ActMode::Sample => dist::sample_categorical(l, rng),
+                        ActMode::Deterministic => dist::argmax(l),
+                    };
+                    logp += dist::log_softmax(l)[m];
+                    action.push(m as f32);
+                }
+            } else {
+                let jc = j - input.n_design;
+                let act_mask = batch.row(row).act_mask;
+                for cell in 0..n {
+                    let mu = f64::from(means[jc * n + cell]);
+                    let a = match mode {
+                        ActMode::Sample => mu + std * dist::standard_normal(rng),
+                        ActMode::Deterministic => mu,
+                    };
+                    let a = a as f32;
+                    if act_mask[cell] == 0 {
+                        logp += dist::gaussian_log_prob(f64::from(a), mu, std);
+                    }
+                    action.push(a);
+                }
+            }
+            acted.actions[row] = action;
+            acted.log_probs[row] = logp as f32;
+        }
+        Ok(acted)
+    }
+
+    /// Log-probabilities, entropies and values of `actions` (N per row, rows
+    /// in `input` order) with the graph recorded.
+    pub fn evaluate(
+        &self,
+        input: &PolicyInput,
+        actions: &[f32],
+    ) -> Result<Evaluation, PolicyError> {
+        let n = self.config().n_cells;
+        let (nd, nc) = (input.n_design, input.n_control());
+        if actions.len() != input.len() * n {
+            return Err(PolicyError::Input {
+                field: "actions",
+                expected: input.len() * n,
+                got: actions.len(),
+            });
+        }
+        let dev = self.device();
+        let out = self.forward(input)?;
+        let mut parts_lp = Vec::new();
+        let mut parts_ent = Vec::new();
+        if nd > 0 {
+            let mut onehot = vec![0.0f32; nd * n * N_MATERIALS];
+            for (i, &a) in actions[..nd * n].iter().enumerate() {
+                let m = a as usize;
+                if a < 0.0 || m >= N_MATERIALS || a.fract() != 0.0 {
+                    return Err(PolicyError::Input {
+                        field: "design action (material code 0..=4)",
+                        expected: N_MATERIALS,
+                        got: m,
+                    });
+                }
+                onehot[i * N_MATERIALS + m] = 1.0;
+            }
+            let onehot = Tensor::from_vec(onehot, (nd, n, N_MATERIALS), dev)?;
+            let ls = candle_nn::ops::log_softmax(&out.design_logits, D::Minus1)?;
+            parts_lp.push((&ls * &onehot)?.sum((1, 2))?);
+            parts_ent.push((ls.exp()? * &ls)?.sum((1, 2))?.neg()?);
+        }
+        if nc > 0 {
+            let std = f64::from(self.config().action_std);
+            let a = Tensor::from_slice(&actions[nd * n..], (nc, n), dev)?;
+            let z = ((a - &out.control_mean)? / std)?;
+            let per_cell = ((z.sqr()? * -0.5)? - (std.ln() + 0.918_938_533_204_672_7))?;
+            parts_lp.push((per_cell * &input.actuators)?.sum(1)?);
+            let h = dist::gaussian_entropy(std);
+            let ent: Vec<f32> = input
+                .n_actuators
+                .iter()
+                .map(|&k| (h * k as f64) as f32)
+                .collect();
+            parts_ent.push(Tensor::from_vec(ent, nc, dev)?);
+        }
+        Ok(Evaluation {
+            log_probs: Tensor::cat(&parts_lp, 0)?,
+            entropy: Tensor::cat(&parts_ent, 0)?,
+            values: out.values,
+        })
+    }
+}

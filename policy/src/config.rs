@@ -1,0 +1,111 @@
+//! Network sizes and variants (PreCo paper Table 2; `modular-codesign.md` §2).
+
+use serde::{Deserialize, Serialize};
+
+/// Materials a design head chooses from (EMPTY, RIGID, SOFT, H_ACT, V_ACT).
+pub const N_MATERIALS: usize = 5;
+/// Width of the per-voxel control token (4 corner x, 4 corner y, material).
+pub const MODULAR_DIM: usize = 9;
+/// Width of a one-hot 3×3 design neighbourhood (9 neighbours × 5 materials).
+pub const DESIGN_DIM: usize = 45;
+
+/// How design and control share parameters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// PreCo: one encoder shared by the design and the control head.
+    #[default]
+    Shared,
+    /// PreCo-Sep: separate design and control networks (one critic).
+    Separate,
+}
+
+/// Everything that fixes the shapes and behaviour of a policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Shared or separate design/control networks.
+    pub variant: Variant,
+    /// Design-space cells N (sequence length), 25 for 5×5.
+    pub n_cells: usize,
+    /// Token width: design neighbourhood (45) plus control token (9).
+    pub token_dim: usize,
+    /// Task-observation width after zero padding (the largest task's).
+    pub other_dim: usize,
+    /// Transformer encoder layers.
+    pub layers: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Embedding width d.
+    pub d_model: usize,
+    /// Feed-forward width.
+    pub d_ff: usize,
+    /// Hidden width of the per-token decoders.
+    pub decoder_hidden: usize,
+    /// Constant standard deviation of the control Gaussian.
+    pub action_std: f32,
+    /// Keep ModularEvoGym's ReLU after the critic's output (values ≥ 0).
+    /// Off by default: normalised returns can be negative (decisions D13).
+    pub critic_output_relu: bool,
+}
+
+impl PolicyConfig {
+    /// The PreCo paper's sizes (3 layers, 1 head, d = 128, feed-forward 256).
+    pub fn paper(n_cells: usize, other_dim: usize) -> PolicyConfig {
+        PolicyConfig {
+            variant: Variant::Shared,
+            n_cells,
+            token_dim: DESIGN_DIM + MODULAR_DIM,
+            other_dim,
+            layers: 3,
+            heads: 1,
+            d_model: 128,
+            d_ff: 256,
+            decoder_hidden: 64,
+            action_std: 0.2,
+            critic_output_relu: false,
+        }
+    }
+
+    /// ModularEvoGym's default controller size (1 layer, d = 64, ff 128).
+    pub fn reference_small(n_cells: usize, other_dim: usize) -> PolicyConfig {
+        PolicyConfig {
+            layers: 1,
+            d_model: 64,
+            d_ff: 128,
+            ..PolicyConfig::paper(n_cells, other_dim)
+        }
+    }
+
+    /// Checks the sizes are usable.
+    pub fn validate(&self) -> Result<(), crate::PolicyError> {
+        let bad = |field: &str, value: String| {
+            Err(crate::PolicyError::Config {
+                field: field.into(),
+                value,
+            })
+        };
+        if self.n_cells == 0 {
+            return bad("n_cells", self.n_cells.to_string());
+        }
+        if self.token_dim < MODULAR_DIM {
+            return bad("token_dim", self.token_dim.to_string());
+        }
+        if self.layers == 0 {
+            return bad("layers", self.layers.to_string());
+        }
+        if self.heads == 0 || self.d_model % self.heads != 0 {
+            return bad(
+                "heads",
+                format!("{} (d_model {})", self.heads, self.d_model),
+            );
+        }
+        if self.d_ff == 0 || self.decoder_hidden == 0 {
+            return bad("d_ff", self.d_ff.to_string());
+        }
+        if !(self.action_std.is_finite() && self.action_std > 0.0) {
+            return bad("action_std", self.action_std.to_string());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,543 @@
+//! The transformer actor-critic: parameters, initialisation, forward pass.
+//!
+//! Modules are plain descriptors holding indices into one ordered parameter
+//! list, so the same forward code runs on trainable variables (PPO update) or
+//! on detached copies (rollouts), and the optimiser and checkpoints see one
+//! flat, named list.
+
+use crate::config::{PolicyConfig, Variant, N_MATERIALS};
+use crate::input::PolicyInput;
+use crate::PolicyError;
+use candle_core::{DType, Device, Tensor, Var, D};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// LayerNorm epsilon (PyTorch's default).
+const LN_EPS: f64 = 1e-5;
+
+#[derive(Clone, Copy, Debug)]
+struct Linear {
+    w: usize,
+    b: usize,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Norm {
+    g: usize,
+    b: usize,
+}
+
+#[derive(Clone, Debug)]
+struct EncoderLayer {
+    ln1: Norm,
+    in_proj: Linear,
+    out_proj: Linear,
+    ln2: Norm,
+    ff1: Linear,
+    ff2: Linear,
+}
+
+#[derive(Clone, Debug)]
+struct Encoder {
+    input: Linear,
+    position: usize,
+    layers: Vec<EncoderLayer>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Head {
+    hidden: Linear,
+    out: Linear,
+}
+
+#[derive(Clone, Debug)]
+struct Layout {
+    /// Shared encoder (PreCo) or the design encoder (PreCo-Sep).
+    actor: Encoder,
+    /// PreCo-Sep only: the control encoder.
+    control: Option<Encoder>,
+    design_head: Head,
+    control_head: Head,
+    critic: Encoder,
+    value_head: Head,
+}
+
+/// One named parameter's initial values.
+struct InitParam {
+    name: String,
+    shape: Vec<usize>,
+    values: Vec<f32>,
+}
+
+/// Builds parameters in a fixed order from one seeded generator, following
+/// PyTorch's default initialisers where ModularEvoGym relies on them.
+struct Initializer {
+    rng: StdRng,
+    params: Vec<InitParam>,
+}
+
+impl Initializer {
+    fn push(&mut self, name: String, shape: Vec<usize>, values: Vec<f32>) -> usize {
+        self.params.push(InitParam {
+            name,
+            shape,
+            values,
+        });
+        self.params.len() - 1
+    }
+
+    fn uniform(&mut self, name: String, shape: Vec<usize>, bound: f64) -> usize {
+        let n = shape.iter().product();
+        let values = (0..n)
+            .map(|_| self.rng.gen_range(-bound..=bound) as f32)
+            .collect();
+        self.push(name, shape, values)
+    }
+
+    fn constant(&mut self, name: String, shape: Vec<usize>, value: f32) -> usize {
+        let n = shape.iter().product();
+        self.push(name, shape, vec![value; n])
+    }
+
+    fn normal(&mut self, name: String, shape: Vec<usize>) -> usize {
+        let n = shape.iter().product();
+        let values = (0..n)
+            .map(|_| crate::dist::standard_normal(&mut self.rng) as f32)
+            .collect();
+        self.push(name, shape, values)
+    }
+
+    /// `nn.Linear` default: weight and bias U(±1/√fan_in); `weight_bound`
+    /// overrides the weight's bound and `bias` sets a constant bias.
+    fn linear(
+        &mut self,
+        name: &str,
+        fan_in: usize,
+        fan_out: usize,
+        weight_bound: Option<f64>,
+        bias: Option<f32>,
+    ) -> Linear {
+        let default = 1.0 / (fan_in as f64).sqrt();
+        let w = self.uniform(
+            format!("{name}.weight"),
+            vec![fan_out, fan_in],
+            weight_bound.unwrap_or(default),
+        );
+        let b = match bias {
+            Some(v) => self.constant(format!("{name}.bias"), vec![fan_out], v),
+            None => self.uniform(format!("{name}.bias"), vec![fan_out], default),
+        };
+        Linear { w, b }
+    }
+
+    fn norm(&mut self, name: &str, d: usize) -> Norm {
+        Norm {
+            g: self.constant(format!("{name}.weight"), vec![d], 1.0),
+            b: self.constant(format!("{name}.bias"), vec![d], 0.0),
+        }
+    }
+
+    /// One pre-LN encoder layer: `nn.MultiheadAttention` (xavier-uniform
+    /// packed input projection, zero biases) and the feed-forward block.
+    fn layer(&mut self, name: &str, d: usize, ff: usize) -> EncoderLayer {
+        let ln1 = self.norm(&format!("{name}.norm1"), d);
+        let xavier = (6.0 / (d + 3 * d) as f64).sqrt();
+        let in_proj = Linear {
+            w: self.uniform(
+                format!("{name}.attn.in_proj.weight"),
+                vec![3 * d, d],
+                xavier,
+            ),
+            b: self.constant(format!("{name}.attn.in_proj.bias"), vec![3 * d], 0.0),
+        };
+        let out_proj = self.linear(&format!("{name}.attn.out_proj"), d, d, None, Some(0.0));
+        let ln2 = self.norm(&format!("{name}.norm2"), d);
+        let ff1 = self.linear(&format!("{name}.ff1"), d, ff, None, None);
+        let ff2 = self.linear(&format!("{name}.ff2"), ff, d, None, None);
+        EncoderLayer {
+            ln1,
+            in_proj,
+            out_proj,
+            ln2,
+            ff1,
+            ff2,
+        }
+    }
+
+    /// Copies the values of `src`'s parameters under a new prefix (the
+    /// reference deep-copies one initialised layer L times).
+    fn copy_layer(&mut self, src: &EncoderLayer, from: &str, to: &str) -> EncoderLayer {
+        let mut copy = |i: usize| {
+            let p = &self.params[i];
+            let (name, shape, values) = (
+                p.name.replacen(from, to, 1),
+                p.shape.clone(),
+                p.values.clone(),
+            );
+            self.push(name, shape, values)
+        };
+        EncoderLayer {
+            ln1: Norm {
+                g: copy(src.ln1.g),
+                b: copy(src.ln1.b),
+            },
+            in_proj: Linear {
+                w: copy(src.in_proj.w),
+                b: copy(src.in_proj.b),
+            },
+            out_proj: Linear {
+                w: copy(src.out_proj.w),
+                b: copy(src.out_proj.b),
+            },
+            ln2: Norm {
+                g: copy(src.ln2.g),
+                b: copy(src.ln2.b),
+            },
+            ff1: Linear {
+                w: copy(src.ff1.w),
+                b: copy(src.ff1.b),
+            },
+            ff2: Linear {
+                w: copy(src.ff2.w),
+                b: copy(src.ff2.b),
+            },
+        }
+    }
+
+    fn encoder(&mut self, name: &str, c: &PolicyConfig) -> Encoder {
+        let input = self.linear(
+            &format!("{name}.embed"),
+            c.token_dim,
+            c.d_model,
+            Some(0.1),
+            None,
+        );
+        let position = self.normal(format!("{name}.position"), vec![c.n_cells, c.d_model]);
+        let first = self.layer(&format!("{name}.layer0"), c.d_model, c.d_ff);
+        let mut layers = vec![first.clone()];
+        for l in 1..c.layers {
+            let copy = self.copy_layer(
+                &first,
+                &format!("{name}.layer0"),
+                &format!("{name}.layer{l}"),
+            );
+            layers.push(copy);
+        }
+        Encoder {
+            input,
+            position,
+            layers,
+        }
+    }
+
+    /// Decoder `Linear(d+k+F → h) → act → Linear(h → out)`, the last layer
+    /// U(±0.1) with zero bias.
+    fn head(&mut self, name: &str, c: &PolicyConfig, out: usize) -> Head {
+        let fan_in = c.d_model + c.other_dim + c.token_dim;
+        Head {
+            hidden: self.linear(
+                &format!("{name}.hidden"),
+                fan_in,
+                c.decoder_hidden,
+                None,
+                None,
+            ),
+            out: self.linear(
+                &format!("{name}.out"),
+                c.decoder_hidden,
+                out,
+                Some(0.1),
+                Some(0.0),
+            ),
+        }
+    }
+}
+
+/// What one forward pass produced, rows in [`PolicyInput`] order.
+#[derive(Debug)]
+pub struct PolicyOutput {
+    /// Design logits `[n_design, N, 5]`.
+    pub design_logits: Tensor,
+    /// Control means `[n_control, N]`, in [−1, 1].
+    pub control_mean: Tensor,
+    /// State values `[B]` (masked mean of the per-cell values).
+    pub values: Tensor,
+}
+
+/// The actor-critic network with its parameters.
+#[derive(Debug)]
+pub struct Policy {
+    config: PolicyConfig,
+    layout: Layout,
+    names: Vec<String>,
+    vars: Vec<Var>,
+    device: Device,
+}
+
+impl Policy {
+    /// A freshly initialised policy; the same seed gives the same weights.
+    pub fn new(config: PolicyConfig, seed: u64, device: &Device) -> Result<Policy, PolicyError> {
+        config.validate()?;
+        let mut init = Initializer {
+            rng: StdRng::seed_from_u64(seed),
+            params: Vec::new(),
+        };
+        let actor = init.encoder(
+            match config.variant {
+                Variant::Shared => "actor",
+                Variant::Separate => "design",
+            },
+            &config,
+        );
+        let control = match config.variant {
+            Variant::Shared => None,
+            Variant::Separate => Some(init.encoder("control", &config)),
+        };
+        let design_head = init.head("design_head", &config, N_MATERIALS);
+        let control_head = init.head("control_head", &config, 1);
+        let critic = init.encoder("critic", &config);
+        let value_head = init.head("value_head", &config, 1);
+        let layout = Layout {
+            actor,
+            control,
+            design_head,
+            control_head,
+            critic,
+            value_head,
+        };
+        let mut names = Vec::with_capacity(init.params.len());
+        let mut vars = Vec::with_capacity(init.params.len());
+        for p in init.params {
+            let t = Tensor::from_vec(p.values, p.shape, device)?;
+            vars.push(Var::from_tensor(&t)?);
+            names.push(p.name);
+        }
+        Ok(Policy {
+            config,
+            layout,
+            names,
+            vars,
+            device: device.clone(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// The device the parameters live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Parameter names, in the fixed order of [`Policy::vars`].
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// The trainable parameters.
+    pub fn vars(&self) -> &[Var] {
+        &self.vars
+    }
+
+    /// Total number of trainable values.
+    pub fn n_params(&self) -> usize {
+        self.vars.iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Parameter values as flat f32 vectors (for checkpoints and broadcasts).
+    pub fn values(&self) -> Result<Vec<Vec<f32>>, PolicyError> {
+        self.vars
+            .iter()
+            .map(|v| Ok(v.as_tensor().flatten_all()?.to_vec1::<f32>()?))
+            .collect()
+    }
+
+    /// Replaces every parameter's values (same order and lengths as
+    /// [`Policy::values`]).
+    pub fn set_values(&self, values: &[Vec<f32>]) -> Result<(), PolicyError> {
+        if values.len() != self.vars.len() {
+            return Err(PolicyError::Input {
+                field: "parameters",
+                expected: self.vars.len(),
+                got: values.len(),
+            });
+        }
+        for (v, new) in self.vars.iter().zip(values) {
+            if new.len() != v.elem_count() {
+                return Err(PolicyError::Input {
+                    field: "parameter values",
+                    expected: v.elem_count(),
+                    got: new.len(),
+                });
+            }
+            v.set(&Tensor::from_slice(new, v.shape(), &self.device)?)?;
+        }
+        Ok(())
+    }
+
+    /// Shapes of the parameters, in order.
+    pub fn shapes(&self) -> Vec<Vec<usize>> {
+        self.vars.iter().map(|v| v.dims().to_vec()).collect()
+    }
+
+    /// Forward pass that records the graph (for the PPO update).
+    pub fn forward(&self, input: &PolicyInput) -> Result<PolicyOutput, PolicyError> {
+        let p: Vec<Tensor> = self.vars.iter().map(|v| v.as_tensor().clone()).collect();
+        self.forward_with(&p, input)
+    }
+
+    /// Forward pass without gradient tracking (for acting).
+    pub fn forward_detached(&self, input: &PolicyInput) -> Result<PolicyOutput, PolicyError> {
+        let p: Vec<Tensor> = self.vars.iter().map(|v| v.as_detached_tensor()).collect();
+        self.forward_with(&p, input)
+    }
+
+    fn forward_with(&self, p: &[Tensor], x: &PolicyInput) -> Result<PolicyOutput, PolicyError> {
+        let c = &self.config;
+        let l = &self.layout;
+        let (nd, nc) = (x.n_design, x.n_control());
+        let (b, n) = (x.len(), c.n_cells);
+
+        // Critic on every row.
+        let critic = encode(p, &l.critic, c, &x.tokens, &x.key_bias)?;
+        let v = head(p, &l.value_head, &critic, &x.other, &x.tokens, Act::Relu)?;
+        let mut v = v.reshape((b, n))?;
+        if c.critic_output_relu {
+            v = v.relu()?;
+        }
+        let values = ((v * &x.keep)?.sum(1)? / x.keep.sum(1)?)?;
+
+        // Actor: the shared encoder once for all rows (PreCo), or one encoder
+        // per kind of row (PreCo-Sep).
+        let (design_enc, control_enc) = match &l.control {
+            None => {
+                let e = encode(p, &l.actor, c, &x.tokens, &x.key_bias)?;
+                (e.narrow(0, 0, nd)?, e.narrow(0, nd, nc)?)
+            }
+            Some(control) => {
+                // Each encoder sees only its own rows (none is fine).
+                let part = |enc: &Encoder, start: usize, len: usize| {
+                    if len == 0 {
+                        return Tensor::zeros((0, n, c.d_model), DType::F32, &self.device);
+                    }
+                    let t = x.tokens.narrow(0, start, len)?;
+                    let bias = x.key_bias.narrow(0, start, len)?;
+                    encode(p, enc, c, &t, &bias)
+                };
+                (part(&l.actor, 0, nd)?, part(control, nd, nc)?)
+            }
+        };
+        let design_logits = if nd > 0 {
+            head(
+                p,
+                &l.design_head,
+                &design_enc,
+                &x.other.narrow(0, 0, nd)?,
+                &x.tokens.narrow(0, 0, nd)?,
+                Act::Tanh,
+            )?
+            .reshape((nd, n, N_MATERIALS))?
+        } else {
+            Tensor::zeros((0, n, N_MATERIALS), DType::F32, &self.device)?
+        };
+        let control_mean = if nc > 0 {
+            head(
+                p,
+                &l.control_head,
+                &control_enc,
+                &x.other.narrow(0, nd, nc)?,
+                &x.tokens.narrow(0, nd, nc)?,
+                Act::Tanh,
+            )?
+            .tanh()?
+            .reshape((nc, n))?
+        } else {
+            Tensor::zeros((0, n), DType::F32, &self.device)?
+        };
+        Ok(PolicyOutput {
+            design_logits,
+            control_mean,
+            values,
+        })
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Act {
+    Tanh,
+    Relu,
+}
+
+fn linear(p: &[Tensor], l: Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+    x.matmul(&p[l.w].t()?)?.broadcast_add(&p[l.b])
+}
+
+fn layer_norm(p: &[Tensor], nrm: Norm, x: &Tensor) -> candle_core::Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = xc.broadcast_div(&(var + LN_EPS)?.sqrt()?)?;
+    y.broadcast_mul(&p[nrm.g])?.broadcast_add(&p[nrm.b])
+}
+
+/// Token embedding, position embedding and the pre-LN layers: `[B, N, d]`.
+fn encode(
+    p: &[Tensor],
+    e: &Encoder,
+    c: &PolicyConfig,
+    tokens: &Tensor,
+    key_bias: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let (b, n, f) = tokens.dims3()?;
+    let d = c.d_model;
+    let h = c.heads;
+    let dh = d / h;
+    let x = linear(p, e.input, &tokens.reshape((b * n, f))?)?;
+    let x = (x * (d as f64).sqrt())?.reshape((b, n, d))?;
+    let mut x = x.broadcast_add(&p[e.position])?;
+    let scale = 1.0 / (dh as f64).sqrt();
+    for layer in &e.layers {
+        let hdn = layer_norm(p, layer.ln1, &x)?.reshape((b * n, d))?;
+        let qkv = linear(p, layer.in_proj, &hdn)?;
+        let split = |i: usize| -> candle_core::Result<Tensor> {
+            qkv.narrow(1, i * d, d)?
+                .reshape((b, n, h, dh))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let scores = (q.matmul(&k.t()?)? * scale)?.broadcast_add(key_bias)?;
+        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let o = attn.matmul(&v)?.transpose(1, 2)?.reshape((b * n, d))?;
+        let o = linear(p, layer.out_proj, &o)?.reshape((b, n, d))?;
+        x = (x + o)?;
+        let hdn = layer_norm(p, layer.ln2, &x)?.reshape((b * n, d))?;
+        let ff = linear(p, layer.ff2, &linear(p, layer.ff1, &hdn)?.relu()?)?;
+        x = (x + ff.reshape((b, n, d))?)?;
+    }
+    Ok(x)
+}
+
+/// Per-token decoder on `[encoder out, task vector, raw token]`: `[B·N, out]`.
+fn head(
+    p: &[Tensor],
+    hd: &Head,
+    enc: &Tensor,
+    other: &Tensor,
+    tokens: &Tensor,
+    act: Act,
+) -> candle_core::Result<Tensor> {
+    let (b, n, d) = enc.dims3()?;
+    let k = other.dim(1)?;
+    let f = tokens.dim(2)?;
+    let g = other.unsqueeze(1)?.broadcast_as((b, n, k))?;
+    let z = Tensor::cat(&[enc, &g, tokens], 2)?.reshape((b * n, d + k + f))?;
+    let hdn = linear(p, hd.hidden, &z)?;
+    let hdn = match act {
+        Act::Tanh => hdn.tanh()?,
+        Act::Relu => hdn.relu()?,
+    };
+    linear(p, hd.out, &hdn)
+}

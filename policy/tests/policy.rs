@@ -1,0 +1,271 @@
+//! Policy network: shapes, masking, distributions, determinism, weights files.
+
+use candle_core::Device;
+use preco_policy::config::{DESIGN_DIM, MODULAR_DIM};
+use preco_policy::{dist, ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+fn tiny(variant: Variant) -> PolicyConfig {
+    PolicyConfig {
+        variant,
+        layers: 2,
+        d_model: 16,
+        d_ff: 24,
+        decoder_hidden: 8,
+        heads: 2,
+        ..PolicyConfig::paper(9, 3)
+    }
+}
+
+/// A random control row: 3×3 body with `empty` cells padded.
+fn control_row(
+    rng: &mut StdRng,
+    c: &PolicyConfig,
+    empty: &[usize],
+) -> (Vec<f32>, Vec<f32>, Vec<u8>, Vec<u8>) {
+    let n = c.n_cells;
+    let tokens: Vec<f32> = (0..n * c.token_dim)
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
+    let other: Vec<f32> = (0..c.other_dim).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let pad: Vec<u8> = (0..n).map(|i| u8::from(empty.contains(&i))).collect();
+    let act: Vec<u8> = (0..n)
+        .map(|i| u8::from(empty.contains(&i) || i % 2 == 1))
+        .collect();
+    (tokens, other, pad, act)
+}
+
+fn batch_of(c: &PolicyConfig, rows: &[(bool, Vec<f32>, Vec<f32>, Vec<u8>, Vec<u8>)]) -> ObsBatch {
+    let mut b = ObsBatch::new(c);
+    for (design, t, o, p, a) in rows {
+        b.push(ObsRow {
+            design: *design,
+            tokens: t,
+            other: o,
+            pad: p,
+            act_mask: a,
+        })
+        .unwrap();
+    }
+    b
+}
+
+#[test]
+fn critic_matches_reference_parameter_count() {
+    // ModularEvoGym's TransformerModel at d = 64, 1 layer, F = 9, N = 25,
+    // k = 2 has 40,641 parameters (modular-codesign.md §2.2). Our critic is
+    // that network; the actor adds the design head.
+    let c = PolicyConfig {
+        token_dim: MODULAR_DIM,
+        ..PolicyConfig::reference_small(25, 2)
+    };
+    let p = Policy::new(c, 0, &Device::Cpu).unwrap();
+    let critic: usize = p
+        .names()
+        .iter()
+        .zip(p.vars())
+        .filter(|(n, _)| n.starts_with("critic") || n.starts_with("value_head"))
+        .map(|(_, v)| v.elem_count())
+        .sum();
+    assert_eq!(critic, 40_641);
+    let control: usize = p
+        .names()
+        .iter()
+        .zip(p.vars())
+        .filter(|(n, _)| n.starts_with("actor") || n.starts_with("control_head"))
+        .map(|(_, v)| v.elem_count())
+        .sum();
+    assert_eq!(control, 40_641);
+    // The paper's network with PreCo tokens.
+    let paper = Policy::new(PolicyConfig::paper(25, 14), 0, &Device::Cpu).unwrap();
+    assert_eq!(paper.config().token_dim, DESIGN_DIM + MODULAR_DIM);
+    assert!(paper.n_params() > 800_000, "{}", paper.n_params());
+}
+
+#[test]
+fn same_seed_same_weights_and_layers_start_identical() {
+    let c = tiny(Variant::Shared);
+    let a = Policy::new(c.clone(), 3, &Device::Cpu).unwrap();
+    let b = Policy::new(c.clone(), 3, &Device::Cpu).unwrap();
+    let d = Policy::new(c, 4, &Device::Cpu).unwrap();
+    assert_eq!(a.values().unwrap(), b.values().unwrap());
+    assert_ne!(a.values().unwrap(), d.values().unwrap());
+    let vals = a.values().unwrap();
+    let get = |name: &str| &vals[a.names().iter().position(|n| n == name).unwrap()];
+    assert_eq!(
+        get("actor.layer0.ff1.weight"),
+        get("actor.layer1.ff1.weight")
+    );
+}
+
+#[test]
+fn masked_tokens_change_no_output() {
+    for variant in [Variant::Shared, Variant::Separate] {
+        let c = tiny(variant);
+        let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
+        let mut rng = StdRng::seed_from_u64(2);
+        let empty = [0usize, 4, 8];
+        let (t, o, p, a) = control_row(&mut rng, &c, &empty);
+        let mut t2 = t.clone();
+        for &cell in &empty {
+            for x in &mut t2[cell * c.token_dim..(cell + 1) * c.token_dim] {
+                *x = rng.gen_range(-5.0..5.0);
+            }
+        }
+        let b1 = batch_of(&c, &[(false, t, o.clone(), p.clone(), a.clone())]);
+        let b2 = batch_of(&c, &[(false, t2, o, p, a.clone())]);
+        let dev = Device::Cpu;
+        let o1 = policy
+            .forward_detached(&PolicyInput::new(&b1, None, &dev).unwrap())
+            .unwrap();
+        let o2 = policy
+            .forward_detached(&PolicyInput::new(&b2, None, &dev).unwrap())
+            .unwrap();
+        assert_eq!(
+            o1.values.to_vec1::<f32>().unwrap(),
+            o2.values.to_vec1::<f32>().unwrap(),
+            "{variant:?}"
+        );
+        let m1 = o1
+            .control_mean
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let m2 = o2
+            .control_mean
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for cell in 0..c.n_cells {
+            if !empty.contains(&cell) {
+                assert_eq!(m1[cell], m2[cell], "{variant:?} cell {cell}");
+            }
+        }
+        // And the action log-probability (actuators only) is unchanged.
+        let mut r1 = StdRng::seed_from_u64(9);
+        let mut r2 = StdRng::seed_from_u64(9);
+        let a1 = policy.act(&b1, ActMode::Sample, &mut r1).unwrap();
+        let a2 = policy.act(&b2, ActMode::Sample, &mut r2).unwrap();
+        assert_eq!(a1.log_probs, a2.log_probs);
+        assert_eq!(a1.values, a2.values);
+        // Unmasked tokens do change outputs (the test can fail).
+        let (t3, o3, p3, a3) = control_row(&mut rng, &c, &empty);
+        let b3 = batch_of(&c, &[(false, t3, o3, p3, a3)]);
+        let o3 = policy
+            .forward_detached(&PolicyInput::new(&b3, None, &dev).unwrap())
+            .unwrap();
+        assert_ne!(
+            o1.values.to_vec1::<f32>().unwrap(),
+            o3.values.to_vec1::<f32>().unwrap()
+        );
+    }
+}
+
+#[test]
+fn log_probs_and_entropies_match_closed_forms() {
+    for variant in [Variant::Shared, Variant::Separate] {
+        let c = tiny(variant);
+        let policy = Policy::new(c.clone(), 5, &Device::Cpu).unwrap();
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut rows = Vec::new();
+        for i in 0..6 {
+            let (t, o, p, a) = control_row(&mut rng, &c, &[i % 3, 7]);
+            rows.push((i % 3 == 0, t, o, p, a));
+        }
+        let batch = batch_of(&c, &rows);
+        let acted = policy.act(&batch, ActMode::Sample, &mut rng).unwrap();
+        let input = PolicyInput::new(&batch, None, policy.device()).unwrap();
+        let out = policy.forward_detached(&input).unwrap();
+        let actions: Vec<f32> = input
+            .order
+            .iter()
+            .flat_map(|&r| acted.actions[r].clone())
+            .collect();
+        let ev = policy.evaluate(&input, &actions).unwrap();
+        let lp = ev.log_probs.to_vec1::<f32>().unwrap();
+        let ent = ev.entropy.to_vec1::<f32>().unwrap();
+        let logits = out
+            .design_logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let means = out
+            .control_mean
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let n = c.n_cells;
+        let std = f64::from(c.action_std);
+        for (j, &row) in input.order.iter().enumerate() {
+            let act = &acted.actions[row];
+            let (mut want_lp, mut want_ent) = (0.0, 0.0);
+            if j < input.n_design {
+                for cell in 0..n {
+                    let l = &logits[(j * n + cell) * 5..][..5];
+                    want_lp += dist::log_softmax(l)[act[cell] as usize];
+                    want_ent += dist::categorical_entropy(l);
+                }
+            } else {
+                let jc = j - input.n_design;
+                for cell in 0..n {
+                    if batch.row(row).act_mask[cell] == 0 {
+                        let mu = f64::from(means[jc * n + cell]);
+                        want_lp += dist::gaussian_log_prob(f64::from(act[cell]), mu, std);
+                        want_ent += dist::gaussian_entropy(std);
+                    }
+                }
+            }
+            // f32 network arithmetic against f64 closed forms.
+            assert!(
+                (f64::from(lp[j]) - want_lp).abs() < 1e-4 * (1.0 + want_lp.abs()),
+                "{variant:?} row {row}: {} vs {want_lp}",
+                lp[j]
+            );
+            assert!((f64::from(ent[j]) - want_ent).abs() < 1e-4 * (1.0 + want_ent.abs()));
+            // The rollout's stored log-prob agrees with the re-evaluation.
+            assert!((acted.log_probs[row] - lp[j]).abs() < 1e-4 * (1.0 + lp[j].abs()));
+        }
+        // Deterministic mode: argmax designs and mean actions.
+        let det = policy
+            .act(&batch, ActMode::Deterministic, &mut rng)
+            .unwrap();
+        for (j, &row) in input.order.iter().enumerate() {
+            if j >= input.n_design {
+                let jc = j - input.n_design;
+                assert_eq!(det.actions[row], means[jc * n..(jc + 1) * n].to_vec());
+            } else {
+                for cell in 0..n {
+                    let l = &logits[(j * n + cell) * 5..][..5];
+                    assert_eq!(det.actions[row][cell] as usize, dist::argmax(l));
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn weights_round_trip_and_wrong_shapes_are_named() {
+    let dir = std::env::temp_dir().join(format!("preco-policy-test-{}", std::process::id()));
+    let path = dir.join("policy.safetensors");
+    let c = tiny(Variant::Shared);
+    let p = Policy::new(c.clone(), 11, &Device::Cpu).unwrap();
+    p.save(&path, serde_json::json!({"test": true})).unwrap();
+    assert!(dir.join("policy.json").exists());
+    let q = Policy::load(&path, &Device::Cpu).unwrap();
+    assert_eq!(p.values().unwrap(), q.values().unwrap());
+    assert_eq!(q.config(), &c);
+    // A policy of another width cannot take these weights.
+    let other = Policy::new(PolicyConfig { d_model: 32, ..c }, 0, &Device::Cpu).unwrap();
+    let f = preco_policy::TensorFile::load(&path).unwrap();
+    let e = other.load_tensor_file(&f, &path).unwrap_err().to_string();
+    assert!(
+        e.contains("policy.safetensors") && e.contains("actor.embed.weight") && e.contains("shape"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
