@@ -1,0 +1,390 @@
+//! PPO exactly as the reference co-design code does it
+//! (`modular-codesign.md` §3.3–3.5): GAE with time-limit masks, advantages
+//! normalised over the whole iteration, 8 epochs × 8 minibatches, the clipped
+//! surrogate and clipped value loss, entropy bonus, global-norm clipping, Adam.
+
+use crate::adam::{clip_grad_norm, Adam};
+use crate::LearnerError;
+use candle_core::{Tensor, Var};
+use preco_policy::store::TensorFile;
+use preco_policy::trajectory::TrajectoryBatch;
+use preco_policy::{ObsBatch, Policy, PolicyInput};
+use rand::seq::SliceRandom;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// PPO hyperparameters (defaults: the reference code and PreCo Table 2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Discount γ.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Surrogate clip ε (also the value clip).
+    pub clip: f64,
+    /// Value-loss coefficient (multiplies a loss that already has ½).
+    pub value_coef: f64,
+    /// Entropy coefficient.
+    pub entropy_coef: f64,
+    /// Initial learning rate.
+    pub lr: f64,
+    /// Adam ε.
+    pub adam_eps: f64,
+    /// Global gradient-norm bound.
+    pub max_grad_norm: f64,
+    /// Passes over each iteration's data.
+    pub epochs: usize,
+    /// Minibatches per epoch (a count, not a size; the remainder is dropped).
+    pub minibatches: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.1,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            lr: 2.5e-4,
+            adam_eps: 1e-5,
+            max_grad_norm: 0.5,
+            epochs: 8,
+            minibatches: 8,
+        }
+    }
+}
+
+/// Returns `R_t` of one trajectory batch (per environment column, backwards):
+/// `δ = (r + γ·V' ·mask − V)·timeout`, `gae = δ + γλ·mask·gae`, `R = gae + V`.
+pub fn compute_returns(t: &TrajectoryBatch, gamma: f64, lambda: f64) -> Vec<f32> {
+    let e = t.n_envs;
+    let mut returns = vec![0.0f32; t.len()];
+    for env in 0..e {
+        let mut gae = 0.0f64;
+        let mut next_value = f64::from(t.last_values[env]);
+        for step in (0..t.horizon).rev() {
+            let i = step * e + env;
+            let (r, v) = (f64::from(t.rewards[i]), f64::from(t.values[i]));
+            let (mask, timeout) = (f64::from(t.masks[i]), f64::from(t.timeouts[i]));
+            let delta = (r + gamma * next_value * mask - v) * timeout;
+            gae = delta + gamma * lambda * mask * gae;
+            returns[i] = (gae + v) as f32;
+            next_value = v;
+        }
+    }
+    returns
+}
+
+/// Loss terms of one minibatch (means over its rows).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct LossStats {
+    /// Clipped surrogate loss.
+    pub policy_loss: f64,
+    /// Clipped value loss (with its ½).
+    pub value_loss: f64,
+    /// Mean entropy.
+    pub entropy: f64,
+    /// Total loss.
+    pub loss: f64,
+    /// Mean of (ratio − 1) − ln ratio, an estimate of KL(old‖new).
+    pub approx_kl: f64,
+    /// Share of rows whose ratio was clipped.
+    pub clip_fraction: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// The per-row targets of one minibatch, in [`PolicyInput`] order.
+#[derive(Clone, Debug)]
+pub struct Targets {
+    /// Stored actions, N per row.
+    pub actions: Vec<f32>,
+    /// Log-probabilities under the acting policy.
+    pub old_log_probs: Vec<f32>,
+    /// Values under the acting policy.
+    pub old_values: Vec<f32>,
+    /// GAE returns.
+    pub returns: Vec<f32>,
+    /// Normalised advantages.
+    pub advantages: Vec<f32>,
+}
+
+/// The PPO loss of one minibatch as a scalar tensor (graph recorded) and its
+/// statistics.
+pub fn ppo_loss(
+    policy: &Policy,
+    cfg: &PpoConfig,
+    input: &PolicyInput,
+    t: &Targets,
+) -> Result<(Tensor, LossStats), LearnerError> {
+    let dev = policy.device();
+    let b = input.len();
+    let ev = policy.evaluate(input, &t.actions)?;
+    let old_lp = Tensor::from_slice(&t.old_log_probs, b, dev)?;
+    let old_v = Tensor::from_slice(&t.old_values, b, dev)?;
+    let ret = Tensor::from_slice(&t.returns, b, dev)?;
+    let adv = Tensor::from_slice(&t.advantages, b, dev)?;
+    let log_ratio = (&ev.log_probs - &old_lp)?;
+    let ratio = log_ratio.exp()?;
+    let surr1 = (&ratio * &adv)?;
+    let surr2 = (ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)? * &adv)?;
+    let policy_loss = surr1.minimum(&surr2)?.mean_all()?.neg()?;
+    let v = &ev.values;
+    let v_clip = (&old_v + (v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
+    let l1 = (v - &ret)?.sqr()?;
+    let l2 = (v_clip - &ret)?.sqr()?;
+    let value_loss = (l1.maximum(&l2)?.mean_all()? * 0.5)?;
+    let entropy = ev.entropy.mean_all()?;
+    let loss =
+        (((&value_loss * cfg.value_coef)? + &policy_loss)? - (&entropy * cfg.entropy_coef)?)?;
+    let lr: Vec<f32> = log_ratio.to_vec1()?;
+    let approx_kl = lr
+        .iter()
+        .map(|&x| f64::from(x).exp_m1() - f64::from(x))
+        .sum::<f64>()
+        / b as f64;
+    let clipped = lr
+        .iter()
+        .filter(|&&x| (f64::from(x).exp() - 1.0).abs() > cfg.clip)
+        .count();
+    let stats = LossStats {
+        policy_loss: f64::from(policy_loss.to_scalar::<f32>()?),
+        value_loss: f64::from(value_loss.to_scalar::<f32>()?),
+        entropy: f64::from(entropy.to_scalar::<f32>()?),
+        loss: f64::from(loss.to_scalar::<f32>()?),
+        approx_kl,
+        clip_fraction: clipped as f64 / b as f64,
+        grad_norm: 0.0,
+    };
+    Ok((loss, stats))
+}
+
+/// Gradients of `loss` for every parameter (zeros where it does not depend
+/// on one), as flat vectors in the policy's parameter order.
+pub fn gradients(loss: &Tensor, vars: &[Var]) -> Result<Vec<Vec<f32>>, LearnerError> {
+    let grads = loss.backward()?;
+    vars.iter()
+        .map(|v| match grads.get(v.as_tensor()) {
+            Some(g) => Ok(g.flatten_all()?.to_vec1::<f32>()?),
+            None => Ok(vec![0.0; v.elem_count()]),
+        })
+        .collect()
+}
+
+/// What one PPO update did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct UpdateStats {
+    /// Transitions used.
+    pub samples: usize,
+    /// Design transitions among them.
+    pub design_samples: usize,
+    /// Gradient steps taken.
+    pub gradient_steps: usize,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Mean of each loss term over all minibatches.
+    pub mean: LossStats,
+    /// Loss of the first minibatch of the first epoch (before any step).
+    pub first_loss: f64,
+    /// Loss of the last minibatch of the last epoch.
+    pub last_loss: f64,
+    /// Mean value estimate and return, for explained-variance style checks.
+    pub mean_return: f64,
+}
+
+/// The PPO learner: a policy, its optimiser and the version counter.
+#[derive(Debug)]
+pub struct Learner {
+    /// The policy being trained.
+    pub policy: Policy,
+    /// Its optimiser.
+    pub adam: Adam,
+    /// Hyperparameters.
+    pub config: PpoConfig,
+    /// Number of updates applied; trajectories carry the version that acted.
+    pub version: u64,
+}
+
+impl Learner {
+    /// A learner with fresh optimiser state.
+    pub fn new(policy: Policy, config: PpoConfig) -> Learner {
+        let sizes: Vec<usize> = policy.vars().iter().map(|v| v.elem_count()).collect();
+        let adam = Adam::new(&sizes, config.adam_eps);
+        Learner {
+            policy,
+            adam,
+            config,
+            version: 0,
+        }
+    }
+
+    /// One PPO update on the trajectories of one iteration (any number of
+    /// tasks), at learning rate `lr`; `rng` draws the minibatch permutations.
+    pub fn update<R: Rng>(
+        &mut self,
+        batches: &[TrajectoryBatch],
+        lr: f64,
+        rng: &mut R,
+    ) -> Result<UpdateStats, LearnerError> {
+        let cfg = self.config.clone();
+        let mut obs = ObsBatch::new(self.policy.config());
+        let (mut actions, mut old_lp, mut old_v, mut returns) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for t in batches {
+            t.validate().map_err(LearnerError::Trajectory)?;
+            if t.policy_version != self.version {
+                tracing::debug!(
+                    task = %t.task,
+                    acted = t.policy_version,
+                    current = self.version,
+                    "off-policy trajectory (stale version)"
+                );
+            }
+            obs.extend(&t.obs)?;
+            actions.extend_from_slice(&t.actions);
+            old_lp.extend_from_slice(&t.log_probs);
+            old_v.extend_from_slice(&t.values);
+            returns.extend(compute_returns(t, cfg.gamma, cfg.gae_lambda));
+        }
+        let rows = obs.len();
+        let mb_size = rows / cfg.minibatches.max(1);
+        if mb_size == 0 {
+            return Err(LearnerError::Trajectory(format!(
+                "{rows} transitions cannot fill {} minibatches",
+                cfg.minibatches
+            )));
+        }
+        // Advantages normalised over the whole iteration (unbiased std).
+        let adv: Vec<f64> = returns
+            .iter()
+            .zip(&old_v)
+            .map(|(&r, &v)| f64::from(r) - f64::from(v))
+            .collect();
+        let mean = adv.iter().sum::<f64>() / rows as f64;
+        let var = adv.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / (rows.max(2) - 1) as f64;
+        let std = var.sqrt();
+        let adv: Vec<f32> = adv
+            .iter()
+            .map(|a| ((a - mean) / (std + 1e-5)) as f32)
+            .collect();
+
+        let n = obs.n_cells;
+        let mut stats = UpdateStats {
+            samples: rows,
+            design_samples: obs.design.iter().filter(|&&d| d).count(),
+            lr,
+            mean_return: returns.iter().map(|&r| f64::from(r)).sum::<f64>() / rows as f64,
+            ..UpdateStats::default()
+        };
+        let mut params = self.policy.values()?;
+        let mut index: Vec<usize> = (0..rows).collect();
+        for epoch in 0..cfg.epochs {
+            index.shuffle(rng);
+            for mb in 0..cfg.minibatches {
+                let sel = &index[mb * mb_size..(mb + 1) * mb_size];
+                let input = PolicyInput::new(&obs, Some(sel), self.policy.device())?;
+                let gather =
+                    |src: &[f32]| input.order.iter().map(|&i| src[i]).collect::<Vec<f32>>();
+                let targets = Targets {
+                    actions: input
+                        .order
+                        .iter()
+                        .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
+                        .collect(),
+                    old_log_probs: gather(&old_lp),
+                    old_values: gather(&old_v),
+                    returns: gather(&returns),
+                    advantages: gather(&adv),
+                };
+                let (loss, mut s) = ppo_loss(&self.policy, &cfg, &input, &targets)?;
+                let mut grads = gradients(&loss, self.policy.vars())?;
+                s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
+                self.adam.update(&mut params, &grads, lr);
+                self.policy.set_values(&params)?;
+                if epoch == 0 && mb == 0 {
+                    stats.first_loss = s.loss;
+                }
+                stats.last_loss = s.loss;
+                stats.gradient_steps += 1;
+                let m = &mut stats.mean;
+                m.policy_loss += s.policy_loss;
+                m.value_loss += s.value_loss;
+                m.entropy += s.entropy;
+                m.loss += s.loss;
+                m.approx_kl += s.approx_kl;
+                m.clip_fraction += s.clip_fraction;
+                m.grad_norm += s.grad_norm;
+            }
+        }
+        let k = stats.gradient_steps.max(1) as f64;
+        let m = &mut stats.mean;
+        for x in [
+            &mut m.policy_loss,
+            &mut m.value_loss,
+            &mut m.entropy,
+            &mut m.loss,
+            &mut m.approx_kl,
+            &mut m.clip_fraction,
+            &mut m.grad_norm,
+        ] {
+            *x /= k;
+        }
+        self.version += 1;
+        Ok(stats)
+    }
+
+    /// Writes weights, optimiser state and version into a checkpoint file.
+    pub fn write(&self, f: &mut TensorFile) -> Result<(), LearnerError> {
+        let w = self.policy.to_tensor_file()?;
+        f.arrays.extend(w.arrays);
+        f.metadata.extend(w.metadata);
+        self.adam
+            .write(self.policy.names(), &self.policy.shapes(), f);
+        f.metadata
+            .insert("learner/version".into(), self.version.to_string());
+        let ppo = serde_json::to_string(&self.config)
+            .map_err(|e| LearnerError::Trajectory(e.to_string()))?;
+        f.metadata.insert("learner/ppo".into(), ppo);
+        Ok(())
+    }
+
+    /// Restores a learner from a checkpoint file written by [`Learner::write`].
+    pub fn read(
+        f: &TensorFile,
+        path: &Path,
+        device: &candle_core::Device,
+    ) -> Result<Learner, LearnerError> {
+        let config = preco_policy::weights::config_from_file(f, path)?;
+        let policy = Policy::new(config, 0, device)?;
+        policy.load_tensor_file(f, path)?;
+        let ppo: PpoConfig = serde_json::from_str(f.meta("learner/ppo", path)?).map_err(|e| {
+            LearnerError::Policy(preco_policy::PolicyError::File {
+                path: path.to_path_buf(),
+                message: format!("metadata `learner/ppo`: {e}"),
+            })
+        })?;
+        let mut learner = Learner::new(policy, ppo);
+        learner
+            .adam
+            .read(learner.policy.names(), &learner.policy.shapes(), f, path)?;
+        let version = f.meta("learner/version", path)?;
+        learner.version = version.parse().map_err(|_| {
+            LearnerError::Policy(preco_policy::PolicyError::File {
+                path: path.to_path_buf(),
+                message: format!("metadata `learner/version` is {version:?}, not a number"),
+            })
+        })?;
+        Ok(learner)
+    }
+}
+
+/// Linear learning-rate decay `lr0·max(0, 1 − j/horizon)` (decisions D15).
+pub fn linear_lr(lr0: f64, iteration: usize, horizon: usize) -> f64 {
+    if horizon == 0 {
+        return lr0;
+    }
+    lr0 * (1.0 - iteration as f64 / horizon as f64).max(0.0)
+}

@@ -1,0 +1,289 @@
+//! CSV metrics log with a fixed header.
+
+use crate::{io_error, Result, TelemetryError};
+use std::collections::HashSet;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+/// A CSV file of numeric rows under a fixed header.
+///
+/// [`CsvLog::open`] creates the file with its header row, or, if it already
+/// exists and is not empty, checks that its first line is the same header and
+/// appends to it. Each [`CsvLog::write_row`] writes one whole line and flushes it.
+/// Column names holding a comma or a double quote are quoted as CSV requires;
+/// values are written with Rust's shortest round-trip formatting (`NaN`, `inf`
+/// and `-inf` for non-finite values).
+///
+/// ```
+/// use preco_telemetry::CsvLog;
+/// let path = std::env::temp_dir().join(format!("preco-csv-doc-{}.csv", std::process::id()));
+/// # let _ = std::fs::remove_file(&path);
+/// let mut log = CsvLog::open(&path, &["step", "reward"])?;
+/// log.write_row(&[0.0, 1.25])?;
+/// drop(log);
+/// let mut log = CsvLog::open(&path, &["step", "reward"])?; // appends
+/// log.write_row(&[1.0, 2.5])?;
+/// assert_eq!(std::fs::read_to_string(&path).unwrap(), "step,reward\n0,1.25\n1,2.5\n");
+/// assert!(CsvLog::open(&path, &["step", "loss"]).is_err()); // header differs
+/// # std::fs::remove_file(&path).unwrap();
+/// # Ok::<(), preco_telemetry::TelemetryError>(())
+/// ```
+#[derive(Debug)]
+pub struct CsvLog {
+    path: PathBuf,
+    columns: Vec<String>,
+    file: File,
+    line: String,
+}
+
+impl CsvLog {
+    /// Opens `path` for appending rows under the header `columns`, creating the
+    /// file (not its directory) with the header row if it does not exist or is
+    /// empty.
+    ///
+    /// Fails with [`TelemetryError::HeaderMismatch`] if the file's first line
+    /// is not exactly the header these columns produce, and with
+    /// [`TelemetryError::NoColumns`], [`TelemetryError::DuplicateColumn`] or
+    /// [`TelemetryError::InvalidColumnName`] for bad column lists.
+    pub fn open(path: impl AsRef<Path>, columns: &[&str]) -> Result<CsvLog> {
+        let path = path.as_ref().to_path_buf();
+        let header = header_line(columns)?;
+        let mut file = OpenOptions::new()
+            .read(true)
+            .append(true)
+            .create(true)
+            .open(&path)
+            .map_err(io_error("open", &path))?;
+        let len = file.metadata().map_err(io_error("inspect", &path))?.len();
+        if len == 0 {
+            file.write_all(header.as_bytes())
+                .and_then(|()| file.write_all(b"\n"))
+                .and_then(|()| file.flush())
+                .map_err(io_error("write", &path))?;
+        } else {
+            let mut first = String::new();
+            BufReader::new(&mut file)
+                .take(header.len() as u64 + 4096)
+                .read_line(&mut first)
+                .map_err(io_error("read", &path))?;
+            let found = first.trim_end_matches(['\n', '\r']);
+            if found != header {
+                return Err(TelemetryError::HeaderMismatch {
+                    path,
+                    expected: header,
+                    found: found.to_string(),
+                });
+            }
+            // A file cut off mid-row (a crash) gets its last line ended, so the
+            // next row starts on a line of its own.
+            let mut last = [0u8; 1];
+            file.seek(SeekFrom::End(-1))
+                .and_then(|_| file.read_exact(&mut last))
+                .map_err(io_error("read", &path))?;
+            if last[0] != b'\n' {
+                file.write_all(b"\n").map_err(io_error("write", &path))?;
+            }
+        }
+        Ok(CsvLog {
+            path,
+            columns: columns.iter().map(|c| c.to_string()).collect(),
+            file,
+            line: String::new(),
+        })
+    }
+
+    /// Appends one row; `values` must have one value per column.
+    pub fn write_row(&mut self, values: &[f64]) -> Result<()> {
+        if values.len() != self.columns.len() {
+            return Err(TelemetryError::RowLength {
+                path: self.path.clone(),
+                expected: self.columns.len(),
+                got: values.len(),
+            });
+        }
+        use std::fmt::Write as _;
+        self.line.clear();
+        for (i, v) in values.iter().enumerate() {
+            if i > 0 {
+                self.line.push(',');
+            }
+            // Writing into a String cannot fail.
+            let _ = write!(self.line, "{v}");
+        }
+        self.line.push('\n');
+        self.file
+            .write_all(self.line.as_bytes())
+            .and_then(|()| self.file.flush())
+            .map_err(io_error("write", &self.path))
+    }
+
+    /// The column names, in order.
+    pub fn columns(&self) -> &[String] {
+        &self.columns
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// Checks the column list and returns its CSV header line (no line break).
+pub(crate) fn header_line(columns: &[&str]) -> Result<String> {
+    if columns.is_empty() {
+        return Err(TelemetryError::NoColumns);
+    }
+    let mut seen = HashSet::new();
+    let mut out = String::new();
+    for (i, &c) in columns.iter().enumerate() {
+        if c.is_empty() || c.chars().any(char::is_control) {
+            return Err(TelemetryError::InvalidColumnName(c.to_string()));
+        }
+        if !seen.insert(c) {
+            return Err(TelemetryError::DuplicateColumn(c.to_string()));
+        }
+        if i > 0 {
+            out.push(',');
+        }
+        if c.contains([',', '"']) || c.starts_with(' ') || c.ends_with(' ') {
+            out.push('"');
+            out.push_str(&c.replace('"', "\"\""));
+            out.push('"');
+        } else {
+            out.push_str(c);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::fs;
+
+    fn temp_path(name: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("preco-csv-{}-{name}", std::process::id()));
+        let _ = fs::remove_file(&p);
+        p
+    }
+
+    #[test]
+    fn creates_appends_and_checks_header() {
+        let path = temp_path("append.csv");
+        let mut log = CsvLog::open(&path, &["step", "loss"]).unwrap();
+        assert_eq!(log.columns(), ["step", "loss"]);
+        log.write_row(&[0.0, 0.5]).unwrap();
+        // Flushed after each row: visible before the log is dropped.
+        assert_eq!(fs::read_to_string(&path).unwrap(), "step,loss\n0,0.5\n");
+        drop(log);
+
+        let mut log = CsvLog::open(&path, &["step", "loss"]).unwrap();
+        log.write_row(&[1.0, f64::NAN]).unwrap();
+        log.write_row(&[2.0, f64::NEG_INFINITY]).unwrap();
+        assert_eq!(
+            fs::read_to_string(&path).unwrap(),
+            "step,loss\n0,0.5\n1,NaN\n2,-inf\n"
+        );
+
+        let err = CsvLog::open(&path, &["step", "reward"]).unwrap_err();
+        match &err {
+            TelemetryError::HeaderMismatch {
+                path: p,
+                expected,
+                found,
+            } => {
+                assert_eq!(p, &path);
+                assert_eq!(expected, "step,reward");
+                assert_eq!(found, "step,loss");
+            }
+            other => panic!("unexpected error {other:?}"),
+        }
+        assert!(err.to_string().contains("append.csv"), "{err}");
+        // Fewer columns (a prefix of the header) is a mismatch too.
+        assert!(matches!(
+            CsvLog::open(&path, &["step"]),
+            Err(TelemetryError::HeaderMismatch { .. })
+        ));
+        fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn row_length_is_checked() {
+        let path = temp_path("len.csv");
+        let mut log = CsvLog::open(&path, &["a", "b", "c"]).unwrap();
+        let err = log.write_row(&[1.0, 2.0]).unwrap_err();
+        assert!(matches!(
+            err,
+            TelemetryError::RowLength {
+                expected: 3,
+                got: 2,
+                ..
+            }
+        ));
+        assert_eq!(fs::read_to_string(&path).unwrap(), "a,b,c\n");
+        fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn bad_column_lists_are_rejected() {
+        let path = temp_path("bad.csv");
+        assert!(matches!(
+            CsvLog::open(&path, &[]),
+            Err(TelemetryError::NoColumns)
+        ));
+        assert!(matches!(
+            CsvLog::open(&path, &["a", "a"]),
+            Err(TelemetryError::DuplicateColumn(c)) if c == "a"
+        ));
+        assert!(matches!(
+            CsvLog::open(&path, &["a\nb"]),
+            Err(TelemetryError::InvalidColumnName(_))
+        ));
+        assert!(matches!(
+            CsvLog::open(&path, &[""]),
+            Err(TelemetryError::InvalidColumnName(_))
+        ));
+        // Nothing was created by the failed attempts.
+        assert!(!path.exists());
+    }
+
+    #[test]
+    fn quoted_header_round_trips() {
+        let path = temp_path("quoted.csv");
+        let cols = ["loss/policy", "a,b", "say \"hi\""];
+        CsvLog::open(&path, &cols)
+            .unwrap()
+            .write_row(&[1.0, 2.0, 3.0])
+            .unwrap();
+        assert_eq!(
+            fs::read_to_string(&path).unwrap(),
+            "loss/policy,\"a,b\",\"say \"\"hi\"\"\"\n1,2,3\n"
+        );
+        // Reopening with the same columns matches the quoted header.
+        CsvLog::open(&path, &cols).unwrap();
+        fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn truncated_last_row_is_terminated() {
+        let path = temp_path("trunc.csv");
+        fs::write(&path, "x,y\n1,2\n3,").unwrap();
+        CsvLog::open(&path, &["x", "y"])
+            .unwrap()
+            .write_row(&[5.0, 6.0])
+            .unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap(), "x,y\n1,2\n3,\n5,6\n");
+        fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn missing_directory_names_the_file() {
+        let path = std::env::temp_dir()
+            .join("preco-no-such-dir-xyz")
+            .join("m.csv");
+        let err = CsvLog::open(&path, &["a"]).unwrap_err();
+        assert!(matches!(err, TelemetryError::Io { .. }));
+        assert!(err.to_string().contains("m.csv"), "{err}");
+    }
+}
