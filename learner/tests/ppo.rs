@@ -1,0 +1,339 @@
+//! PPO: gradients against finite differences, learning a small co-design
+//! problem, and exact save/restore of the learner.
+
+use candle_core::Device;
+use preco_learner::ppo::{gradients, ppo_loss, Targets};
+use preco_learner::{Learner, PpoConfig};
+use preco_policy::store::TensorFile;
+use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
+use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+fn tiny(token_dim: usize, n_cells: usize) -> PolicyConfig {
+    PolicyConfig {
+        variant: Variant::Shared,
+        n_cells,
+        token_dim,
+        other_dim: 2,
+        layers: 1,
+        heads: 1,
+        d_model: 16,
+        d_ff: 32,
+        decoder_hidden: 16,
+        action_std: 0.2,
+        critic_output_relu: false,
+    }
+}
+
+#[test]
+fn ppo_loss_gradients_match_finite_differences() {
+    let c = tiny(10, 4);
+    let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
+    let mut rng = StdRng::seed_from_u64(5);
+    let mut obs = ObsBatch::new(&c);
+    for i in 0..8 {
+        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let pad: Vec<u8> = (0..4).map(|k| u8::from(i % 2 == 1 && k == 3)).collect();
+        let act: Vec<u8> = (0..4).map(|k| u8::from(k % 2 == 0)).collect();
+        obs.push(ObsRow {
+            design: i < 3,
+            tokens: &tokens,
+            other: &[0.3, -0.2],
+            pad: &pad,
+            act_mask: &act,
+        })
+        .unwrap();
+    }
+    let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
+    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
+    let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+    // Old log-probs and values offset from the current ones so the ratio and
+    // value are inside their clip ranges but away from the kinks.
+    let old_lp: Vec<f32> = pick(&acted.log_probs).iter().map(|x| x + 0.03).collect();
+    let old_v: Vec<f32> = pick(&acted.values).iter().map(|x| x - 0.02).collect();
+    let targets = Targets {
+        actions: input
+            .order
+            .iter()
+            .flat_map(|&i| acted.actions[i].clone())
+            .collect(),
+        old_log_probs: old_lp,
+        old_values: old_v,
+        returns: (0..8).map(|i| i as f32 * 0.3 - 1.0).collect(),
+        advantages: (0..8)
+            .map(|i| if i % 2 == 0 { 1.0 } else { -0.7 })
+            .collect(),
+    };
+    let cfg = PpoConfig::default();
+    let (loss, _) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+    let grads = gradients(&loss, policy.vars()).unwrap();
+    let base = policy.values().unwrap();
+    let eval = |values: &[Vec<f32>]| -> f64 {
+        policy.set_values(values).unwrap();
+        let (l, _) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+        f64::from(l.to_scalar::<f32>().unwrap())
+    };
+    let mut checked = 0;
+    for (k, name) in policy.names().iter().enumerate() {
+        // The largest-gradient entry of every parameter tensor.
+        let (i, g) = grads[k]
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            .map(|(i, g)| (i, f64::from(*g)))
+            .unwrap();
+        if g.abs() < 1e-3 {
+            continue;
+        }
+        let h = 1e-3f32;
+        let mut plus = base.clone();
+        plus[k][i] += h;
+        let mut minus = base.clone();
+        minus[k][i] -= h;
+        let fd = (eval(&plus) - eval(&minus)) / (2.0 * f64::from(h));
+        // f32 network: central differences at h = 1e-3 (small enough that no ratio or value leaves its clip range) carry O(h²) curvature
+        // error and ~1e-4 rounding; 5 % relative is far below any sign or
+        // factor error a wrong backward pass would make.
+        assert!(
+            (fd - g).abs() <= 0.05 * g.abs() + 2e-4,
+            "{name}[{i}]: backprop {g}, finite difference {fd}"
+        );
+        checked += 1;
+    }
+    policy.set_values(&base).unwrap();
+    assert!(
+        checked >= 15,
+        "only {checked} parameters had a usable gradient"
+    );
+}
+
+/// A small co-design problem with the MDP's shape: one design step picks a
+/// material per cell of a 2×2 grid, then 10 control steps, where each
+/// actuator cell (material 3 or 4) earns `1 − |a − 0.5·x|` for a random sign
+/// x shown in its token. Best return ≈ 10·4·0.84 ≈ 34; a random policy gets
+/// about 8.
+struct ToyEnv {
+    rng: StdRng,
+    design: Vec<u8>,
+    signs: Vec<f32>,
+    t: usize,
+    ret: f64,
+}
+
+impl ToyEnv {
+    fn obs(&self, c: &PolicyConfig) -> (bool, Vec<f32>, Vec<u8>, Vec<u8>) {
+        let n = c.n_cells;
+        let mut tokens = vec![0.0f32; n * c.token_dim];
+        let design = self.t == 0;
+        for k in 0..n {
+            if !design {
+                tokens[k * c.token_dim] = self.signs[k];
+                tokens[k * c.token_dim + 1 + self.design[k] as usize] = 1.0;
+            }
+        }
+        let act: Vec<u8> = (0..n)
+            .map(|k| u8::from(design || self.design[k] < 3))
+            .collect();
+        (design, tokens, vec![0; n], act)
+    }
+
+    fn step(&mut self, action: &[f32]) -> (f64, bool) {
+        let n = self.signs.len();
+        let r = if self.t == 0 {
+            self.design = action.iter().map(|&a| a as u8).collect();
+            0.0
+        } else {
+            (0..n)
+                .filter(|&k| self.design[k] >= 3)
+                .map(|k| 1.0 - f64::from((action[k] - 0.5 * self.signs[k]).abs()))
+                .sum()
+        };
+        self.t += 1;
+        self.signs = (0..n)
+            .map(|_| if self.rng.gen::<bool>() { 1.0 } else { -1.0 })
+            .collect();
+        self.ret += r;
+        (r, self.t == 11)
+    }
+}
+
+fn collect(
+    learner: &Learner,
+    envs: &mut [ToyEnv],
+    horizon: usize,
+    rng: &mut StdRng,
+) -> TrajectoryBatch {
+    let c = learner.policy.config().clone();
+    let e = envs.len();
+    let mut t = TrajectoryBatch {
+        task: "toy".into(),
+        policy_version: learner.version,
+        n_envs: e,
+        horizon,
+        obs: ObsBatch::new(&c),
+        actions: vec![],
+        log_probs: vec![],
+        values: vec![],
+        rewards: vec![],
+        masks: vec![],
+        timeouts: vec![],
+        last_values: vec![],
+        episodes: vec![],
+    };
+    let rows = |envs: &[ToyEnv]| {
+        let mut b = ObsBatch::new(&c);
+        for env in envs {
+            let (d, tok, pad, act) = env.obs(&c);
+            b.push(ObsRow {
+                design: d,
+                tokens: &tok,
+                other: &[0.0, 0.0],
+                pad: &pad,
+                act_mask: &act,
+            })
+            .unwrap();
+        }
+        b
+    };
+    for _ in 0..horizon {
+        let b = rows(envs);
+        let acted = learner.policy.act(&b, ActMode::Sample, rng).unwrap();
+        t.obs.extend(&b).unwrap();
+        for (i, env) in envs.iter_mut().enumerate() {
+            let (r, done) = env.step(&acted.actions[i]);
+            t.actions.extend_from_slice(&acted.actions[i]);
+            t.log_probs.push(acted.log_probs[i]);
+            t.values.push(acted.values[i]);
+            t.rewards.push(r as f32 * 0.1);
+            t.masks.push(if done { 0.0 } else { 1.0 });
+            t.timeouts.push(1.0);
+            if done {
+                t.episodes.push(EpisodeStats {
+                    total_return: env.ret,
+                    length: 11,
+                    design_success: true,
+                });
+                env.t = 0;
+                env.ret = 0.0;
+            }
+        }
+    }
+    t.last_values = learner
+        .policy
+        .act(&rows(envs), ActMode::Deterministic, rng)
+        .unwrap()
+        .values;
+    t
+}
+
+fn deterministic_return(learner: &Learner) -> f64 {
+    let mut env = ToyEnv {
+        rng: StdRng::seed_from_u64(99),
+        design: vec![],
+        signs: vec![1.0, -1.0, 1.0, -1.0],
+        t: 0,
+        ret: 0.0,
+    };
+    let c = learner.policy.config().clone();
+    let mut rng = StdRng::seed_from_u64(0);
+    loop {
+        let (d, tok, pad, act) = env.obs(&c);
+        let mut b = ObsBatch::new(&c);
+        b.push(ObsRow {
+            design: d,
+            tokens: &tok,
+            other: &[0.0, 0.0],
+            pad: &pad,
+            act_mask: &act,
+        })
+        .unwrap();
+        let a = learner
+            .policy
+            .act(&b, ActMode::Deterministic, &mut rng)
+            .unwrap();
+        if env.step(&a.actions[0]).1 {
+            return env.ret;
+        }
+    }
+}
+
+#[test]
+fn ppo_learns_a_small_codesign_problem() {
+    let c = tiny(10, 4);
+    let mut learner = Learner::new(
+        Policy::new(c, 3, &Device::Cpu).unwrap(),
+        PpoConfig {
+            lr: 3e-3,
+            entropy_coef: 0.0,
+            ..PpoConfig::default()
+        },
+    );
+    let mut rng = StdRng::seed_from_u64(4);
+    let mut envs: Vec<ToyEnv> = (0..8)
+        .map(|i| ToyEnv {
+            rng: StdRng::seed_from_u64(i),
+            design: vec![],
+            signs: vec![1.0; 4],
+            t: 0,
+            ret: 0.0,
+        })
+        .collect();
+    let before = deterministic_return(&learner);
+    let mut after = before;
+    for _ in 0..150 {
+        let t = collect(&learner, &mut envs, 64, &mut rng);
+        let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
+        assert!(stats.mean.loss.is_finite());
+        after = deterministic_return(&learner);
+        if after >= 28.0 {
+            break;
+        }
+    }
+    // 28 needs ≥ 3 actuators driven close to their targets.
+    assert!(
+        after >= 28.0,
+        "deterministic return {before:.2} → {after:.2}"
+    );
+}
+
+#[test]
+fn learner_state_round_trips_exactly() {
+    let c = tiny(10, 4);
+    let mut learner = Learner::new(
+        Policy::new(c, 8, &Device::Cpu).unwrap(),
+        PpoConfig::default(),
+    );
+    let mut rng = StdRng::seed_from_u64(1);
+    let mut envs: Vec<ToyEnv> = (0..2)
+        .map(|i| ToyEnv {
+            rng: StdRng::seed_from_u64(i),
+            design: vec![],
+            signs: vec![1.0; 4],
+            t: 0,
+            ret: 0.0,
+        })
+        .collect();
+    let t = collect(&learner, &mut envs, 32, &mut rng);
+    learner.update(&[t.clone()], 1e-3, &mut rng).unwrap();
+    let mut f = TensorFile::default();
+    learner.write(&mut f).unwrap();
+    let dir = std::env::temp_dir().join(format!("preco-learner-{}", std::process::id()));
+    let path = dir.join("ckpt.safetensors");
+    f.save(&path).unwrap();
+    let back = Learner::read(&TensorFile::load(&path).unwrap(), &path, &Device::Cpu).unwrap();
+    assert_eq!(
+        back.policy.values().unwrap(),
+        learner.policy.values().unwrap()
+    );
+    assert_eq!(back.adam, learner.adam);
+    assert_eq!(back.version, 1);
+    // Both continue identically.
+    let (mut a, mut b) = (learner, back);
+    let mut r1 = StdRng::seed_from_u64(2);
+    let mut r2 = StdRng::seed_from_u64(2);
+    a.update(&[t.clone()], 1e-3, &mut r1).unwrap();
+    b.update(&[t], 1e-3, &mut r2).unwrap();
+    assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
+    std::fs::remove_dir_all(&dir).ok();
+}
