@@ -1,0 +1,584 @@
+//! One task's rollout worker and the deterministic evaluation.
+
+use preco_envs::{
+    CodesignConfig, CodesignEnv, CodesignObs, DesignEncoding, EnvError, Stage, TaskId,
+};
+use preco_policy::config::MODULAR_DIM;
+use preco_policy::store::{ArrayData, TensorFile};
+use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
+use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyError, RunningMeanStd};
+use preco_sim::Body;
+use rand::Rng;
+use rayon::prelude::*;
+use std::collections::VecDeque;
+use std::path::Path;
+
+/// Finished episodes kept for the training score (the reference's last 10).
+const RECENT_EPISODES: usize = 10;
+
+/// Errors of rollout collection.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// An environment rejected an action or a body.
+    #[error("task {task}: {source}")]
+    Env {
+        /// Task name.
+        task: &'static str,
+        /// Cause.
+        source: EnvError,
+    },
+    /// The policy failed.
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    /// Policy and environment shapes disagree.
+    #[error("task {task}: the policy expects {what} {expected}, the environment gives {got}")]
+    Shape {
+        /// Task name.
+        task: &'static str,
+        /// Which size.
+        what: &'static str,
+        /// Policy's size.
+        expected: usize,
+        /// Environment's size.
+        got: usize,
+    },
+}
+
+/// How a worker runs its task.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WorkerConfig {
+    /// The task.
+    pub task: TaskId,
+    /// Environments stepped in parallel.
+    pub n_envs: usize,
+    /// The policy's task-vector width (this task's vector is zero-padded).
+    pub other_dim: usize,
+    /// The co-design MDP.
+    pub codesign: CodesignConfig,
+    /// Fixed robot (control-only mode) instead of designing one.
+    pub fixed_body: Option<Body>,
+    /// Discount of the return used for reward normalisation.
+    pub gamma: f64,
+    /// Clip of normalised observations.
+    pub clip_obs: f64,
+    /// Clip of normalised rewards.
+    pub clip_reward: f64,
+}
+
+impl WorkerConfig {
+    /// Defaults of the reference code (γ 0.99, clips ±10, PreCo's MDP).
+    pub fn new(task: TaskId, n_envs: usize, other_dim: usize) -> WorkerConfig {
+        WorkerConfig {
+            task,
+            n_envs,
+            other_dim,
+            codesign: CodesignConfig::default(),
+            fixed_body: None,
+            gamma: 0.99,
+            clip_obs: 10.0,
+            clip_reward: 10.0,
+        }
+    }
+
+    fn make_env(&self) -> Result<CodesignEnv, WorkerError> {
+        match &self.fixed_body {
+            None => Ok(CodesignEnv::new(self.task, self.codesign)),
+            Some(body) => CodesignEnv::control_only(self.task, self.codesign, body.clone())
+                .map_err(|source| WorkerError::Env {
+                    task: self.task.name(),
+                    source,
+                }),
+        }
+    }
+
+    fn n_cells(&self) -> usize {
+        self.codesign.width * self.codesign.height
+    }
+
+    fn design_dim(&self) -> usize {
+        match self.codesign.design_encoding {
+            DesignEncoding::OneHot => 45,
+            DesignEncoding::Raw => 9,
+        }
+    }
+}
+
+/// Appends the policy's view of `obs` to `batch`: design neighbourhoods as
+/// they are; control tokens and task vector normalised with `rms` (control
+/// steps only; at design steps they stay zero, PreCo's "s^c = 0"), the task
+/// vector zero-padded.
+fn encode(
+    obs: &CodesignObs,
+    rms: &RunningMeanStd,
+    cfg: &WorkerConfig,
+    batch: &mut ObsBatch,
+) -> Result<(), PolicyError> {
+    let n = cfg.n_cells();
+    let dd = cfg.design_dim();
+    let f = dd + MODULAR_DIM;
+    let design = obs.stage == Stage::Design;
+    let mut tokens = vec![0.0f32; n * f];
+    let mut other = vec![0.0f32; cfg.other_dim];
+    if !design {
+        let mut raw = Vec::with_capacity(obs.modular.len() + obs.other.len());
+        raw.extend_from_slice(&obs.modular);
+        raw.extend_from_slice(&obs.other);
+        let mut norm = Vec::with_capacity(raw.len());
+        rms.normalize(&raw, cfg.clip_obs, &mut norm);
+        for cell in 0..n {
+            tokens[cell * f + dd..(cell + 1) * f]
+                .copy_from_slice(&norm[cell * MODULAR_DIM..(cell + 1) * MODULAR_DIM]);
+        }
+        other[..obs.other.len()].copy_from_slice(&norm[n * MODULAR_DIM..]);
+    }
+    for cell in 0..n {
+        tokens[cell * f..cell * f + dd].copy_from_slice(&obs.design[cell * dd..(cell + 1) * dd]);
+    }
+    batch.push(ObsRow {
+        design,
+        tokens: &tokens,
+        other: &other,
+        pad: &obs.obs_mask,
+        act_mask: &obs.act_mask,
+    })
+}
+
+/// The raw vector the observation statistics cover: control tokens then the
+/// task vector (control steps only).
+fn stats_row(obs: &CodesignObs) -> Option<Vec<f64>> {
+    (obs.stage == Stage::Control).then(|| {
+        let mut v = obs.modular.clone();
+        v.extend_from_slice(&obs.other);
+        v
+    })
+}
+
+/// Rollouts of one task.
+#[derive(Clone, Debug)]
+pub struct TaskWorker {
+    config: WorkerConfig,
+    envs: Vec<CodesignEnv>,
+    current: Vec<CodesignObs>,
+    obs_rms: RunningMeanStd,
+    ret_rms: RunningMeanStd,
+    discounted: Vec<f64>,
+    episode_return: Vec<f64>,
+    episode_len: Vec<usize>,
+    /// Actions of each environment's current episode, to rebuild it exactly
+    /// on resume by replaying them (the simulator is deterministic).
+    episode_actions: Vec<Vec<Vec<f64>>>,
+    recent: VecDeque<f64>,
+    episodes: u64,
+    steps: u64,
+}
+
+impl TaskWorker {
+    /// Fresh environments, reset, with empty statistics.
+    pub fn new(config: WorkerConfig) -> Result<TaskWorker, WorkerError> {
+        let task = config.task;
+        let k = task.task_observation_len();
+        if k > config.other_dim {
+            return Err(WorkerError::Shape {
+                task: task.name(),
+                what: "task-vector width",
+                expected: config.other_dim,
+                got: k,
+            });
+        }
+        let envs = (0..config.n_envs)
+            .map(|_| config.make_env())
+            .collect::<Result<Vec<_>, _>>()?;
+        let current: Vec<CodesignObs> = envs.iter().map(CodesignEnv::observation).collect();
+        let n = config.n_cells();
+        let e = config.n_envs;
+        let mut w = TaskWorker {
+            obs_rms: RunningMeanStd::new(n * MODULAR_DIM + k),
+            ret_rms: RunningMeanStd::new(1),
+            discounted: vec![0.0; e],
+            episode_return: vec![0.0; e],
+            episode_len: vec![0; e],
+            episode_actions: vec![Vec::new(); e],
+            recent: VecDeque::new(),
+            episodes: 0,
+            steps: 0,
+            config,
+            envs,
+            current,
+        };
+        w.update_obs_stats();
+        Ok(w)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &WorkerConfig {
+        &self.config
+    }
+
+    /// The task.
+    pub fn task(&self) -> TaskId {
+        self.config.task
+    }
+
+    /// Observation statistics (frozen copies are used for evaluation).
+    pub fn obs_stats(&self) -> &RunningMeanStd {
+        &self.obs_rms
+    }
+
+    /// Mean raw return of the last 10 finished episodes (NaN before any).
+    pub fn train_score(&self) -> f64 {
+        if self.recent.is_empty() {
+            return f64::NAN;
+        }
+        self.recent.iter().sum::<f64>() / self.recent.len() as f64
+    }
+
+    /// Episodes finished so far.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    /// Environment steps taken so far (design steps included).
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn update_obs_stats(&mut self) {
+        let rows: Vec<Vec<f64>> = self.current.iter().filter_map(stats_row).collect();
+        let refs: Vec<&[f64]> = rows.iter().map(|r| r.as_slice()).collect();
+        self.obs_rms.update(&refs);
+    }
+
+    fn check_policy(&self, policy: &Policy) -> Result<(), WorkerError> {
+        let pc = policy.config();
+        let task = self.config.task.name();
+        let checks = [
+            ("cell count", pc.n_cells, self.config.n_cells()),
+            (
+                "token width",
+                pc.token_dim,
+                self.config.design_dim() + MODULAR_DIM,
+            ),
+            ("task-vector width", pc.other_dim, self.config.other_dim),
+        ];
+        for (what, expected, got) in checks {
+            if expected != got {
+                return Err(WorkerError::Shape {
+                    task,
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn observation_batch(&self, policy: &Policy) -> Result<ObsBatch, WorkerError> {
+        let mut batch = ObsBatch::new(policy.config());
+        for obs in &self.current {
+            encode(obs, &self.obs_rms, &self.config, &mut batch)?;
+        }
+        Ok(batch)
+    }
+
+    /// Runs `horizon` steps of every environment with `policy` (sampling),
+    /// continuing episodes across calls, and returns the trajectories tagged
+    /// with `version`.
+    pub fn collect<R: Rng>(
+        &mut self,
+        policy: &Policy,
+        version: u64,
+        horizon: usize,
+        rng: &mut R,
+    ) -> Result<TrajectoryBatch, WorkerError> {
+        self.check_policy(policy)?;
+        let e = self.envs.len();
+        let n = self.config.n_cells();
+        let task = self.config.task.name();
+        let rows = e * horizon;
+        let mut t = TrajectoryBatch {
+            task: task.to_string(),
+            policy_version: version,
+            n_envs: e,
+            horizon,
+            obs: ObsBatch::new(policy.config()),
+            actions: Vec::with_capacity(rows * n),
+            log_probs: Vec::with_capacity(rows),
+            values: Vec::with_capacity(rows),
+            rewards: Vec::with_capacity(rows),
+            masks: Vec::with_capacity(rows),
+            timeouts: Vec::with_capacity(rows),
+            last_values: Vec::new(),
+            episodes: Vec::new(),
+        };
+        for _ in 0..horizon {
+            let batch = self.observation_batch(policy)?;
+            let acted = policy.act(&batch, ActMode::Sample, rng)?;
+            t.obs.extend(&batch)?;
+            let actions: Vec<Vec<f64>> = acted
+                .actions
+                .iter()
+                .map(|a| a.iter().map(|&x| f64::from(x)).collect())
+                .collect();
+            let results = self
+                .envs
+                .par_iter_mut()
+                .zip(actions.par_iter())
+                .map(|(env, a)| {
+                    let s = env.step(a)?;
+                    let reset = (s.terminated || s.truncated).then(|| env.reset());
+                    Ok((s, reset))
+                })
+                .collect::<Result<Vec<_>, EnvError>>()
+                .map_err(|source| WorkerError::Env { task, source })?;
+            let mut raw_rewards = Vec::with_capacity(e);
+            for (i, (s, reset)) in results.into_iter().enumerate() {
+                let done = s.terminated || s.truncated;
+                self.discounted[i] = self.discounted[i] * self.config.gamma + s.reward;
+                self.episode_return[i] += s.reward;
+                self.episode_len[i] += 1;
+                raw_rewards.push(s.reward);
+                t.masks.push(if done { 0.0 } else { 1.0 });
+                // A time-limit end (not a task end) bootstraps from V(s).
+                t.timeouts.push(if s.truncated && !s.terminated {
+                    0.0
+                } else {
+                    1.0
+                });
+                match reset {
+                    Some(obs) => {
+                        t.episodes.push(EpisodeStats {
+                            total_return: self.episode_return[i],
+                            length: self.episode_len[i],
+                            design_success: s.design_success,
+                        });
+                        self.recent.push_back(self.episode_return[i]);
+                        if self.recent.len() > RECENT_EPISODES {
+                            self.recent.pop_front();
+                        }
+                        self.episodes += 1;
+                        self.episode_return[i] = 0.0;
+                        self.episode_len[i] = 0;
+                        self.episode_actions[i].clear();
+                        self.current[i] = obs;
+                    }
+                    None => {
+                        self.episode_actions[i].push(actions[i].clone());
+                        self.current[i] = s.obs;
+                    }
+                }
+            }
+            self.steps += e as u64;
+            self.update_obs_stats();
+            let rets: Vec<[f64; 1]> = self.discounted.iter().map(|&r| [r]).collect();
+            let refs: Vec<&[f64]> = rets.iter().map(|r| r.as_slice()).collect();
+            self.ret_rms.update(&refs);
+            let scale = (self.ret_rms.var[0] + 1e-8).sqrt();
+            for (i, r) in raw_rewards.iter().enumerate() {
+                let clip = self.config.clip_reward;
+                t.rewards.push((r / scale).clamp(-clip, clip) as f32);
+                if t.masks[t.masks.len() - e + i] == 0.0 {
+                    self.discounted[i] = 0.0;
+                }
+            }
+            for a in &acted.actions {
+                t.actions.extend_from_slice(a);
+            }
+            t.log_probs.extend_from_slice(&acted.log_probs);
+            t.values.extend_from_slice(&acted.values);
+        }
+        let batch = self.observation_batch(policy)?;
+        t.last_values = policy.act(&batch, ActMode::Deterministic, rng)?.values;
+        Ok(t)
+    }
+
+    /// Stores everything needed to continue exactly: statistics, counters and
+    /// each environment's current-episode actions, under `worker/<task>/`.
+    pub fn write(&self, f: &mut TensorFile) {
+        let p = format!("worker/{}", self.config.task.name());
+        let e = self.envs.len();
+        let rms = |f: &mut TensorFile, name: &str, r: &RunningMeanStd| {
+            f.insert(
+                format!("{p}/{name}/mean"),
+                vec![r.len()],
+                ArrayData::F64(r.mean.clone()),
+            );
+            f.insert(
+                format!("{p}/{name}/var"),
+                vec![r.len()],
+                ArrayData::F64(r.var.clone()),
+            );
+            f.insert(
+                format!("{p}/{name}/count"),
+                vec![1],
+                ArrayData::F64(vec![r.count]),
+            );
+        };
+        rms(f, "obs_rms", &self.obs_rms);
+        rms(f, "ret_rms", &self.ret_rms);
+        f.insert(
+            format!("{p}/discounted"),
+            vec![e],
+            ArrayData::F64(self.discounted.clone()),
+        );
+        f.insert(
+            format!("{p}/episode_return"),
+            vec![e],
+            ArrayData::F64(self.episode_return.clone()),
+        );
+        f.insert(
+            format!("{p}/episode_len"),
+            vec![e],
+            ArrayData::I64(self.episode_len.iter().map(|&x| x as i64).collect()),
+        );
+        let recent: Vec<f64> = self.recent.iter().copied().collect();
+        f.insert(
+            format!("{p}/recent"),
+            vec![recent.len()],
+            ArrayData::F64(recent),
+        );
+        f.insert(
+            format!("{p}/counters"),
+            vec![2],
+            ArrayData::I64(vec![self.episodes as i64, self.steps as i64]),
+        );
+        let n = self.config.n_cells();
+        for (i, log) in self.episode_actions.iter().enumerate() {
+            let flat: Vec<f64> = log.iter().flatten().copied().collect();
+            f.insert(
+                format!("{p}/env{i}/actions"),
+                vec![log.len(), n],
+                ArrayData::F64(flat),
+            );
+        }
+    }
+
+    /// Rebuilds a worker saved by [`TaskWorker::write`]: statistics and
+    /// counters are read back and every environment replays its logged
+    /// actions, which puts its simulator exactly where it was.
+    pub fn restore(
+        config: WorkerConfig,
+        f: &TensorFile,
+        path: &Path,
+    ) -> Result<TaskWorker, WorkerError> {
+        let task = config.task.name();
+        let p = format!("worker/{task}");
+        let e = config.n_envs;
+        let n = config.n_cells();
+        let k = config.task.task_observation_len();
+        let envs = (0..e)
+            .map(|_| config.make_env())
+            .collect::<Result<Vec<_>, _>>()?;
+        let read_rms = |name: &str, len: usize| -> Result<RunningMeanStd, PolicyError> {
+            Ok(RunningMeanStd {
+                mean: f.f64(&format!("{p}/{name}/mean"), &[len], path)?.to_vec(),
+                var: f.f64(&format!("{p}/{name}/var"), &[len], path)?.to_vec(),
+                count: f.f64(&format!("{p}/{name}/count"), &[1], path)?[0],
+            })
+        };
+        let obs_rms = read_rms("obs_rms", n * MODULAR_DIM + k)?;
+        let ret_rms = read_rms("ret_rms", 1)?;
+        let recent_len = f
+            .array(&format!("{p}/recent"), path)?
+            .shape
+            .first()
+            .copied()
+            .unwrap_or(0);
+        let counters = f.i64(&format!("{p}/counters"), &[2], path)?;
+        let mut w = TaskWorker {
+            current: Vec::new(),
+            obs_rms,
+            ret_rms,
+            discounted: f.f64(&format!("{p}/discounted"), &[e], path)?.to_vec(),
+            episode_return: f.f64(&format!("{p}/episode_return"), &[e], path)?.to_vec(),
+            episode_len: f
+                .i64(&format!("{p}/episode_len"), &[e], path)?
+                .iter()
+                .map(|&x| x.max(0) as usize)
+                .collect(),
+            episode_actions: Vec::with_capacity(e),
+            recent: f
+                .f64(&format!("{p}/recent"), &[recent_len], path)?
+                .iter()
+                .copied()
+                .collect(),
+            episodes: counters[0].max(0) as u64,
+            steps: counters[1].max(0) as u64,
+            config,
+            envs,
+        };
+        for i in 0..e {
+            let name = format!("{p}/env{i}/actions");
+            let len = f.array(&name, path)?.shape.first().copied().unwrap_or(0);
+            let flat = f.f64(&name, &[len, n], path)?;
+            let log: Vec<Vec<f64>> = flat.chunks(n.max(1)).map(<[f64]>::to_vec).collect();
+            let env = &mut w.envs[i];
+            for (step, a) in log.iter().enumerate() {
+                let s = env
+                    .step(a)
+                    .map_err(|source| WorkerError::Env { task, source })?;
+                if s.terminated || s.truncated {
+                    return Err(WorkerError::Policy(PolicyError::File {
+                        path: path.to_path_buf(),
+                        message: format!(
+                            "{name}: the episode ends at replayed step {step}, before the log does"
+                        ),
+                    }));
+                }
+            }
+            w.episode_actions.push(log);
+            w.current.push(env.observation());
+        }
+        Ok(w)
+    }
+}
+
+/// One deterministic episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalResult {
+    /// Task name.
+    pub task: &'static str,
+    /// Raw return.
+    pub total_return: f64,
+    /// Steps (design steps included).
+    pub steps: usize,
+    /// The designed (or fixed) body.
+    pub design: Body,
+    /// False if the design was invalid (the return is then 0).
+    pub design_success: bool,
+}
+
+/// Runs one episode with argmax designs and mean actions, normalising
+/// observations with the frozen statistics `obs_stats`.
+pub fn evaluate(
+    policy: &Policy,
+    config: &WorkerConfig,
+    obs_stats: &RunningMeanStd,
+) -> Result<EvalResult, WorkerError> {
+    let task = config.task.name();
+    let mut env = config.make_env()?;
+    let mut obs = env.observation();
+    let mut rng = rand::rngs::mock::StepRng::new(0, 0);
+    let (mut total, mut steps) = (0.0, 0);
+    loop {
+        let mut batch = ObsBatch::new(policy.config());
+        encode(&obs, obs_stats, config, &mut batch)?;
+        let acted = policy.act(&batch, ActMode::Deterministic, &mut rng)?;
+        let a: Vec<f64> = acted.actions[0].iter().map(|&x| f64::from(x)).collect();
+        let s = env
+            .step(&a)
+            .map_err(|source| WorkerError::Env { task, source })?;
+        total += s.reward;
+        steps += 1;
+        if s.terminated || s.truncated {
+            return Ok(EvalResult {
+                task,
+                total_return: total,
+                steps,
+                design: env.design().clone(),
+                design_success: s.design_success,
+            });
+        }
+        obs = s.obs;
+    }
+}

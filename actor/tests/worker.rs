@@ -1,0 +1,98 @@
+//! Rollouts: structure of the trajectories, normalisation, exact resume.
+
+use candle_core::Device;
+use preco_actor::{evaluate, TaskWorker, WorkerConfig};
+use preco_envs::TaskId;
+use preco_policy::store::TensorFile;
+use preco_policy::{Policy, PolicyConfig};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+fn small_policy(other_dim: usize) -> Policy {
+    let c = PolicyConfig {
+        layers: 1,
+        d_model: 16,
+        d_ff: 32,
+        decoder_hidden: 16,
+        ..PolicyConfig::paper(25, other_dim)
+    };
+    Policy::new(c, 0, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn trajectories_start_with_design_and_are_normalised() {
+    let policy = small_policy(14);
+    let mut w = TaskWorker::new(WorkerConfig::new(TaskId::UpStepper, 3, 14)).unwrap();
+    let mut rng = StdRng::seed_from_u64(1);
+    let t = w.collect(&policy, 7, 40, &mut rng).unwrap();
+    t.validate().unwrap();
+    assert_eq!(t.policy_version, 7);
+    assert!(
+        (0..3).all(|e| t.obs.design[e]),
+        "first row of every env is a design step"
+    );
+    assert!(t.rewards.iter().all(|r| r.abs() <= 10.0));
+    // Control rows: tokens normalised and clipped; design rows: reward 0.
+    let f = t.obs.token_dim;
+    for i in 0..t.len() {
+        let row = t.obs.row(i);
+        if row.design {
+            assert_eq!(t.rewards[i], 0.0);
+            assert!(row
+                .tokens
+                .chunks(f)
+                .all(|c| c[45..].iter().all(|&x| x == 0.0)));
+        } else {
+            assert!(row.tokens.iter().all(|x| x.abs() <= 10.0));
+        }
+    }
+    // Random designs are often invalid: those episodes end at once.
+    assert!(t.episodes.iter().all(|e| e.design_success || e.length == 1));
+    let wrong = small_policy(2);
+    assert!(w
+        .collect(&wrong, 0, 1, &mut rng)
+        .unwrap_err()
+        .to_string()
+        .contains("task-vector width"));
+}
+
+#[test]
+fn a_restored_worker_continues_exactly() {
+    let policy = small_policy(2);
+    let config = WorkerConfig::new(TaskId::Walker, 2, 2);
+    let mut whole = TaskWorker::new(config.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(3);
+    let a1 = whole.collect(&policy, 0, 30, &mut rng).unwrap();
+    let a2 = whole.collect(&policy, 0, 30, &mut rng).unwrap();
+
+    let mut half = TaskWorker::new(config.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(3);
+    let b1 = half.collect(&policy, 0, 30, &mut rng).unwrap();
+    let mut f = TensorFile::default();
+    half.write(&mut f);
+    let dir = std::env::temp_dir().join(format!("preco-actor-{}", std::process::id()));
+    let path = dir.join("w.safetensors");
+    f.save(&path).unwrap();
+    drop(half);
+    let mut restored =
+        TaskWorker::restore(config, &TensorFile::load(&path).unwrap(), &path).unwrap();
+    let b2 = restored.collect(&policy, 0, 30, &mut rng).unwrap();
+    assert_eq!(a1, b1);
+    assert_eq!(
+        a2, b2,
+        "the second half after restore equals the uninterrupted run"
+    );
+    assert_eq!(restored.steps(), 120);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn evaluation_is_deterministic() {
+    let policy = small_policy(2);
+    let config = WorkerConfig::new(TaskId::Walker, 1, 2);
+    let w = TaskWorker::new(config.clone()).unwrap();
+    let a = evaluate(&policy, &config, w.obs_stats()).unwrap();
+    let b = evaluate(&policy, &config, w.obs_stats()).unwrap();
+    assert_eq!(a, b);
+    assert!(a.steps >= 1);
+}
