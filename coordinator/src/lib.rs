@@ -1,1 +1,18 @@
-//! K-task scheduling and the job API (later; not yet implemented).
+//! The coordinator schedules a training run over K tasks: one rollout worker
+//! (environment group) per task, equally weighted, one PPO learner, periodic
+//! deterministic evaluation, metrics, best-design pictures and atomic
+//! checkpoints that resume bit for bit. Today everything runs embedded in one
+//! process; the actor/learner split over gRPC reuses the same pieces.
+//!
+//! ```no_run
+//! use preco_coordinator::{TrainConfig, Trainer};
+//! let config = TrainConfig::small(vec!["Walker-v0".into()]);
+//! let mut trainer = Trainer::new(config, "runs/demo".into()).unwrap();
+//! trainer.run(|report| println!("{}: {:?}", report.iteration, report.eval_score)).unwrap();
+//! ```
+
+#![warn(missing_docs)]
+
+mod train;
+
+pub use train::{IterationReport, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE};

@@ -191,6 +191,9 @@ pub struct UpdateStats {
     pub first_loss: f64,
     /// Loss of the last minibatch of the last epoch.
     pub last_loss: f64,
+    /// Loss of that first minibatch again, after all gradient steps: below
+    /// `first_loss` when the update fitted its data.
+    pub first_loss_after: f64,
     /// Mean value estimate and return, for explained-variance style checks.
     pub mean_return: f64,
 }
@@ -281,6 +284,7 @@ impl Learner {
         };
         let mut params = self.policy.values()?;
         let mut index: Vec<usize> = (0..rows).collect();
+        let mut first: Option<(PolicyInput, Targets)> = None;
         for epoch in 0..cfg.epochs {
             index.shuffle(rng);
             for mb in 0..cfg.minibatches {
@@ -306,6 +310,7 @@ impl Learner {
                 self.policy.set_values(&params)?;
                 if epoch == 0 && mb == 0 {
                     stats.first_loss = s.loss;
+                    first = Some((input, targets));
                 }
                 stats.last_loss = s.loss;
                 stats.gradient_steps += 1;
@@ -318,6 +323,9 @@ impl Learner {
                 m.clip_fraction += s.clip_fraction;
                 m.grad_norm += s.grad_norm;
             }
+        }
+        if let Some((input, targets)) = first {
+            stats.first_loss_after = ppo_loss(&self.policy, &cfg, &input, &targets)?.1.loss;
         }
         let k = stats.gradient_steps.max(1) as f64;
         let m = &mut stats.mean;

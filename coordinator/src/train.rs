@@ -1,0 +1,587 @@
+//! The embedded training loop (PreCo's multi-task PPO, or co-design from
+//! scratch on one task when K = 1).
+
+use candle_core::Device;
+use preco_actor::{evaluate, EvalResult, TaskWorker, WorkerConfig, WorkerError};
+use preco_envs::{CodesignConfig, EnvError, TaskId};
+use preco_learner::{linear_lr, Learner, LearnerError, PpoConfig, UpdateStats};
+use preco_policy::store::{ArrayData, TensorFile};
+use preco_policy::trajectory::TrajectoryBatch;
+use preco_policy::{Policy, PolicyConfig, PolicyError};
+use preco_telemetry::MetricsSink;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// File name of the latest checkpoint in a run directory.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// Format tag of checkpoints.
+const CHECKPOINT_FORMAT: &str = "preco-checkpoint-v1";
+
+/// Errors of a training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A bad configuration value.
+    #[error("train config: {0}")]
+    Config(String),
+    /// An unknown task name.
+    #[error(transparent)]
+    Task(#[from] EnvError),
+    /// Rollouts failed.
+    #[error(transparent)]
+    Worker(#[from] WorkerError),
+    /// The update failed.
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// Files (checkpoints, weights).
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    /// Metrics files.
+    #[error(transparent)]
+    Telemetry(#[from] preco_telemetry::TelemetryError),
+    /// Design pictures.
+    #[error(transparent)]
+    Render(#[from] preco_render::RenderError),
+    /// Other file output.
+    #[error("{path}: {source}")]
+    Io {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+/// Everything that defines a run. Saved in every checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Task names, one environment group each, equally weighted.
+    pub tasks: Vec<String>,
+    /// PPO iterations.
+    pub iterations: usize,
+    /// Transitions per task per iteration (PreCo Table 2: 5120; decisions D14).
+    pub steps_per_task: usize,
+    /// Parallel environments per task (`steps_per_task` must divide evenly).
+    pub envs_per_task: usize,
+    /// Master seed: weights, sampling, minibatches.
+    pub seed: u64,
+    /// Design-space width.
+    pub width: usize,
+    /// Design-space height.
+    pub height: usize,
+    /// Network.
+    pub policy: PolicyConfig,
+    /// PPO.
+    pub ppo: PpoConfig,
+    /// Iterations between deterministic evaluations (and at iteration 0).
+    pub eval_interval: usize,
+    /// Iterations between checkpoints (one is always written at the end).
+    pub checkpoint_interval: usize,
+    /// Learning-rate decay horizon in iterations (default: `iterations`).
+    pub lr_horizon: Option<usize>,
+}
+
+impl TrainConfig {
+    /// The paper's configuration on these tasks: 5×5, 3-layer d = 128
+    /// network, 5120 steps per task per iteration, 2000 iterations.
+    pub fn paper(tasks: Vec<String>) -> TrainConfig {
+        TrainConfig {
+            tasks,
+            iterations: 2000,
+            steps_per_task: 5120,
+            envs_per_task: 8,
+            seed: 0,
+            width: 5,
+            height: 5,
+            policy: PolicyConfig::paper(25, 0),
+            ppo: PpoConfig::default(),
+            eval_interval: 10,
+            checkpoint_interval: 10,
+            lr_horizon: None,
+        }
+    }
+
+    /// A small budget that finishes in minutes on a laptop: 1-layer d = 64
+    /// network, 1024 steps per task per iteration, 20 iterations.
+    pub fn small(tasks: Vec<String>) -> TrainConfig {
+        TrainConfig {
+            iterations: 20,
+            steps_per_task: 1024,
+            envs_per_task: 8,
+            policy: PolicyConfig::reference_small(25, 0),
+            eval_interval: 5,
+            checkpoint_interval: 5,
+            ..TrainConfig::paper(tasks)
+        }
+    }
+
+    /// The tasks, checked.
+    pub fn task_ids(&self) -> Result<Vec<TaskId>, TrainError> {
+        if self.tasks.is_empty() {
+            return Err(TrainError::Config("no tasks given".into()));
+        }
+        let ids = self
+            .tasks
+            .iter()
+            .map(|t| TaskId::from_name(t))
+            .collect::<Result<Vec<_>, _>>()?;
+        for (i, t) in ids.iter().enumerate() {
+            if ids[..i].contains(t) {
+                return Err(TrainError::Config(format!("task {} given twice", t.name())));
+            }
+        }
+        Ok(ids)
+    }
+
+    /// Fills derived sizes (cells, task-vector padding) and checks the rest.
+    fn resolve(mut self) -> Result<(TrainConfig, Vec<TaskId>), TrainError> {
+        let ids = self.task_ids()?;
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.width == 0 || self.height == 0 {
+            return bad(format!("design space {}×{}", self.width, self.height));
+        }
+        if self.envs_per_task == 0 || self.steps_per_task % self.envs_per_task != 0 {
+            return bad(format!(
+                "steps_per_task {} is not a multiple of envs_per_task {}",
+                self.steps_per_task, self.envs_per_task
+            ));
+        }
+        if self.steps_per_task == 0 {
+            return bad("steps_per_task is 0".into());
+        }
+        if self.steps_per_task * ids.len() < self.ppo.minibatches {
+            return bad(format!(
+                "{} transitions per iteration cannot fill {} minibatches",
+                self.steps_per_task * ids.len(),
+                self.ppo.minibatches
+            ));
+        }
+        self.policy.n_cells = self.width * self.height;
+        // Zero-pad every task vector to the largest (decisions D16).
+        self.policy.other_dim = ids
+            .iter()
+            .map(|t| t.task_observation_len())
+            .max()
+            .unwrap_or(0);
+        self.policy.validate()?;
+        Ok((self, ids))
+    }
+
+    fn worker_config(&self, task: TaskId) -> WorkerConfig {
+        let mut w = WorkerConfig::new(task, self.envs_per_task, self.policy.other_dim);
+        w.codesign = CodesignConfig {
+            width: self.width,
+            height: self.height,
+            ..CodesignConfig::default()
+        };
+        w.gamma = self.ppo.gamma;
+        w
+    }
+}
+
+/// What one iteration did.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct IterationReport {
+    /// Iteration index (0-based).
+    pub iteration: usize,
+    /// Environment steps so far, all tasks.
+    pub timesteps: u64,
+    /// Finished training episodes so far, all tasks.
+    pub episodes: u64,
+    /// Mean over tasks of the last-10-episode training return.
+    pub train_score: f64,
+    /// Mean deterministic return over tasks, on evaluation iterations.
+    pub eval_score: Option<f64>,
+    /// Per-task deterministic returns (evaluation iterations).
+    pub eval: Vec<(String, f64)>,
+    /// The deterministic design of the first task (evaluation iterations).
+    pub eval_design: Option<Vec<Vec<i64>>>,
+    /// PPO statistics.
+    pub update: UpdateStats,
+    /// Share of this iteration's finished episodes with a valid design.
+    pub design_success_rate: f64,
+    /// Seconds collecting rollouts.
+    pub rollout_seconds: f64,
+    /// Seconds in the PPO update.
+    pub update_seconds: f64,
+    /// Wall-clock seconds since the run started (all resumed segments).
+    pub wall_seconds: f64,
+}
+
+/// A training run.
+#[derive(Debug)]
+pub struct Trainer {
+    config: TrainConfig,
+    tasks: Vec<TaskId>,
+    learner: Learner,
+    workers: Vec<TaskWorker>,
+    iteration: usize,
+    out_dir: PathBuf,
+    best_eval: f64,
+    wall_before: f64,
+    started: Instant,
+    metrics: Option<MetricsSink>,
+}
+
+/// Independent streams from one seed (SplitMix64 of seed, iteration, stream).
+fn stream(seed: u64, iteration: usize, stream: u64) -> StdRng {
+    let mut z = seed
+        ^ (iteration as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// Stream id of the minibatch permutations (task rollouts use 0..K).
+const UPDATE_STREAM: u64 = 1 << 32;
+
+impl Trainer {
+    /// A fresh run writing into `out_dir`.
+    pub fn new(config: TrainConfig, out_dir: PathBuf) -> Result<Trainer, TrainError> {
+        let (config, tasks) = config.resolve()?;
+        let policy = Policy::new(config.policy.clone(), config.seed, &Device::Cpu)?;
+        let learner = Learner::new(policy, config.ppo.clone());
+        let workers = tasks
+            .iter()
+            .map(|&t| TaskWorker::new(config.worker_config(t)))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Trainer {
+            config,
+            tasks,
+            learner,
+            workers,
+            iteration: 0,
+            out_dir,
+            best_eval: f64::NEG_INFINITY,
+            wall_before: 0.0,
+            started: Instant::now(),
+            metrics: None,
+        })
+    }
+
+    /// Continues the run saved in `checkpoint`; `iterations`, if given,
+    /// replaces the planned total (the learning-rate horizon stays as saved).
+    pub fn resume(
+        checkpoint: &Path,
+        out_dir: PathBuf,
+        iterations: Option<usize>,
+    ) -> Result<Trainer, TrainError> {
+        let f = TensorFile::load(checkpoint)?;
+        let format = f.meta("format/checkpoint", checkpoint)?;
+        if format != CHECKPOINT_FORMAT {
+            return Err(PolicyError::File {
+                path: checkpoint.to_path_buf(),
+                message: format!(
+                    "metadata `format/checkpoint` is {format:?}, expected {CHECKPOINT_FORMAT:?}"
+                ),
+            }
+            .into());
+        }
+        let file_err = |message: String| {
+            TrainError::Policy(PolicyError::File {
+                path: checkpoint.to_path_buf(),
+                message,
+            })
+        };
+        let mut config: TrainConfig = serde_json::from_str(f.meta("train/config", checkpoint)?)
+            .map_err(|e| file_err(format!("metadata `train/config`: {e}")))?;
+        let iteration: usize = f
+            .meta("train/iteration", checkpoint)?
+            .parse()
+            .map_err(|e| file_err(format!("metadata `train/iteration`: {e}")))?;
+        if config.lr_horizon.is_none() {
+            config.lr_horizon = Some(config.iterations);
+        }
+        if let Some(n) = iterations {
+            config.iterations = n;
+        }
+        let (config, tasks) = config.resolve()?;
+        let learner = Learner::read(&f, checkpoint, &Device::Cpu)?;
+        if learner.policy.config() != &config.policy {
+            return Err(file_err(
+                "the weights' config differs from `train/config`".into(),
+            ));
+        }
+        let workers = tasks
+            .iter()
+            .map(|&t| TaskWorker::restore(config.worker_config(t), &f, checkpoint))
+            .collect::<Result<Vec<_>, _>>()?;
+        let scalar =
+            |name: &str| -> Result<f64, TrainError> { Ok(f.f64(name, &[1], checkpoint)?[0]) };
+        Ok(Trainer {
+            best_eval: scalar("train/best_eval")?,
+            wall_before: scalar("train/wall_seconds")?,
+            config,
+            tasks,
+            learner,
+            workers,
+            iteration,
+            out_dir,
+            started: Instant::now(),
+            metrics: None,
+        })
+    }
+
+    /// The resolved configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// Iterations completed.
+    pub fn iteration(&self) -> usize {
+        self.iteration
+    }
+
+    /// The learner (policy, optimiser, version).
+    pub fn learner(&self) -> &Learner {
+        &self.learner
+    }
+
+    /// The run directory.
+    pub fn out_dir(&self) -> &Path {
+        &self.out_dir
+    }
+
+    /// Rollouts of every task in parallel, then one PPO update.
+    pub fn step(&mut self) -> Result<IterationReport, TrainError> {
+        let j = self.iteration;
+        let lr = linear_lr(
+            self.config.ppo.lr,
+            j,
+            self.config.lr_horizon.unwrap_or(self.config.iterations),
+        );
+        let horizon = self.config.steps_per_task / self.config.envs_per_task;
+        let t0 = Instant::now();
+        let policy = &self.learner.policy;
+        let version = self.learner.version;
+        let seed = self.config.seed;
+        let batches: Vec<TrajectoryBatch> = self
+            .workers
+            .par_iter_mut()
+            .enumerate()
+            .map(|(k, w)| {
+                let mut rng = stream(seed, j, k as u64);
+                w.collect(policy, version, horizon, &mut rng)
+            })
+            .collect::<Result<_, _>>()?;
+        let rollout_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let mut rng = stream(seed, j, UPDATE_STREAM);
+        let update = self.learner.update(&batches, lr, &mut rng)?;
+        let update_seconds = t1.elapsed().as_secs_f64();
+        let finished: Vec<_> = batches.iter().flat_map(|b| b.episodes.iter()).collect();
+        let design_success_rate = if finished.is_empty() {
+            f64::NAN
+        } else {
+            finished.iter().filter(|e| e.design_success).count() as f64 / finished.len() as f64
+        };
+        self.iteration += 1;
+        let scores: Vec<f64> = self
+            .workers
+            .iter()
+            .map(TaskWorker::train_score)
+            .filter(|s| s.is_finite())
+            .collect();
+        Ok(IterationReport {
+            iteration: j,
+            timesteps: self.workers.iter().map(TaskWorker::steps).sum(),
+            episodes: self.workers.iter().map(TaskWorker::episodes).sum(),
+            train_score: if scores.is_empty() {
+                f64::NAN
+            } else {
+                scores.iter().sum::<f64>() / scores.len() as f64
+            },
+            eval_score: None,
+            eval: Vec::new(),
+            eval_design: None,
+            update,
+            design_success_rate,
+            rollout_seconds,
+            update_seconds,
+            wall_seconds: self.wall_before + self.started.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Deterministic episodes (argmax design, mean actions), one per task,
+    /// with each task's training statistics frozen.
+    pub fn evaluate(&self) -> Result<Vec<EvalResult>, TrainError> {
+        let policy = &self.learner.policy;
+        Ok(self
+            .workers
+            .par_iter()
+            .map(|w| evaluate(policy, w.config(), w.obs_stats()))
+            .collect::<Result<Vec<_>, _>>()?)
+    }
+
+    /// Runs until the planned number of iterations: evaluation every
+    /// `eval_interval` iterations, metrics every iteration, checkpoints every
+    /// `checkpoint_interval` and at the end. `observe` sees every report.
+    pub fn run(&mut self, mut observe: impl FnMut(&IterationReport)) -> Result<(), TrainError> {
+        std::fs::create_dir_all(&self.out_dir).map_err(|source| TrainError::Io {
+            path: self.out_dir.clone(),
+            source,
+        })?;
+        while self.iteration < self.config.iterations {
+            let mut report = self.step()?;
+            let j = report.iteration;
+            if j % self.config.eval_interval.max(1) == 0 || self.iteration == self.config.iterations
+            {
+                let results = self.evaluate()?;
+                let mean =
+                    results.iter().map(|r| r.total_return).sum::<f64>() / results.len() as f64;
+                report.eval_score = Some(mean);
+                report.eval = results
+                    .iter()
+                    .map(|r| (r.task.to_string(), r.total_return))
+                    .collect();
+                report.eval_design = results.first().map(|r| r.design.to_codes());
+                if mean > self.best_eval {
+                    self.best_eval = mean;
+                    self.save_best(&results, j)?;
+                }
+            }
+            self.record(&report)?;
+            observe(&report);
+            if self.iteration % self.config.checkpoint_interval.max(1) == 0
+                || self.iteration == self.config.iterations
+            {
+                self.save_checkpoint(&self.out_dir.join(CHECKPOINT_FILE))?;
+            }
+        }
+        let notes = serde_json::json!({ "tasks": self.config.tasks, "iteration": self.iteration });
+        self.learner
+            .policy
+            .save(&self.out_dir.join("policy.safetensors"), notes)?;
+        Ok(())
+    }
+
+    fn metric_columns(&self) -> Vec<String> {
+        let mut c: Vec<String> = [
+            "timesteps",
+            "episodes",
+            "train_score",
+            "eval_score",
+            "policy_loss",
+            "value_loss",
+            "entropy",
+            "approx_kl",
+            "clip_fraction",
+            "grad_norm",
+            "loss_first_minibatch",
+            "loss_first_minibatch_after",
+            "lr",
+            "design_success_rate",
+            "rollout_seconds",
+            "update_seconds",
+            "env_steps_per_second",
+            "wall_seconds",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        c.extend(self.tasks.iter().map(|t| format!("eval/{}", t.name())));
+        c
+    }
+
+    fn record(&mut self, r: &IterationReport) -> Result<(), TrainError> {
+        if self.metrics.is_none() {
+            let cols = self.metric_columns();
+            let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
+            self.metrics = Some(MetricsSink::new(&self.out_dir, &refs)?);
+        }
+        let u = &r.update;
+        let steps = (self.config.steps_per_task * self.tasks.len()) as f64;
+        let mut values: Vec<(String, f64)> = vec![
+            ("timesteps".into(), r.timesteps as f64),
+            ("episodes".into(), r.episodes as f64),
+            ("train_score".into(), r.train_score),
+            ("policy_loss".into(), u.mean.policy_loss),
+            ("value_loss".into(), u.mean.value_loss),
+            ("entropy".into(), u.mean.entropy),
+            ("approx_kl".into(), u.mean.approx_kl),
+            ("clip_fraction".into(), u.mean.clip_fraction),
+            ("grad_norm".into(), u.mean.grad_norm),
+            ("loss_first_minibatch".into(), u.first_loss),
+            ("loss_first_minibatch_after".into(), u.first_loss_after),
+            ("lr".into(), u.lr),
+            ("design_success_rate".into(), r.design_success_rate),
+            ("rollout_seconds".into(), r.rollout_seconds),
+            ("update_seconds".into(), r.update_seconds),
+            (
+                "env_steps_per_second".into(),
+                steps / r.rollout_seconds.max(1e-9),
+            ),
+            ("wall_seconds".into(), r.wall_seconds),
+        ];
+        if let Some(s) = r.eval_score {
+            values.push(("eval_score".into(), s));
+            for (task, ret) in &r.eval {
+                values.push((format!("eval/{task}"), *ret));
+            }
+        }
+        let refs: Vec<(&str, f64)> = values.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        if let Some(m) = self.metrics.as_mut() {
+            m.record(r.iteration as i64, &refs)?;
+        }
+        Ok(())
+    }
+
+    fn save_best(&self, results: &[EvalResult], iteration: usize) -> Result<(), TrainError> {
+        let Some(first) = results.first() else {
+            return Ok(());
+        };
+        let json = serde_json::json!({
+            "body": first.design.to_codes(),
+            "connections": null,
+            "iteration": iteration,
+            "eval": results.iter().map(|r| serde_json::json!({
+                "task": r.task, "return": r.total_return, "steps": r.steps,
+                "design_success": r.design_success,
+            })).collect::<Vec<_>>(),
+        });
+        let path = self.out_dir.join("best_design.json");
+        let text =
+            serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
+        preco_policy::store::write_atomic(&path, &text)?;
+        if first.design.voxel_count() > 0 {
+            preco_render::write_design_png(
+                &first.design,
+                self.out_dir.join("best_design.png"),
+                32,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Writes everything needed to continue exactly (weights, optimiser,
+    /// statistics, environment logs, counters, config) atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<(), TrainError> {
+        let mut f = TensorFile::default();
+        self.learner.write(&mut f)?;
+        for w in &self.workers {
+            w.write(&mut f);
+        }
+        let config =
+            serde_json::to_string(&self.config).map_err(|e| TrainError::Config(e.to_string()))?;
+        f.metadata
+            .insert("format/checkpoint".into(), CHECKPOINT_FORMAT.into());
+        f.metadata.insert("train/config".into(), config);
+        f.metadata
+            .insert("train/iteration".into(), self.iteration.to_string());
+        f.insert(
+            "train/best_eval",
+            vec![1],
+            ArrayData::F64(vec![self.best_eval]),
+        );
+        let wall = self.wall_before + self.started.elapsed().as_secs_f64();
+        f.insert("train/wall_seconds", vec![1], ArrayData::F64(vec![wall]));
+        f.save(path)?;
+        tracing::debug!(path = %path.display(), iteration = self.iteration, "checkpoint written");
+        Ok(())
+    }
+}

@@ -1,0 +1,116 @@
+//! Training runs: resuming equals an uninterrupted run, bit for bit; a short
+//! run lowers the loss and writes its outputs; bad configs are rejected.
+
+use preco_coordinator::{TrainConfig, Trainer, CHECKPOINT_FILE};
+use preco_policy::PolicyConfig;
+use std::path::PathBuf;
+
+fn tiny(tasks: &[&str], iterations: usize) -> TrainConfig {
+    let mut c = TrainConfig::small(tasks.iter().map(|s| s.to_string()).collect());
+    c.iterations = iterations;
+    c.steps_per_task = 96;
+    c.envs_per_task = 3;
+    c.eval_interval = 2;
+    c.checkpoint_interval = 1;
+    c.policy = PolicyConfig {
+        layers: 1,
+        d_model: 16,
+        d_ff: 32,
+        decoder_hidden: 16,
+        ..c.policy
+    };
+    c.ppo.epochs = 2;
+    c.ppo.minibatches = 4;
+    c
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("preco-train-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+#[test]
+fn two_halves_equal_one_whole_run() {
+    let tasks = ["Walker-v0", "UpStepper-v0"];
+    let whole_dir = dir("whole");
+    let mut whole = Trainer::new(tiny(&tasks, 4), whole_dir.clone()).unwrap();
+    whole.run(|_| {}).unwrap();
+
+    let half_dir = dir("half");
+    // The first half plans the same 4 iterations (same learning-rate decay)
+    // but stops after 2, as a crash would.
+    let mut half_config = tiny(&tasks, 2);
+    half_config.lr_horizon = Some(4);
+    let mut first = Trainer::new(half_config, half_dir.clone()).unwrap();
+    first.run(|_| {}).unwrap();
+    drop(first);
+    let mut second =
+        Trainer::resume(&half_dir.join(CHECKPOINT_FILE), half_dir.clone(), Some(4)).unwrap();
+    assert_eq!(second.iteration(), 2);
+    second.run(|_| {}).unwrap();
+
+    let (a, b) = (whole.learner(), second.learner());
+    assert_eq!(a.version, 4);
+    assert_eq!(a.version, b.version);
+    assert!(
+        a.policy.values().unwrap() == b.policy.values().unwrap(),
+        "weights differ"
+    );
+    assert!(a.adam == b.adam, "optimiser state differs");
+    // Both wrote the same final checkpoint content (wall-clock aside).
+    for d in [&whole_dir, &half_dir] {
+        assert!(d.join("metrics.csv").exists());
+        assert!(d.join("policy.safetensors").exists() && d.join("policy.json").exists());
+        assert!(d.join("best_design.json").exists());
+    }
+    std::fs::remove_dir_all(&whole_dir).ok();
+    std::fs::remove_dir_all(&half_dir).ok();
+}
+
+#[test]
+fn a_short_run_lowers_the_loss_on_its_data() {
+    let d = dir("loss");
+    let mut c = tiny(&["Walker-v0"], 3);
+    c.ppo.epochs = 4;
+    let mut t = Trainer::new(c, d.clone()).unwrap();
+    let mut reports = Vec::new();
+    t.run(|r| reports.push(r.clone())).unwrap();
+    assert_eq!(reports.len(), 3);
+    for r in &reports {
+        assert!(
+            r.update.first_loss_after < r.update.first_loss,
+            "iteration {}: loss {} → {}",
+            r.iteration,
+            r.update.first_loss,
+            r.update.first_loss_after
+        );
+        assert_eq!(r.update.samples, 96);
+    }
+    assert!(reports[0].eval_score.is_some() && reports[2].eval_score.is_some());
+    let csv = std::fs::read_to_string(d.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "header and 3 rows");
+    assert!(csv.lines().next().unwrap().contains("eval/Walker-v0"));
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn bad_configs_are_rejected() {
+    let e = Trainer::new(tiny(&["Walker-v9"], 1), dir("bad"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("Walker-v9"), "{e}");
+    let mut c = tiny(&["Walker-v0"], 1);
+    c.envs_per_task = 5;
+    let e = Trainer::new(c, dir("bad")).unwrap_err().to_string();
+    assert!(e.contains("multiple of envs_per_task"), "{e}");
+    let e = Trainer::new(tiny(&["Walker-v0", "Walker-v0"], 1), dir("bad"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("twice"), "{e}");
+    let p = dir("nockpt").join("missing.safetensors");
+    assert!(Trainer::resume(&p, dir("nockpt"), None)
+        .unwrap_err()
+        .to_string()
+        .contains("missing.safetensors"));
+}
