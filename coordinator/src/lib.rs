@@ -13,6 +13,9 @@
 
 #![warn(missing_docs)]
 
+mod eval;
 mod train;
+
+pub use eval::{StatsSource, TrainedPolicy};
 
 pub use train::{IterationReport, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE};

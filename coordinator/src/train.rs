@@ -144,7 +144,7 @@ impl TrainConfig {
         if self.width == 0 || self.height == 0 {
             return bad(format!("design space {}×{}", self.width, self.height));
         }
-        if self.envs_per_task == 0 || self.steps_per_task % self.envs_per_task != 0 {
+        if self.envs_per_task == 0 || !self.steps_per_task.is_multiple_of(self.envs_per_task) {
             return bad(format!(
                 "steps_per_task {} is not a multiple of envs_per_task {}",
                 self.steps_per_task, self.envs_per_task
@@ -429,7 +429,8 @@ impl Trainer {
         while self.iteration < self.config.iterations {
             let mut report = self.step()?;
             let j = report.iteration;
-            if j % self.config.eval_interval.max(1) == 0 || self.iteration == self.config.iterations
+            if j.is_multiple_of(self.config.eval_interval.max(1))
+                || self.iteration == self.config.iterations
             {
                 let results = self.evaluate()?;
                 let mean =
@@ -447,7 +448,9 @@ impl Trainer {
             }
             self.record(&report)?;
             observe(&report);
-            if self.iteration % self.config.checkpoint_interval.max(1) == 0
+            if self
+                .iteration
+                .is_multiple_of(self.config.checkpoint_interval.max(1))
                 || self.iteration == self.config.iterations
             {
                 self.save_checkpoint(&self.out_dir.join(CHECKPOINT_FILE))?;

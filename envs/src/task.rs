@@ -173,6 +173,12 @@ impl TaskId {
         }
     }
 
+    /// True for the tasks whose observation describes a package (Pusher,
+    /// Carrier, Thrower) rather than the terrain.
+    pub fn has_package(self) -> bool {
+        self.layout() == Layout::Package
+    }
+
     fn layout(self) -> Layout {
         match self {
             TaskId::Walker | TaskId::Climber => Layout::Walk,

@@ -11,6 +11,7 @@ use preco_policy::trajectory::TrajectoryBatch;
 use preco_policy::{ObsBatch, Policy, PolicyInput};
 use rand::seq::SliceRandom;
 use rand::Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -38,6 +39,15 @@ pub struct PpoConfig {
     pub epochs: usize,
     /// Minibatches per epoch (a count, not a size; the remainder is dropped).
     pub minibatches: usize,
+    /// Rows per chunk of a minibatch: chunks run forward/backward in
+    /// parallel and small chunks stay in cache (decisions D18). A fixed size,
+    /// so results do not depend on the thread count.
+    #[serde(default = "default_chunk_rows")]
+    pub chunk_rows: usize,
+}
+
+fn default_chunk_rows() -> usize {
+    64
 }
 
 impl Default for PpoConfig {
@@ -53,6 +63,7 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             epochs: 8,
             minibatches: 8,
+            chunk_rows: default_chunk_rows(),
         }
     }
 }
@@ -274,7 +285,6 @@ impl Learner {
             .map(|a| ((a - mean) / (std + 1e-5)) as f32)
             .collect();
 
-        let n = obs.n_cells;
         let mut stats = UpdateStats {
             samples: rows,
             design_samples: obs.design.iter().filter(|&&d| d).count(),
@@ -284,33 +294,55 @@ impl Learner {
         };
         let mut params = self.policy.values()?;
         let mut index: Vec<usize> = (0..rows).collect();
-        let mut first: Option<(PolicyInput, Targets)> = None;
+        let mut first: Option<Vec<usize>> = None;
         for epoch in 0..cfg.epochs {
             index.shuffle(rng);
             for mb in 0..cfg.minibatches {
                 let sel = &index[mb * mb_size..(mb + 1) * mb_size];
-                let input = PolicyInput::new(&obs, Some(sel), self.policy.device())?;
-                let gather =
-                    |src: &[f32]| input.order.iter().map(|&i| src[i]).collect::<Vec<f32>>();
-                let targets = Targets {
-                    actions: input
-                        .order
-                        .iter()
-                        .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
-                        .collect(),
-                    old_log_probs: gather(&old_lp),
-                    old_values: gather(&old_v),
-                    returns: gather(&returns),
-                    advantages: gather(&adv),
-                };
-                let (loss, mut s) = ppo_loss(&self.policy, &cfg, &input, &targets)?;
-                let mut grads = gradients(&loss, self.policy.vars())?;
+                // The minibatch in a fixed number of row chunks, forward and
+                // backward in parallel, gradients summed in chunk order
+                // (weighted by chunk size: the loss is a mean over rows), so
+                // results do not depend on the number of threads.
+                let chunks: Vec<&[usize]> = sel.chunks(cfg.chunk_rows.max(1)).collect();
+                let parts = chunks
+                    .par_iter()
+                    .map(|chunk| {
+                        let (input, targets) =
+                            self.minibatch(&obs, chunk, &actions, &old_lp, &old_v, &returns, &adv)?;
+                        let (loss, s) = ppo_loss(&self.policy, &cfg, &input, &targets)?;
+                        let grads = gradients(&loss, self.policy.vars())?;
+                        Ok((chunk.len(), s, grads))
+                    })
+                    .collect::<Result<Vec<_>, LearnerError>>()?;
+                let mut grads: Vec<Vec<f32>> = Vec::new();
+                let mut s = LossStats::default();
+                for (len, ps, g) in parts {
+                    let w = len as f64 / sel.len() as f64;
+                    if grads.is_empty() {
+                        grads = g
+                            .iter()
+                            .map(|v| v.iter().map(|x| x * w as f32).collect())
+                            .collect();
+                    } else {
+                        for (acc, v) in grads.iter_mut().zip(&g) {
+                            for (a, x) in acc.iter_mut().zip(v) {
+                                *a += x * w as f32;
+                            }
+                        }
+                    }
+                    s.policy_loss += w * ps.policy_loss;
+                    s.value_loss += w * ps.value_loss;
+                    s.entropy += w * ps.entropy;
+                    s.loss += w * ps.loss;
+                    s.approx_kl += w * ps.approx_kl;
+                    s.clip_fraction += w * ps.clip_fraction;
+                }
                 s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 self.adam.update(&mut params, &grads, lr);
                 self.policy.set_values(&params)?;
                 if epoch == 0 && mb == 0 {
                     stats.first_loss = s.loss;
-                    first = Some((input, targets));
+                    first = Some(sel.to_vec());
                 }
                 stats.last_loss = s.loss;
                 stats.gradient_steps += 1;
@@ -324,7 +356,9 @@ impl Learner {
                 m.grad_norm += s.grad_norm;
             }
         }
-        if let Some((input, targets)) = first {
+        if let Some(sel) = first {
+            let (input, targets) =
+                self.minibatch(&obs, &sel, &actions, &old_lp, &old_v, &returns, &adv)?;
             stats.first_loss_after = ppo_loss(&self.policy, &cfg, &input, &targets)?.1.loss;
         }
         let k = stats.gradient_steps.max(1) as f64;
@@ -342,6 +376,35 @@ impl Learner {
         }
         self.version += 1;
         Ok(stats)
+    }
+
+    /// Tensors and targets of the rows `sel`.
+    #[allow(clippy::too_many_arguments)]
+    fn minibatch(
+        &self,
+        obs: &ObsBatch,
+        sel: &[usize],
+        actions: &[f32],
+        old_lp: &[f32],
+        old_v: &[f32],
+        returns: &[f32],
+        adv: &[f32],
+    ) -> Result<(PolicyInput, Targets), LearnerError> {
+        let n = obs.n_cells;
+        let input = PolicyInput::new(obs, Some(sel), self.policy.device())?;
+        let gather = |src: &[f32]| input.order.iter().map(|&i| src[i]).collect::<Vec<f32>>();
+        let targets = Targets {
+            actions: input
+                .order
+                .iter()
+                .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
+                .collect(),
+            old_log_probs: gather(old_lp),
+            old_values: gather(old_v),
+            returns: gather(returns),
+            advantages: gather(adv),
+        };
+        Ok((input, targets))
     }
 
     /// Writes weights, optimiser state and version into a checkpoint file.

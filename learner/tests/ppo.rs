@@ -315,7 +315,9 @@ fn learner_state_round_trips_exactly() {
         })
         .collect();
     let t = collect(&learner, &mut envs, 32, &mut rng);
-    learner.update(&[t.clone()], 1e-3, &mut rng).unwrap();
+    learner
+        .update(std::slice::from_ref(&t), 1e-3, &mut rng)
+        .unwrap();
     let mut f = TensorFile::default();
     learner.write(&mut f).unwrap();
     let dir = std::env::temp_dir().join(format!("preco-learner-{}", std::process::id()));
@@ -332,7 +334,7 @@ fn learner_state_round_trips_exactly() {
     let (mut a, mut b) = (learner, back);
     let mut r1 = StdRng::seed_from_u64(2);
     let mut r2 = StdRng::seed_from_u64(2);
-    a.update(&[t.clone()], 1e-3, &mut r1).unwrap();
+    a.update(std::slice::from_ref(&t), 1e-3, &mut r1).unwrap();
     b.update(&[t], 1e-3, &mut r2).unwrap();
     assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
     std::fs::remove_dir_all(&dir).ok();

@@ -94,7 +94,7 @@ impl PolicyConfig {
         if self.layers == 0 {
             return bad("layers", self.layers.to_string());
         }
-        if self.heads == 0 || self.d_model % self.heads != 0 {
+        if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return bad(
                 "heads",
                 format!("{} (d_model {})", self.heads, self.d_model),

@@ -41,6 +41,7 @@ pub mod config;
 pub mod dist;
 mod error;
 pub mod input;
+mod kernels;
 mod model;
 pub mod normalize;
 pub mod store;

@@ -7,8 +7,9 @@
 
 use crate::config::{PolicyConfig, Variant, N_MATERIALS};
 use crate::input::PolicyInput;
+use crate::kernels;
 use crate::PolicyError;
-use candle_core::{DType, Device, Tensor, Var, D};
+use candle_core::{DType, Device, Tensor, Var};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -471,15 +472,11 @@ enum Act {
 }
 
 fn linear(p: &[Tensor], l: Linear, x: &Tensor) -> candle_core::Result<Tensor> {
-    x.matmul(&p[l.w].t()?)?.broadcast_add(&p[l.b])
+    kernels::add_repeated(&x.matmul(&p[l.w].t()?)?, &p[l.b])
 }
 
 fn layer_norm(p: &[Tensor], nrm: Norm, x: &Tensor) -> candle_core::Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let y = xc.broadcast_div(&(var + LN_EPS)?.sqrt()?)?;
-    y.broadcast_mul(&p[nrm.g])?.broadcast_add(&p[nrm.b])
+    kernels::layer_norm(x, &p[nrm.g], &p[nrm.b], LN_EPS)
 }
 
 /// Token embedding, position embedding and the pre-LN layers: `[B, N, d]`.
@@ -491,25 +488,30 @@ fn encode(
     key_bias: &Tensor,
 ) -> candle_core::Result<Tensor> {
     let (b, n, f) = tokens.dims3()?;
+    let b_ = b;
     let d = c.d_model;
     let h = c.heads;
     let dh = d / h;
     let x = linear(p, e.input, &tokens.reshape((b * n, f))?)?;
     let x = (x * (d as f64).sqrt())?.reshape((b, n, d))?;
-    let mut x = x.broadcast_add(&p[e.position])?;
+    let mut x = kernels::add_repeated(&x, &p[e.position])?;
     let scale = 1.0 / (dh as f64).sqrt();
     for layer in &e.layers {
         let hdn = layer_norm(p, layer.ln1, &x)?.reshape((b * n, d))?;
-        let qkv = linear(p, layer.in_proj, &hdn)?;
-        let split = |i: usize| -> candle_core::Result<Tensor> {
-            qkv.narrow(1, i * d, d)?
-                .reshape((b, n, h, dh))?
-                .transpose(1, 2)?
-                .contiguous()
+        // Q, K and V from row blocks of the packed projection (contiguous
+        // slices of the weight, so no strided copies of the activations).
+        let project = |i: usize| -> candle_core::Result<Tensor> {
+            let w = p[layer.in_proj.w].narrow(0, i * d, d)?;
+            let b = p[layer.in_proj.b].narrow(0, i * d, d)?;
+            let y = kernels::add_repeated(&hdn.matmul(&w.t()?)?, &b)?;
+            if h == 1 {
+                y.reshape((b_, n, 1, dh))?.transpose(1, 2)
+            } else {
+                y.reshape((b_, n, h, dh))?.transpose(1, 2)?.contiguous()
+            }
         };
-        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-        let scores = (q.matmul(&k.t()?)? * scale)?.broadcast_add(key_bias)?;
-        let attn = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let (q, k, v) = (project(0)?, project(1)?, project(2)?);
+        let attn = kernels::masked_softmax(&q.matmul(&k.t()?)?, key_bias, scale)?;
         let o = attn.matmul(&v)?.transpose(1, 2)?.reshape((b * n, d))?;
         let o = linear(p, layer.out_proj, &o)?.reshape((b, n, d))?;
         x = (x + o)?;

@@ -36,7 +36,10 @@ fn control_row(
     (tokens, other, pad, act)
 }
 
-fn batch_of(c: &PolicyConfig, rows: &[(bool, Vec<f32>, Vec<f32>, Vec<u8>, Vec<u8>)]) -> ObsBatch {
+/// One row: design flag, tokens, task vector, padding, actuator mask.
+type Row = (bool, Vec<f32>, Vec<f32>, Vec<u8>, Vec<u8>);
+
+fn batch_of(c: &PolicyConfig, rows: &[Row]) -> ObsBatch {
     let mut b = ObsBatch::new(c);
     for (design, t, o, p, a) in rows {
         b.push(ObsRow {

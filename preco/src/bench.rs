@@ -50,6 +50,25 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Rollout (with inference) and PPO-update throughput on the authors'
+    /// configurations (fixed-robot control, CuCo co-design, the paper's net).
+    Train {
+        /// Measured iterations per case (after one warm-up).
+        #[arg(long, default_value_t = 2)]
+        iterations: usize,
+        /// Scale of each case's steps per iteration (CI uses a small one).
+        #[arg(long, default_value_t = 1.0)]
+        scale: f64,
+        /// Only this case (reference-control, cuco-codesign, paper-codesign).
+        #[arg(long)]
+        case: Option<String>,
+        /// Rows per minibatch chunk (parallel forward/backward passes).
+        #[arg(long, default_value_t = 64)]
+        chunk_rows: usize,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
@@ -62,6 +81,16 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             json,
         } => bench_sim(steps, batch, batch_steps, repeats.max(1), json),
         BenchCommand::Env { steps, seed, json } => bench_env(steps, seed, json),
+        BenchCommand::Train {
+            iterations,
+            scale,
+            case,
+            chunk_rows,
+            json,
+        } => {
+            crate::bench_train::bench_train(iterations, scale, chunk_rows, case, json)?;
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 

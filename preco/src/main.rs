@@ -1,13 +1,15 @@
 //! `preco`: the command line of the preco co-design system.
 //!
-//! Today it holds the simulator tools (`preco sim replay`, `preco sim compare`)
-//! and benchmarks (`preco bench sim`), and the EvoGym tasks (`preco env run`,
-//! `preco env replay`); training and the services join it as
-//! their crates land.
+//! It holds the simulator tools (`preco sim replay`, `preco sim compare`),
+//! the EvoGym tasks (`preco env run`, `preco env replay`), training
+//! (`preco train`, `preco eval`) and benchmarks (`preco bench sim|env|train`);
+//! the services join it as their crates land.
 
 mod bench;
+mod bench_train;
 mod env_cmd;
 mod sim_cmd;
+mod train_cmd;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -31,9 +33,14 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Co-design training: from scratch on one task, or pre-training on several.
+    Train(train_cmd::TrainArgs),
+    /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
+    Eval(train_cmd::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
+    configure_threads();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -49,10 +56,35 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// One rayon pool over all cores for preco's own parallelism (environments,
+/// tasks, minibatch chunks), and single-threaded matrix products inside
+/// candle: its per-product threading costs more than it gains at these sizes
+/// (measured: PPO update 1,370 vs 1,910 samples·epochs/s, decisions D18).
+/// candle reads `RAYON_NUM_THREADS` for its products, so the pool is built
+/// first with the requested size and the variable then set to 1.
+fn configure_threads() {
+    let threads = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .is_err()
+    {
+        tracing::debug!("rayon pool already initialised");
+    }
+    // Single-threaded here, before any other thread exists.
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+}
+
 fn run(cli: Cli) -> Result<std::process::ExitCode> {
     match cli.command {
         Command::Sim(c) => sim_cmd::run(c),
         Command::Env(c) => env_cmd::run(c),
         Command::Bench(c) => bench::run(c),
+        Command::Train(a) => train_cmd::train(a),
+        Command::Eval(a) => train_cmd::eval(a),
     }
 }

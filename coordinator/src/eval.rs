@@ -1,0 +1,137 @@
+//! Evaluating a trained policy on any task, seen in training or not.
+
+use crate::train::{TrainConfig, TrainError};
+use candle_core::Device;
+use preco_actor::{evaluate, EvalResult, WorkerConfig};
+use preco_envs::{CodesignConfig, TaskId};
+use preco_policy::config::MODULAR_DIM;
+use preco_policy::store::TensorFile;
+use preco_policy::{Policy, PolicyError, RunningMeanStd};
+use std::path::Path;
+
+/// A policy loaded from a checkpoint, with each training task's observation
+/// statistics.
+#[derive(Debug)]
+pub struct TrainedPolicy {
+    /// The policy.
+    pub policy: Policy,
+    /// The run's configuration.
+    pub config: TrainConfig,
+    /// Observation statistics of each training task.
+    pub stats: Vec<(TaskId, RunningMeanStd)>,
+    /// Iterations the checkpoint had completed.
+    pub iteration: usize,
+}
+
+/// Where an evaluation's observation statistics came from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum StatsSource {
+    /// The task was trained on: its own statistics.
+    Own,
+    /// Zero-shot: pooled from these training tasks (decisions D17).
+    Pooled(Vec<&'static str>),
+}
+
+impl TrainedPolicy {
+    /// Loads a checkpoint written by [`crate::Trainer`].
+    pub fn load(path: &Path) -> Result<TrainedPolicy, TrainError> {
+        let f = TensorFile::load(path)?;
+        let err = |message: String| PolicyError::File {
+            path: path.to_path_buf(),
+            message,
+        };
+        let config: TrainConfig = serde_json::from_str(f.meta("train/config", path)?)
+            .map_err(|e| err(format!("metadata `train/config`: {e}")))?;
+        let iteration = f
+            .meta("train/iteration", path)?
+            .parse()
+            .map_err(|e| err(format!("metadata `train/iteration`: {e}")))?;
+        let pc = preco_policy::weights::config_from_file(&f, path)?;
+        let policy = Policy::new(pc, 0, &Device::Cpu)?;
+        policy.load_tensor_file(&f, path)?;
+        let n = policy.config().n_cells;
+        let mut stats = Vec::new();
+        for task in config.task_ids()? {
+            let p = format!("worker/{}/obs_rms", task.name());
+            let len = n * MODULAR_DIM + task.task_observation_len();
+            stats.push((
+                task,
+                RunningMeanStd {
+                    mean: f.f64(&format!("{p}/mean"), &[len], path)?.to_vec(),
+                    var: f.f64(&format!("{p}/var"), &[len], path)?.to_vec(),
+                    count: f.f64(&format!("{p}/count"), &[1], path)?[0],
+                },
+            ));
+        }
+        Ok(TrainedPolicy {
+            policy,
+            config,
+            stats,
+            iteration,
+        })
+    }
+
+    /// Observation statistics for `task`: its own if it was trained on;
+    /// otherwise the control-token statistics pooled over all training tasks
+    /// and each task-vector element pooled over the training tasks of the
+    /// same observation family (terrain/locomotion or package) that have that
+    /// element, falling back to mean 0, variance 1.
+    pub fn stats_for(&self, task: TaskId) -> (RunningMeanStd, StatsSource) {
+        if let Some((_, s)) = self.stats.iter().find(|(t, _)| *t == task) {
+            return (s.clone(), StatsSource::Own);
+        }
+        let n = self.policy.config().n_cells * MODULAR_DIM;
+        let k = task.task_observation_len();
+        let mut out = RunningMeanStd::new(n + k);
+        let mut used = Vec::new();
+        // Pool by Chan's rule: accumulate count-weighted moments per element.
+        let mut acc = vec![(0.0f64, 0.0f64, 0.0f64); n + k];
+        for (t, s) in &self.stats {
+            let same_family = t.has_package() == task.has_package();
+            let kt = t.task_observation_len();
+            for (i, a) in acc.iter_mut().enumerate() {
+                if i < n || (same_family && i - n < kt) {
+                    let (c, m, v) = (s.count, s.mean[i], s.var[i]);
+                    a.0 += c;
+                    a.1 += c * m;
+                    a.2 += c * (v + m * m);
+                }
+            }
+            if same_family && !used.contains(&t.name()) {
+                used.push(t.name());
+            }
+        }
+        let mut total = 0.0f64;
+        for (i, (c, sm, sq)) in acc.into_iter().enumerate() {
+            if c > 0.0 {
+                let mean = sm / c;
+                out.mean[i] = mean;
+                out.var[i] = (sq / c - mean * mean).max(0.0);
+                total = total.max(c);
+            }
+        }
+        out.count = total.max(out.count);
+        (out, StatsSource::Pooled(used))
+    }
+
+    /// One deterministic episode on `task` (argmax design, mean actions).
+    pub fn evaluate(&self, task: TaskId) -> Result<(EvalResult, StatsSource), TrainError> {
+        let pc = self.policy.config();
+        let k = task.task_observation_len();
+        if k > pc.other_dim {
+            return Err(TrainError::Config(format!(
+                "task {} has a {k}-wide task vector; this policy takes at most {} (train with a task of that width among the tasks)",
+                task.name(),
+                pc.other_dim
+            )));
+        }
+        let mut w = WorkerConfig::new(task, 1, pc.other_dim);
+        w.codesign = CodesignConfig {
+            width: self.config.width,
+            height: self.config.height,
+            ..CodesignConfig::default()
+        };
+        let (stats, source) = self.stats_for(task);
+        Ok((evaluate(&self.policy, &w, &stats)?, source))
+    }
+}

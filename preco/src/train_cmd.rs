@@ -1,0 +1,287 @@
+//! `preco train` and `preco eval`: co-design training (one task from scratch,
+//! or multi-task pre-training) and zero-shot evaluation of a checkpoint.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use preco_coordinator::{StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
+use preco_envs::TaskId;
+use preco_policy::Variant;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// PreCo's pre-training tasks (the paper's K = 4).
+pub const PRETRAIN_TASKS: &str = "Walker-v0,PlatformJumper-v0,UpStepper-v0,ObstacleTraverser-v0";
+
+/// Budget presets.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Preset {
+    /// 1 layer, d = 64, 1024 steps per task per iteration, 20 iterations:
+    /// minutes on a laptop.
+    Small,
+    /// The paper: 3 layers, d = 128, 5120 steps per task, 2000 iterations.
+    Paper,
+}
+
+/// Network variant.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum VariantArg {
+    /// PreCo: one encoder for design and control.
+    Shared,
+    /// PreCo-Sep: separate design and control networks.
+    Separate,
+}
+
+/// `preco train` options.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Comma-separated task names; one task trains from scratch, several
+    /// pre-train on all at once.
+    #[arg(long, default_value = PRETRAIN_TASKS)]
+    tasks: String,
+    /// Budget preset; the options below override it.
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    preset: Preset,
+    /// Run directory (metrics, checkpoints, best design, final weights).
+    #[arg(long, default_value = "runs/pretrain")]
+    out: PathBuf,
+    /// Continue the run in `--out` from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// PPO iterations.
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Transitions per task per iteration.
+    #[arg(long)]
+    steps_per_task: Option<usize>,
+    /// Parallel environments per task.
+    #[arg(long)]
+    envs_per_task: Option<usize>,
+    /// Seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Encoder layers.
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Embedding width.
+    #[arg(long)]
+    d_model: Option<usize>,
+    /// Feed-forward width.
+    #[arg(long)]
+    d_ff: Option<usize>,
+    /// PreCo (shared) or PreCo-Sep (separate).
+    #[arg(long, value_enum)]
+    variant: Option<VariantArg>,
+    /// Iterations between evaluations.
+    #[arg(long)]
+    eval_interval: Option<usize>,
+    /// Iterations between checkpoints.
+    #[arg(long)]
+    checkpoint_interval: Option<usize>,
+    /// PPO epochs per iteration.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Minibatches per epoch.
+    #[arg(long)]
+    minibatches: Option<usize>,
+    /// Learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// A JSON training config (as saved in checkpoints) instead of a preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let tasks: Vec<String> = a
+        .tasks
+        .split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect();
+    let mut c = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("{}: cannot read", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a training config", path.display()))?
+        }
+        None => match a.preset {
+            Preset::Small => TrainConfig::small(tasks.clone()),
+            Preset::Paper => TrainConfig::paper(tasks.clone()),
+        },
+    };
+    if a.config.is_none() || a.tasks != PRETRAIN_TASKS {
+        c.tasks = tasks;
+    }
+    macro_rules! set {
+        ($field:expr, $opt:expr) => {
+            if let Some(v) = $opt {
+                $field = v;
+            }
+        };
+    }
+    set!(c.iterations, a.iterations);
+    set!(c.steps_per_task, a.steps_per_task);
+    set!(c.envs_per_task, a.envs_per_task);
+    set!(c.seed, a.seed);
+    set!(c.policy.layers, a.layers);
+    set!(c.policy.d_model, a.d_model);
+    set!(c.policy.d_ff, a.d_ff);
+    set!(c.eval_interval, a.eval_interval);
+    set!(c.checkpoint_interval, a.checkpoint_interval);
+    set!(c.ppo.epochs, a.epochs);
+    set!(c.ppo.minibatches, a.minibatches);
+    set!(c.ppo.lr, a.lr);
+    if let Some(v) = a.variant {
+        c.policy.variant = match v {
+            VariantArg::Shared => Variant::Shared,
+            VariantArg::Separate => Variant::Separate,
+        };
+    }
+    Ok(c)
+}
+
+fn fmt_score(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.3}")
+    } else {
+        "-".into()
+    }
+}
+
+pub fn train(a: TrainArgs) -> Result<ExitCode> {
+    let checkpoint = a.out.join(CHECKPOINT_FILE);
+    let mut trainer = if a.resume {
+        if !checkpoint.exists() {
+            bail!("{}: no checkpoint to resume from", checkpoint.display());
+        }
+        Trainer::resume(&checkpoint, a.out.clone(), a.iterations)?
+    } else {
+        if checkpoint.exists() {
+            bail!(
+                "{} already holds a run (checkpoint {}); pass --resume to continue it or choose another --out",
+                a.out.display(),
+                checkpoint.display()
+            );
+        }
+        Trainer::new(build_config(&a)?, a.out.clone())?
+    };
+    let c = trainer.config().clone();
+    tracing::info!(
+        tasks = %c.tasks.join(","),
+        iterations = c.iterations,
+        steps_per_task = c.steps_per_task,
+        params = trainer.learner().policy.n_params(),
+        out = %a.out.display(),
+        "training"
+    );
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(c.iterations as u64);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} it  {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        b.set_position(trainer.iteration() as u64);
+        b
+    };
+    let mut last_eval = f64::NAN;
+    trainer.run(|r| {
+        if let Some(e) = r.eval_score {
+            last_eval = e;
+            tracing::info!(
+                iteration = r.iteration,
+                timesteps = r.timesteps,
+                eval = %fmt_score(e),
+                train = %fmt_score(r.train_score),
+                design = ?r.eval_design,
+                "evaluation"
+            );
+        }
+        bar.set_position(r.iteration as u64 + 1);
+        bar.set_message(format!(
+            "steps {}  eval {}  train {}  {:.0} steps/s",
+            r.timesteps,
+            fmt_score(last_eval),
+            fmt_score(r.train_score),
+            (c.steps_per_task * c.tasks.len()) as f64
+                / (r.rollout_seconds + r.update_seconds).max(1e-9)
+        ));
+    })?;
+    bar.finish();
+    println!(
+        "done: {} iterations, last evaluation {}; outputs in {} (metrics.csv, TensorBoard events, best_design.json/png, policy.safetensors, {CHECKPOINT_FILE})",
+        trainer.iteration(),
+        fmt_score(last_eval),
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `preco eval` options.
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Checkpoint of a training run.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Comma-separated tasks (trained or unseen).
+    #[arg(long)]
+    task: String,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let trained = TrainedPolicy::load(&a.checkpoint)?;
+    let mut out = Vec::new();
+    for name in a.task.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let task = TaskId::from_name(name)?;
+        let (r, source) = trained.evaluate(task)?;
+        let source = match source {
+            StatsSource::Own => "own".to_string(),
+            StatsSource::Pooled(from) => {
+                format!("zero-shot (statistics pooled from {})", from.join(", "))
+            }
+        };
+        if !a.json {
+            println!(
+                "{}: return {:.4} in {} steps ({source}){}",
+                r.task,
+                r.total_return,
+                r.steps,
+                if r.design_success {
+                    ""
+                } else {
+                    "; the design is invalid"
+                }
+            );
+            for row in r.design.to_codes() {
+                println!(
+                    "    {}",
+                    row.iter()
+                        .map(|m| m.to_string())
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                );
+            }
+        }
+        out.push(serde_json::json!({
+            "task": r.task, "return": r.total_return, "steps": r.steps,
+            "design_success": r.design_success, "body": r.design.to_codes(), "statistics": source,
+        }));
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({ "iteration": trained.iteration, "results": out })
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
