@@ -366,3 +366,93 @@ fn env_run_reports_an_episode_and_rejects_bad_input() {
         stderr(&o)
     );
 }
+
+#[test]
+fn train_rejects_bad_input_and_resumes_a_run() {
+    let tmp = TempDir::new("train");
+    let out = tmp.0.join("run");
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v9",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "unknown task");
+    assert!(
+        stderr(&o).contains("Walker-v9") && stderr(&o).contains("Walker-v0"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco([
+        "train",
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "resume without a checkpoint");
+    assert!(stderr(&o).contains("no checkpoint"), "{}", stderr(&o));
+    let small = [
+        "--tasks",
+        "Walker-v0",
+        "--iterations",
+        "1",
+        "--steps-per-task",
+        "64",
+        "--envs-per-task",
+        "2",
+        "--layers",
+        "1",
+        "--d-model",
+        "16",
+        "--d-ff",
+        "32",
+        "--quiet",
+    ];
+    let mut args = vec!["train", "--out", out.to_str().unwrap()];
+    args.extend(small);
+    assert_code(&preco(&args), 0, "short training run");
+    let o = preco(&args);
+    assert_code(&o, 2, "a second run into the same folder");
+    assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    let ckpt = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval");
+    let v: Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["results"][0]["task"], "Walker-v0");
+    assert_eq!(v["results"][0]["body"].as_array().unwrap().len(), 5);
+    // Walker's 2-wide task vector cannot feed Hurdler's 14.
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--task",
+        "Hurdler-v0",
+    ]);
+    assert_code(&o, 2, "eval on a wider task");
+    assert!(stderr(&o).contains("Hurdler-v0"), "{}", stderr(&o));
+    // A corrupt checkpoint is named in the error.
+    std::fs::write(&ckpt, b"not a checkpoint").unwrap();
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+    ]);
+    assert_code(&o, 2, "corrupt checkpoint");
+    assert!(
+        stderr(&o).contains("checkpoint.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+}
