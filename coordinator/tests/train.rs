@@ -114,3 +114,57 @@ fn bad_configs_are_rejected() {
         .to_string()
         .contains("missing.safetensors"));
 }
+
+#[test]
+fn zero_shot_statistics_pool_tasks_of_the_same_family() {
+    use candle_core::Device;
+    use preco_coordinator::{StatsSource, TrainedPolicy};
+    use preco_envs::TaskId;
+    use preco_policy::{Policy, RunningMeanStd};
+    let config = tiny(&["Walker-v0", "UpStepper-v0"], 1);
+    let pc = PolicyConfig {
+        other_dim: 14,
+        n_cells: 25,
+        ..config.policy.clone()
+    };
+    let n = 25 * 9;
+    let stats = |k: usize, m: f64| RunningMeanStd {
+        mean: vec![m; n + k],
+        var: vec![1.0; n + k],
+        count: 100.0,
+    };
+    let tp = TrainedPolicy {
+        policy: Policy::new(pc, 0, &Device::Cpu).unwrap(),
+        config,
+        stats: vec![
+            (TaskId::Walker, stats(2, 1.0)),
+            (TaskId::UpStepper, stats(14, 3.0)),
+        ],
+        iteration: 0,
+    };
+    assert_eq!(tp.stats_for(TaskId::UpStepper).1, StatsSource::Own);
+    let (s, source) = tp.stats_for(TaskId::Hurdler);
+    assert_eq!(
+        source,
+        StatsSource::Pooled(vec!["Walker-v0", "UpStepper-v0"])
+    );
+    // Control tokens and the COM velocity: both tasks, equal counts: mean 2,
+    // variance 1 within + 1 between.
+    for i in [0, n - 1, n, n + 1] {
+        assert!(
+            (s.mean[i] - 2.0).abs() < 1e-12 && (s.var[i] - 2.0).abs() < 1e-12,
+            "element {i}"
+        );
+    }
+    // Orientation and floor: only UpStepper has them.
+    for i in [n + 2, n + 13] {
+        assert!(
+            (s.mean[i] - 3.0).abs() < 1e-12 && (s.var[i] - 1.0).abs() < 1e-12,
+            "element {i}"
+        );
+    }
+    // A package task shares only the control-token statistics.
+    let (p, _) = tp.stats_for(TaskId::Pusher);
+    assert!((p.mean[0] - 2.0).abs() < 1e-12);
+    assert_eq!((p.mean[n], p.var[n]), (0.0, 1.0));
+}
