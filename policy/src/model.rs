@@ -401,35 +401,42 @@ impl Policy {
         let (nd, nc) = (x.n_design, x.n_control());
         let (b, n) = (x.len(), c.n_cells);
 
-        // Critic on every row.
-        let critic = encode(p, &l.critic, c, &x.tokens, &x.key_bias)?;
-        let v = head(p, &l.value_head, &critic, &x.other, &x.tokens, Act::Relu)?;
-        let mut v = v.reshape((b, n))?;
-        if c.critic_output_relu {
-            v = v.relu()?;
-        }
-        let values = ((v * &x.keep)?.sum(1)? / x.keep.sum(1)?)?;
-
+        // Critic and actor are independent: run them side by side (candle's
+        // CPU kernels are single-threaded, decisions D18).
+        let critic = || -> candle_core::Result<Tensor> {
+            let critic = encode(p, &l.critic, c, &x.tokens, &x.key_bias)?;
+            let v = head(p, &l.value_head, &critic, &x.other, &x.tokens, Act::Relu)?;
+            let mut v = v.reshape((b, n))?;
+            if c.critic_output_relu {
+                v = v.relu()?;
+            }
+            (v * &x.keep)?.sum(1)? / x.keep.sum(1)?
+        };
         // Actor: the shared encoder once for all rows (PreCo), or one encoder
         // per kind of row (PreCo-Sep).
-        let (design_enc, control_enc) = match &l.control {
-            None => {
-                let e = encode(p, &l.actor, c, &x.tokens, &x.key_bias)?;
-                (e.narrow(0, 0, nd)?, e.narrow(0, nd, nc)?)
-            }
-            Some(control) => {
-                // Each encoder sees only its own rows (none is fine).
-                let part = |enc: &Encoder, start: usize, len: usize| {
-                    if len == 0 {
-                        return Tensor::zeros((0, n, c.d_model), DType::F32, &self.device);
-                    }
-                    let t = x.tokens.narrow(0, start, len)?;
-                    let bias = x.key_bias.narrow(0, start, len)?;
-                    encode(p, enc, c, &t, &bias)
-                };
-                (part(&l.actor, 0, nd)?, part(control, nd, nc)?)
+        let actor = || -> candle_core::Result<(Tensor, Tensor)> {
+            match &l.control {
+                None => {
+                    let e = encode(p, &l.actor, c, &x.tokens, &x.key_bias)?;
+                    Ok((e.narrow(0, 0, nd)?, e.narrow(0, nd, nc)?))
+                }
+                Some(control) => {
+                    // Each encoder sees only its own rows (none is fine).
+                    let part = |enc: &Encoder, start: usize, len: usize| {
+                        if len == 0 {
+                            return Tensor::zeros((0, n, c.d_model), DType::F32, &self.device);
+                        }
+                        let t = x.tokens.narrow(0, start, len)?;
+                        let bias = x.key_bias.narrow(0, start, len)?;
+                        encode(p, enc, c, &t, &bias)
+                    };
+                    Ok((part(&l.actor, 0, nd)?, part(control, nd, nc)?))
+                }
             }
         };
+        let (values, actor) = rayon::join(critic, actor);
+        let values = values?;
+        let (design_enc, control_enc) = actor?;
         let design_logits = if nd > 0 {
             head(
                 p,
