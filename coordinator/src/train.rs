@@ -241,10 +241,20 @@ fn stream(seed: u64, iteration: usize, stream: u64) -> StdRng {
 const UPDATE_STREAM: u64 = 1 << 32;
 
 impl Trainer {
-    /// A fresh run writing into `out_dir`.
+    /// A fresh run writing into `out_dir`, on the CPU.
     pub fn new(config: TrainConfig, out_dir: PathBuf) -> Result<Trainer, TrainError> {
+        Trainer::new_on(config, out_dir, &Device::Cpu)
+    }
+
+    /// A fresh run whose network lives on `device` (a GPU with the `cuda`
+    /// feature; environments always run on the CPU).
+    pub fn new_on(
+        config: TrainConfig,
+        out_dir: PathBuf,
+        device: &Device,
+    ) -> Result<Trainer, TrainError> {
         let (config, tasks) = config.resolve()?;
-        let policy = Policy::new(config.policy.clone(), config.seed, &Device::Cpu)?;
+        let policy = Policy::new(config.policy.clone(), config.seed, device)?;
         let learner = Learner::new(policy, config.ppo.clone());
         let workers = tasks
             .iter()
@@ -270,6 +280,16 @@ impl Trainer {
         checkpoint: &Path,
         out_dir: PathBuf,
         iterations: Option<usize>,
+    ) -> Result<Trainer, TrainError> {
+        Trainer::resume_on(checkpoint, out_dir, iterations, &Device::Cpu)
+    }
+
+    /// [`Trainer::resume`] with the network on `device`.
+    pub fn resume_on(
+        checkpoint: &Path,
+        out_dir: PathBuf,
+        iterations: Option<usize>,
+        device: &Device,
     ) -> Result<Trainer, TrainError> {
         let f = TensorFile::load(checkpoint)?;
         let format = f.meta("format/checkpoint", checkpoint)?;
@@ -301,7 +321,7 @@ impl Trainer {
             config.iterations = n;
         }
         let (config, tasks) = config.resolve()?;
-        let learner = Learner::read(&f, checkpoint, &Device::Cpu)?;
+        let learner = Learner::read(&f, checkpoint, device)?;
         if learner.policy.config() != &config.policy {
             return Err(file_err(
                 "the weights' config differs from `train/config`".into(),

@@ -55,3 +55,22 @@ pub use input::{ObsBatch, ObsRow, PolicyInput};
 pub use model::{Policy, PolicyOutput};
 pub use normalize::RunningMeanStd;
 pub use store::TensorFile;
+
+/// The device named `name`: `cpu`, or `cuda` / `cuda:N` (needs the `cuda`
+/// feature; without it candle reports that CUDA support is not compiled in).
+pub fn device(name: &str) -> Result<candle_core::Device, PolicyError> {
+    match name {
+        "cpu" => Ok(candle_core::Device::Cpu),
+        "cuda" => Ok(candle_core::Device::new_cuda(0)?),
+        other => match other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse::<usize>().ok())
+        {
+            Some(n) => Ok(candle_core::Device::new_cuda(n)?),
+            None => Err(PolicyError::Config {
+                field: "device".into(),
+                value: format!("{other:?} (expected cpu, cuda or cuda:N)"),
+            }),
+        },
+    }
+}

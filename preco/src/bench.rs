@@ -65,6 +65,10 @@ pub enum BenchCommand {
         /// Rows per minibatch chunk (parallel forward/backward passes).
         #[arg(long, default_value_t = 64)]
         chunk_rows: usize,
+        /// Also run the PyTorch twin (bench/torch_twin) with this Python, on
+        /// the same model and batch, and report the update ratio.
+        #[arg(long)]
+        torch: Option<String>,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -86,9 +90,10 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             scale,
             case,
             chunk_rows,
+            torch,
             json,
         } => {
-            crate::bench_train::bench_train(iterations, scale, chunk_rows, case, json)?;
+            crate::bench_train::bench_train(iterations, scale, chunk_rows, case, torch, json)?;
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -2,7 +2,7 @@
 //! on the configurations the authors' pipelines use, so the two can be put
 //! side by side (issue 4's table).
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use preco_actor::{TaskWorker, WorkerConfig};
 use preco_envs::{CodesignConfig, CodesignEnv, TaskId};
@@ -145,11 +145,71 @@ fn env_alone(steps: usize) -> Result<serde_json::Value> {
     }))
 }
 
+/// Runs the PyTorch twin (`bench/torch_twin/ppo_update.py`) on the same
+/// model shape and batch, with the same thread count.
+fn torch_twin(
+    python: &str,
+    case: &serde_json::Value,
+    iterations: usize,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../bench/torch_twin/ppo_update.py"
+    );
+    let arg = |k: &str| case[k].to_string();
+    let design_fraction = if case["codesign"].as_bool().unwrap_or(false) {
+        "0.002"
+    } else {
+        "0"
+    };
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .args(["--layers", &arg("layers"), "--d-model", &arg("d_model")])
+        .args(["--d-ff", &arg("d_ff"), "--heads", "1", "--token-dim", "54"])
+        .args([
+            "--other-dim",
+            "2",
+            "--cells",
+            "25",
+            "--epochs",
+            "8",
+            "--minibatches",
+            "8",
+        ])
+        .args([
+            "--batch",
+            &arg("steps_per_iteration"),
+            "--design-fraction",
+            design_fraction,
+        ])
+        .args([
+            "--iterations",
+            &iterations.to_string(),
+            "--threads",
+            &threads.to_string(),
+        ])
+        .arg("--json")
+        .output()
+        .with_context(|| format!("cannot run {python} {script}"))?;
+    if !out.status.success() {
+        bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .unwrap_or("");
+    serde_json::from_str(line).with_context(|| format!("{script} printed no JSON: {text}"))
+}
+
 pub fn bench_train(
     iterations: usize,
     scale: f64,
     chunk_rows: usize,
     only: Option<String>,
+    torch: Option<String>,
     as_json: bool,
 ) -> Result<()> {
     let threads = rayon::current_num_threads();
@@ -159,7 +219,19 @@ pub fn bench_train(
         .filter(|c| only.as_deref().is_none_or(|o| o == c.name))
     {
         tracing::info!(case = case.name, "measuring");
-        cases.push(run_case(case, iterations.max(1), scale, chunk_rows)?);
+        let mut c = run_case(case, iterations.max(1), scale, chunk_rows)?;
+        if let Some(py) = &torch {
+            tracing::info!(case = case.name, "measuring the PyTorch twin");
+            let t = torch_twin(py, &c, iterations.max(1), threads)?;
+            let ours = c["update_samples_epochs_per_sec"]
+                .as_f64()
+                .unwrap_or(f64::NAN);
+            let theirs = t["samples_epochs_per_sec"].as_f64().unwrap_or(f64::NAN);
+            c["torch_update_samples_epochs_per_sec"] = json!(theirs);
+            c["update_ratio_vs_torch"] = json!(ours / theirs);
+            c["torch"] = t;
+        }
+        cases.push(c);
     }
     let env = env_alone(2000)?;
     // The authors' pipeline on this machine kind, 2 cores (issue 4).
@@ -189,6 +261,15 @@ pub fn bench_train(
                 .unwrap_or(f64::NAN),
             c["seconds_per_iteration"].as_f64().unwrap_or(f64::NAN)
         );
+        if let Some(r) = c["update_ratio_vs_torch"].as_f64() {
+            println!(
+                "{:<20} PyTorch twin update {:.0} samples·epochs/s: ours is {r:.2}×",
+                "",
+                c["torch_update_samples_epochs_per_sec"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN)
+            );
+        }
     }
     println!(
         "modular env alone: {:.0} steps/s, observation {:.1} µs (reference: 490 steps/s, 220 µs)",

@@ -93,6 +93,9 @@ pub struct TrainArgs {
     /// No progress bar (log lines only).
     #[arg(long)]
     quiet: bool,
+    /// Where the network runs: cpu, or cuda / cuda:N (built with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
@@ -155,11 +158,12 @@ fn fmt_score(x: f64) -> String {
 
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
     let checkpoint = a.out.join(CHECKPOINT_FILE);
+    let device = preco_policy::device(&a.device)?;
     let mut trainer = if a.resume {
         if !checkpoint.exists() {
             bail!("{}: no checkpoint to resume from", checkpoint.display());
         }
-        Trainer::resume(&checkpoint, a.out.clone(), a.iterations)?
+        Trainer::resume_on(&checkpoint, a.out.clone(), a.iterations, &device)?
     } else {
         if checkpoint.exists() {
             bail!(
@@ -168,7 +172,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
                 checkpoint.display()
             );
         }
-        Trainer::new(build_config(&a)?, a.out.clone())?
+        Trainer::new_on(build_config(&a)?, a.out.clone(), &device)?
     };
     let c = trainer.config().clone();
     tracing::info!(
