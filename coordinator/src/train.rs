@@ -83,6 +83,10 @@ pub struct TrainConfig {
     pub checkpoint_interval: usize,
     /// Learning-rate decay horizon in iterations (default: `iterations`).
     pub lr_horizon: Option<usize>,
+    /// Control only: this fixed body (rows of material codes, top first)
+    /// instead of designing one (ModularEvoGym's fixed-robot mode).
+    #[serde(default)]
+    pub fixed_robot: Option<Vec<Vec<i64>>>,
 }
 
 impl TrainConfig {
@@ -102,6 +106,7 @@ impl TrainConfig {
             eval_interval: 10,
             checkpoint_interval: 10,
             lr_horizon: None,
+            fixed_robot: None,
         }
     }
 
@@ -168,6 +173,25 @@ impl TrainConfig {
             .max()
             .unwrap_or(0);
         self.policy.validate()?;
+        if let Some(rows) = &self.fixed_robot {
+            let body = preco_sim::Body::from_codes(rows)
+                .map_err(|e| TrainError::Config(format!("fixed_robot: {e}")))?;
+            if (body.width(), body.height()) != (self.width, self.height) {
+                return bad(format!(
+                    "fixed_robot is {}×{}, the design space {}×{}",
+                    body.width(),
+                    body.height(),
+                    self.width,
+                    self.height
+                ));
+            }
+            if !preco_envs::is_valid_design(&body) {
+                return bad(
+                    "fixed_robot is not a valid design (one connected piece with an actuator)"
+                        .into(),
+                );
+            }
+        }
         Ok((self, ids))
     }
 
@@ -179,6 +203,10 @@ impl TrainConfig {
             ..CodesignConfig::default()
         };
         w.gamma = self.ppo.gamma;
+        w.fixed_body = self
+            .fixed_robot
+            .as_ref()
+            .and_then(|rows| preco_sim::Body::from_codes(rows).ok());
         w
     }
 }

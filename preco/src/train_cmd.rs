@@ -87,6 +87,10 @@ pub struct TrainArgs {
     /// Learning rate.
     #[arg(long)]
     lr: Option<f64>,
+    /// Control only: train a controller for this fixed robot file
+    /// (`{"body": [[...]]}`) instead of co-designing.
+    #[arg(long)]
+    robot: Option<PathBuf>,
     /// A JSON training config (as saved in checkpoints) instead of a preset.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -139,6 +143,26 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     set!(c.ppo.epochs, a.epochs);
     set!(c.ppo.minibatches, a.minibatches);
     set!(c.ppo.lr, a.lr);
+    if let Some(path) = &a.robot {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        let rows: Vec<Vec<i64>> = serde_json::from_value(
+            v.get("body")
+                .cloned()
+                .with_context(|| format!("{}: missing field body", path.display()))?,
+        )
+        .with_context(|| {
+            format!(
+                "{}: field body must be rows of material codes",
+                path.display()
+            )
+        })?;
+        c.height = rows.len();
+        c.width = rows.first().map_or(0, Vec::len);
+        c.fixed_robot = Some(rows);
+    }
     if let Some(v) = a.variant {
         c.policy.variant = match v {
             VariantArg::Shared => Variant::Shared,
