@@ -34,7 +34,7 @@ enum Command {
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Co-design training: from scratch on one task, or pre-training on several.
-    Train(train_cmd::TrainArgs),
+    Train(Box<train_cmd::TrainArgs>),
     /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
     Eval(train_cmd::EvalArgs),
 }
@@ -84,7 +84,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Sim(c) => sim_cmd::run(c),
         Command::Env(c) => env_cmd::run(c),
         Command::Bench(c) => bench::run(c),
-        Command::Train(a) => train_cmd::train(a),
+        Command::Train(a) => train_cmd::train(*a),
         Command::Eval(a) => train_cmd::eval(a),
     }
 }
