@@ -397,25 +397,8 @@ impl TaskWorker {
     pub fn write(&self, f: &mut TensorFile) {
         let p = format!("worker/{}", self.config.task.name());
         let e = self.envs.len();
-        let rms = |f: &mut TensorFile, name: &str, r: &RunningMeanStd| {
-            f.insert(
-                format!("{p}/{name}/mean"),
-                vec![r.len()],
-                ArrayData::F64(r.mean.clone()),
-            );
-            f.insert(
-                format!("{p}/{name}/var"),
-                vec![r.len()],
-                ArrayData::F64(r.var.clone()),
-            );
-            f.insert(
-                format!("{p}/{name}/count"),
-                vec![1],
-                ArrayData::F64(vec![r.count]),
-            );
-        };
-        rms(f, "obs_rms", &self.obs_rms);
-        rms(f, "ret_rms", &self.ret_rms);
+        self.obs_rms.write(f, &format!("{p}/obs_rms"));
+        self.ret_rms.write(f, &format!("{p}/ret_rms"));
         f.insert(
             format!("{p}/discounted"),
             vec![e],
@@ -469,15 +452,8 @@ impl TaskWorker {
         let envs = (0..e)
             .map(|_| config.make_env())
             .collect::<Result<Vec<_>, _>>()?;
-        let read_rms = |name: &str, len: usize| -> Result<RunningMeanStd, PolicyError> {
-            Ok(RunningMeanStd {
-                mean: f.f64(&format!("{p}/{name}/mean"), &[len], path)?.to_vec(),
-                var: f.f64(&format!("{p}/{name}/var"), &[len], path)?.to_vec(),
-                count: f.f64(&format!("{p}/{name}/count"), &[1], path)?[0],
-            })
-        };
-        let obs_rms = read_rms("obs_rms", n * MODULAR_DIM + k)?;
-        let ret_rms = read_rms("ret_rms", 1)?;
+        let obs_rms = RunningMeanStd::read(f, &format!("{p}/obs_rms"), n * MODULAR_DIM + k, path)?;
+        let ret_rms = RunningMeanStd::read(f, &format!("{p}/ret_rms"), 1, path)?;
         let recent_len = f
             .array(&format!("{p}/recent"), path)?
             .shape

@@ -6,7 +6,7 @@ use preco_actor::{evaluate, EvalResult, WorkerConfig};
 use preco_envs::{CodesignConfig, TaskId};
 use preco_policy::config::MODULAR_DIM;
 use preco_policy::store::TensorFile;
-use preco_policy::{Policy, PolicyError, RunningMeanStd};
+use preco_policy::{Policy, RunningMeanStd};
 use std::path::Path;
 
 /// A policy loaded from a checkpoint, with each training task's observation
@@ -36,32 +36,16 @@ impl TrainedPolicy {
     /// Loads a checkpoint written by [`crate::Trainer`].
     pub fn load(path: &Path) -> Result<TrainedPolicy, TrainError> {
         let f = TensorFile::load(path)?;
-        let err = |message: String| PolicyError::File {
-            path: path.to_path_buf(),
-            message,
-        };
-        let config: TrainConfig = serde_json::from_str(f.meta("train/config", path)?)
-            .map_err(|e| err(format!("metadata `train/config`: {e}")))?;
-        let iteration = f
-            .meta("train/iteration", path)?
-            .parse()
-            .map_err(|e| err(format!("metadata `train/iteration`: {e}")))?;
+        let (config, iteration) = crate::train::read_run(&f, path)?;
         let pc = preco_policy::weights::config_from_file(&f, path)?;
         let policy = Policy::new(pc, 0, &Device::Cpu)?;
         policy.load_tensor_file(&f, path)?;
         let n = policy.config().n_cells;
         let mut stats = Vec::new();
         for task in config.task_ids()? {
-            let p = format!("worker/{}/obs_rms", task.name());
             let len = n * MODULAR_DIM + task.task_observation_len();
-            stats.push((
-                task,
-                RunningMeanStd {
-                    mean: f.f64(&format!("{p}/mean"), &[len], path)?.to_vec(),
-                    var: f.f64(&format!("{p}/var"), &[len], path)?.to_vec(),
-                    count: f.f64(&format!("{p}/count"), &[1], path)?[0],
-                },
-            ));
+            let prefix = format!("worker/{}/obs_rms", task.name());
+            stats.push((task, RunningMeanStd::read(&f, &prefix, len, path)?));
         }
         Ok(TrainedPolicy {
             policy,

@@ -255,6 +255,30 @@ pub struct Trainer {
     metrics: Option<MetricsSink>,
 }
 
+/// The run config and completed iterations stored in a checkpoint, after
+/// checking its format tag.
+pub(crate) fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usize), TrainError> {
+    let err = |message: String| {
+        TrainError::Policy(PolicyError::File {
+            path: path.to_path_buf(),
+            message,
+        })
+    };
+    let format = f.meta("format/checkpoint", path)?;
+    if format != CHECKPOINT_FORMAT {
+        return Err(err(format!(
+            "metadata `format/checkpoint` is {format:?}, expected {CHECKPOINT_FORMAT:?}"
+        )));
+    }
+    let config: TrainConfig = serde_json::from_str(f.meta("train/config", path)?)
+        .map_err(|e| err(format!("metadata `train/config`: {e}")))?;
+    let iteration = f
+        .meta("train/iteration", path)?
+        .parse()
+        .map_err(|e| err(format!("metadata `train/iteration`: {e}")))?;
+    Ok((config, iteration))
+}
+
 /// Independent streams from one seed (SplitMix64 of seed, iteration, stream).
 fn stream(seed: u64, iteration: usize, stream: u64) -> StdRng {
     let mut z = seed
@@ -320,28 +344,13 @@ impl Trainer {
         device: &Device,
     ) -> Result<Trainer, TrainError> {
         let f = TensorFile::load(checkpoint)?;
-        let format = f.meta("format/checkpoint", checkpoint)?;
-        if format != CHECKPOINT_FORMAT {
-            return Err(PolicyError::File {
-                path: checkpoint.to_path_buf(),
-                message: format!(
-                    "metadata `format/checkpoint` is {format:?}, expected {CHECKPOINT_FORMAT:?}"
-                ),
-            }
-            .into());
-        }
+        let (mut config, iteration) = read_run(&f, checkpoint)?;
         let file_err = |message: String| {
             TrainError::Policy(PolicyError::File {
                 path: checkpoint.to_path_buf(),
                 message,
             })
         };
-        let mut config: TrainConfig = serde_json::from_str(f.meta("train/config", checkpoint)?)
-            .map_err(|e| file_err(format!("metadata `train/config`: {e}")))?;
-        let iteration: usize = f
-            .meta("train/iteration", checkpoint)?
-            .parse()
-            .map_err(|e| file_err(format!("metadata `train/iteration`: {e}")))?;
         if config.lr_horizon.is_none() {
             config.lr_horizon = Some(config.iterations);
         }

@@ -1,7 +1,10 @@
 //! Running mean/variance statistics (`RunningMeanStd`, Chan's parallel
 //! update), used for observation and return normalisation.
 
+use crate::store::{ArrayData, TensorFile};
+use crate::PolicyError;
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 /// Per-element running mean and variance.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +54,40 @@ impl RunningMeanStd {
             self.var[k] = m2 / tot;
         }
         self.count += n;
+    }
+
+    /// Stores the statistics as `<prefix>/mean`, `<prefix>/var`, `<prefix>/count`.
+    pub fn write(&self, f: &mut TensorFile, prefix: &str) {
+        let len = self.len();
+        f.insert(
+            format!("{prefix}/mean"),
+            vec![len],
+            ArrayData::F64(self.mean.clone()),
+        );
+        f.insert(
+            format!("{prefix}/var"),
+            vec![len],
+            ArrayData::F64(self.var.clone()),
+        );
+        f.insert(
+            format!("{prefix}/count"),
+            vec![1],
+            ArrayData::F64(vec![self.count]),
+        );
+    }
+
+    /// Reads statistics of `len` elements written by [`RunningMeanStd::write`].
+    pub fn read(
+        f: &TensorFile,
+        prefix: &str,
+        len: usize,
+        path: &Path,
+    ) -> Result<RunningMeanStd, PolicyError> {
+        Ok(RunningMeanStd {
+            mean: f.f64(&format!("{prefix}/mean"), &[len], path)?.to_vec(),
+            var: f.f64(&format!("{prefix}/var"), &[len], path)?.to_vec(),
+            count: f.f64(&format!("{prefix}/count"), &[1], path)?[0],
+        })
     }
 
     /// `clip((x − mean)/√(var + 1e−8), −clip, clip)` per element.
