@@ -1,7 +1,7 @@
 //! Strain limiting after integration (`resolve_edge_constraints`): positions are
 //! projected, velocities are not touched (the true velocity picks it up).
 
-use super::forces::{spring_vectors, ForceScratch};
+use super::forces::ForceScratch;
 use crate::model::Model;
 use crate::state::PointState;
 use std::ops::Range;
@@ -75,18 +75,13 @@ pub(crate) fn limit_all_springs(
     }
     s.violating.clear();
     for r in edge_ranges {
-        spring_vectors(
+        let any_unsure = geometry_screen_kernel(
             &model.spring_a[r.clone()],
             &model.spring_b[r.clone()],
             &p.x,
             &p.y,
-            &mut g.wx[r.clone()],
-            &mut g.wy[r.clone()],
-        );
-        let any_unsure = screen_kernel(
-            &g.wx[r.clone()],
-            &g.wy[r.clone()],
-            &mut s.d2[r.clone()],
+            [&mut g.wx[r.clone()], &mut g.wy[r.clone()]],
+            [&mut s.d2[r.clone()], &mut g.dist[r.clone()]],
             &s.safe_lo2[r.clone()],
             &s.safe_hi2[r.clone()],
         );
@@ -108,10 +103,7 @@ pub(crate) fn limit_all_springs(
         }
     }
     if s.violating.is_empty() {
-        // Nothing moves: complete the lengths so the geometry can be reused.
-        for r in edge_ranges {
-            lengths_kernel(&s.d2[r.clone()], &mut g.dist[r.clone()]);
-        }
+        // Nothing moves: the geometry in `g` is complete and can be reused.
         return false;
     }
     for &e in &s.violating {
@@ -155,28 +147,37 @@ pub(crate) fn limit_all_springs(
 }
 
 super::simd::kernel! {
-    /// Squared lengths `|w|²` (the expression every length takes the root of);
-    /// true if any spring is not safely inside the limits.
-    fn screen_kernel(wx: &[f64], wy: &[f64], d2: &mut [f64], lo2: &[f64], hi2: &[f64]) -> bool {
-        let n = wx.len();
-        let (wy, d2, lo2, hi2) = (&wy[..n], &mut d2[..n], &lo2[..n], &hi2[..n]);
+    /// The spring geometry at the incoming positions, `w = x_a − x_b`, `d² = |w|²`
+    /// and `d = √d²` (the same expressions as everywhere else), in one loop so
+    /// the gathers overlap the square roots; returns whether any spring falls
+    /// outside its squared-length screen. Every index in `a` and `b` must be
+    /// below `x.len()` and `y.len()` (`Simulator::from_model` checks it).
+    fn geometry_screen_kernel(a: &[usize], b: &[usize], x: &[f64], y: &[f64], w: [&mut [f64]; 2],
+        lengths: [&mut [f64]; 2], lo2: &[f64], hi2: &[f64]) -> bool {
+        let n = a.len();
+        let [wx, wy] = w;
+        let [d2, dist] = lengths;
+        let (b, wx, wy, d2, dist, lo2, hi2) =
+            (&b[..n], &mut wx[..n], &mut wy[..n], &mut d2[..n], &mut dist[..n], &lo2[..n], &hi2[..n]);
         let mut out = false;
         for i in 0..n {
-            let v = wx[i] * wx[i] + wy[i] * wy[i];
+            let (ia, ib) = (a[i], b[i]);
+            debug_assert!(ia < x.len() && ib < x.len() && x.len() == y.len());
+            // SAFETY: spring endpoints are validated point indices (see above).
+            let (vx, vy) = unsafe {
+                (
+                    x.get_unchecked(ia) - x.get_unchecked(ib),
+                    y.get_unchecked(ia) - y.get_unchecked(ib),
+                )
+            };
+            let v = vx * vx + vy * vy;
+            wx[i] = vx;
+            wy[i] = vy;
             d2[i] = v;
+            dist[i] = v.sqrt();
             out |= !((v > lo2[i]) & (v < hi2[i]));
         }
         out
-    }
-}
-
-super::simd::kernel! {
-    fn lengths_kernel(d2: &[f64], dist: &mut [f64]) {
-        let n = d2.len();
-        let dist = &mut dist[..n];
-        for i in 0..n {
-            dist[i] = d2[i].sqrt();
-        }
     }
 }
 

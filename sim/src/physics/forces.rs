@@ -211,17 +211,44 @@ pub(crate) fn spring_vectors(
 }
 
 super::simd::kernel! {
-    fn spring_force_kernel(fresh_lengths: bool, wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
+    /// Spring forces from known geometry: `f = (d − L) · k / d`, times `w`.
+    fn spring_force_kernel(wx: &[f64], wy: &[f64], dist: &[f64], rest: &[f64], k: &[f64],
         out_x: &mut [f64], out_y: &mut [f64]) {
         let n = wx.len();
         let (wy, dist, rest, k) = (&wy[..n], &dist[..n], &rest[..n], &k[..n]);
         let (out_x, out_y) = (&mut out_x[..n], &mut out_y[..n]);
         for i in 0..n {
-            let d = if fresh_lengths { (wx[i] * wx[i] + wy[i] * wy[i]).sqrt() } else { dist[i] };
+            let d = dist[i];
             let f = (d - rest[i]) * k[i] / d;
-            let (fx, fy) = (wx[i] * f, wy[i] * f);
-            out_x[i] = fx;
-            out_y[i] = fy;
+            out_x[i] = wx[i] * f;
+            out_y[i] = wy[i] * f;
+        }
+    }
+}
+
+super::simd::kernel! {
+    /// [`spring_vectors`] and the spring forces in one loop (same expressions,
+    /// same bits). Every index in `a` and `b` must be below `x.len()` and `y.len()`.
+    fn gathered_spring_force_kernel(a: &[usize], b: &[usize], x: &[f64], y: &[f64], rest: &[f64], k: &[f64],
+        out_x: &mut [f64], out_y: &mut [f64]) {
+        let n = a.len();
+        let (b, rest, k) = (&b[..n], &rest[..n], &k[..n]);
+        let (out_x, out_y) = (&mut out_x[..n], &mut out_y[..n]);
+        for i in 0..n {
+            let (ia, ib) = (a[i], b[i]);
+            debug_assert!(ia < x.len() && ib < x.len() && x.len() == y.len());
+            // SAFETY: spring endpoints are validated point indices
+            // (`Simulator::from_model`).
+            let (wx, wy) = unsafe {
+                (
+                    x.get_unchecked(ia) - x.get_unchecked(ib),
+                    y.get_unchecked(ia) - y.get_unchecked(ib),
+                )
+            };
+            let d = (wx * wx + wy * wy).sqrt();
+            let f = (d - rest[i]) * k[i] / d;
+            out_x[i] = wx * f;
+            out_y[i] = wy * f;
         }
     }
 }
@@ -249,27 +276,31 @@ impl ForceModel<'_> {
         geometry_ready: bool,
     ) {
         for r in self.edge_ranges {
-            if !geometry_ready {
-                spring_vectors(
+            if geometry_ready {
+                spring_force_kernel(
+                    &s.wx[r.clone()],
+                    &s.wy[r.clone()],
+                    &s.dist[r.clone()],
+                    &self.rest[r.clone()],
+                    &self.stiffness[r.clone()],
+                    &mut s.spring_fx[r.clone()],
+                    &mut s.spring_fy[r.clone()],
+                );
+            } else {
+                // Gathering the spring vectors inside the force loop lets the
+                // loads overlap the square roots and divisions; the vectors
+                // themselves are not needed after this stage.
+                gathered_spring_force_kernel(
                     &self.spring_a[r.clone()],
                     &self.spring_b[r.clone()],
                     x,
                     y,
-                    &mut s.wx[r.clone()],
-                    &mut s.wy[r.clone()],
+                    &self.rest[r.clone()],
+                    &self.stiffness[r.clone()],
+                    &mut s.spring_fx[r.clone()],
+                    &mut s.spring_fy[r.clone()],
                 );
             }
-            // Lengths |w| are computed here unless the rest-length update already did.
-            spring_force_kernel(
-                !geometry_ready,
-                &s.wx[r.clone()],
-                &s.wy[r.clone()],
-                &s.dist[r.clone()],
-                &self.rest[r.clone()],
-                &self.stiffness[r.clone()],
-                &mut s.spring_fx[r.clone()],
-                &mut s.spring_fy[r.clone()],
-            );
         }
         let inc = self.incidence;
         for r in self.point_ranges {
