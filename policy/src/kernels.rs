@@ -1,13 +1,15 @@
 //! Fused CPU kernels for the network's hot spots, as candle custom ops with
-//! hand-written backward passes: LayerNorm, row-broadcast addition (biases
-//! and the position embedding) and the key-masked softmax. candle composes
+//! hand-written backward passes: the linear layer (product and bias in one
+//! node), LayerNorm, row-broadcast addition (the position embedding) and the
+//! key-masked softmax. candle composes
 //! these from many small broadcast operations, each allocating and walking
 //! strided indices; fused, a PPO update runs several times faster. On other
 //! devices the composite candle versions run instead (same maths).
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use crate::matmul::{product, Mat};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
         _ => candle_core::bail!("{what}: only f32 is supported"),
@@ -18,7 +20,7 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
     }
 }
 
-fn vec_of(t: &Tensor) -> Result<Vec<f32>> {
+pub(crate) fn vec_of(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
 }
 
@@ -240,6 +242,125 @@ pub fn layer_norm(x: &Tensor, g: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
     let y = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
     y.broadcast_mul(g)?.broadcast_add(b)
+}
+
+/// `y = x·wᵀ + b`: x `[M, K]`, w `[N, K]` (PyTorch's layout), b `[N]`.
+///
+/// One graph node instead of three (transpose, product, bias), so the
+/// backward pass allocates, zero-fills and accumulates one gradient per
+/// input instead of one per intermediate.
+struct Linear;
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "preco-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "linear input")?;
+        let w = f32_slice(s2, l2, "linear weight")?;
+        let b = f32_slice(s3, l3, "linear bias")?;
+        let (m, k) = l1.shape().dims2()?;
+        let (n, kw) = l2.shape().dims2()?;
+        if kw != k || b.len() != n {
+            candle_core::bail!(
+                "linear: input {:?}, weight {:?}, bias {:?} do not fit",
+                l1.shape(),
+                l2.shape(),
+                l3.shape()
+            );
+        }
+        let mut y = Vec::with_capacity(m * n);
+        for _ in 0..m {
+            y.extend_from_slice(b);
+        }
+        // y += x · wᵀ, w read transposed in place.
+        let xm = Mat::rows(x, k);
+        let wt = Mat::transposed(w, k);
+        product(m, n, k, &mut y, n, xm, wt, true);
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (m, n) = grad.dims2()?;
+        let k = x.dim(1)?;
+        let grad = grad.contiguous()?;
+        let (gs, gl) = grad.storage_and_layout();
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = w.storage_and_layout();
+        let (g, xv, wv) = match (&*gs, &*xs, &*ws) {
+            (Storage::Cpu(g), Storage::Cpu(xv), Storage::Cpu(wv)) => (
+                f32_slice(g, gl, "linear gradient")?,
+                f32_slice(xv, xl, "linear input")?,
+                f32_slice(wv, wl, "linear weight")?,
+            ),
+            _ => candle_core::bail!("linear: CPU tensors expected"),
+        };
+        // dx = g · w, dw = gᵀ · x (g read transposed in place), db = Σ rows of g.
+        let mut dx = vec![0.0f32; m * k];
+        product(
+            m,
+            k,
+            n,
+            &mut dx,
+            k,
+            Mat::rows(g, n),
+            Mat::rows(wv, k),
+            false,
+        );
+        let mut dw = vec![0.0f32; n * k];
+        let gt = Mat::transposed(g, n);
+        product(n, k, m, &mut dw, k, gt, Mat::rows(xv, k), false);
+        let mut db = vec![0.0f32; n];
+        for row in g.chunks_exact(n.max(1)) {
+            for (a, v) in db.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        let dev = x.device();
+        let dx = Tensor::from_vec(dx, (m, k), dev)?;
+        let dw = Tensor::from_vec(dw, (n, k), dev)?;
+        let db = Tensor::from_vec(db, n, dev)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `x·wᵀ + b` over the last dimension of `x` (`nn.Linear`): x `[..., K]`,
+/// w `[N, K]`, b `[N]`; the result is `[..., N]`.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let dims = x.dims();
+    let k = *dims.last().unwrap_or(&0);
+    let m = x.elem_count() / k.max(1);
+    let n = w.dim(0)?;
+    let mut out_dims = dims.to_vec();
+    if let Some(last) = out_dims.last_mut() {
+        *last = n;
+    }
+    if x.device().is_cpu() {
+        let x2 = x.contiguous()?.reshape((m, k))?;
+        return x2
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, Linear)?
+            .reshape(out_dims);
+    }
+    x.reshape((m, k))?
+        .matmul(&w.t()?)?
+        .broadcast_add(b)?
+        .reshape(out_dims)
 }
 
 /// `x + r` with `r` broadcast over `x`'s leading dimensions (`r`'s shape

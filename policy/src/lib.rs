@@ -39,9 +39,11 @@
 mod actions;
 pub mod config;
 pub mod dist;
+mod encoder_layer;
 mod error;
 pub mod input;
 mod kernels;
+mod matmul;
 mod model;
 pub mod normalize;
 pub mod store;

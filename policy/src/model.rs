@@ -6,6 +6,7 @@
 //! flat, named list.
 
 use crate::config::{PolicyConfig, Variant, N_MATERIALS};
+use crate::encoder_layer;
 use crate::input::PolicyInput;
 use crate::kernels;
 use crate::PolicyError;
@@ -479,7 +480,7 @@ enum Act {
 }
 
 fn linear(p: &[Tensor], l: Linear, x: &Tensor) -> candle_core::Result<Tensor> {
-    kernels::add_repeated(&x.matmul(&p[l.w].t()?)?, &p[l.b])
+    kernels::linear(x, &p[l.w], &p[l.b])
 }
 
 fn layer_norm(p: &[Tensor], nrm: Norm, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -502,6 +503,21 @@ fn encode(
     let x = linear(p, e.input, &tokens.reshape((b * n, f))?)?;
     let x = (x * (d as f64).sqrt())?.reshape((b, n, d))?;
     let mut x = kernels::add_repeated(&x, &p[e.position])?;
+    if x.device().is_cpu() {
+        // One fused node per layer (`encoder_layer.rs`); same maths as below.
+        let bias = key_bias.reshape((b, n))?;
+        for layer in &e.layers {
+            x = encoder_layer::encoder_layer(
+                &x,
+                &layer_params(p, layer)?,
+                &bias,
+                h,
+                c.d_ff,
+                LN_EPS,
+            )?;
+        }
+        return Ok(x);
+    }
     let scale = 1.0 / (dh as f64).sqrt();
     for layer in &e.layers {
         let hdn = layer_norm(p, layer.ln1, &x)?.reshape((b * n, d))?;
@@ -510,7 +526,7 @@ fn encode(
         let project = |i: usize| -> candle_core::Result<Tensor> {
             let w = p[layer.in_proj.w].narrow(0, i * d, d)?;
             let b = p[layer.in_proj.b].narrow(0, i * d, d)?;
-            let y = kernels::add_repeated(&hdn.matmul(&w.t()?)?, &b)?;
+            let y = kernels::linear(&hdn, &w, &b)?;
             if h == 1 {
                 y.reshape((b_, n, 1, dh))?.transpose(1, 2)
             } else {
@@ -527,6 +543,29 @@ fn encode(
         x = (x + ff.reshape((b, n, d))?)?;
     }
     Ok(x)
+}
+
+/// A layer's parameters flattened and concatenated in the fused op's order.
+fn layer_params(p: &[Tensor], l: &EncoderLayer) -> candle_core::Result<Tensor> {
+    let ids = [
+        l.ln1.g,
+        l.ln1.b,
+        l.in_proj.w,
+        l.in_proj.b,
+        l.out_proj.w,
+        l.out_proj.b,
+        l.ln2.g,
+        l.ln2.b,
+        l.ff1.w,
+        l.ff1.b,
+        l.ff2.w,
+        l.ff2.b,
+    ];
+    let flat = ids
+        .iter()
+        .map(|&i| p[i].flatten_all())
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Tensor::cat(&flat, 0)
 }
 
 /// Per-token decoder on `[encoder out, task vector, raw token]`: `[B·N, out]`.
