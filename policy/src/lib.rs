@@ -38,6 +38,7 @@
 
 mod actions;
 pub mod config;
+mod decoder_head;
 pub mod dist;
 mod encoder_layer;
 mod error;

@@ -6,6 +6,7 @@
 //! flat, named list.
 
 use crate::config::{PolicyConfig, Variant, N_MATERIALS};
+use crate::decoder_head::{decoder_head, HeadActivation};
 use crate::encoder_layer;
 use crate::input::PolicyInput;
 use crate::kernels;
@@ -582,6 +583,19 @@ fn head(
     let f = tokens.dim(2)?;
     let g = other.unsqueeze(1)?.broadcast_as((b, n, k))?;
     let z = Tensor::cat(&[enc, &g, tokens], 2)?.reshape((b * n, d + k + f))?;
+    if z.device().is_cpu() {
+        // One fused node (`decoder_head.rs`); same maths as below.
+        let flat = [hd.hidden.w, hd.hidden.b, hd.out.w, hd.out.b]
+            .iter()
+            .map(|&i| p[i].flatten_all())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let act = match act {
+            Act::Tanh => HeadActivation::Tanh,
+            Act::Relu => HeadActivation::Relu,
+        };
+        let (hidden, out) = (p[hd.hidden.b].elem_count(), p[hd.out.b].elem_count());
+        return decoder_head(&z, &Tensor::cat(&flat, 0)?, hidden, out, act);
+    }
     let hdn = linear(p, hd.hidden, &z)?;
     let hdn = match act {
         Act::Tanh => hdn.tanh()?,
