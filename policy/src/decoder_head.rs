@@ -284,7 +284,7 @@ mod tests {
             };
             let reference = a.matmul(&w2.t()?)?.broadcast_add(&b2)?;
             let diff = |x: &Tensor, y: &Tensor| -> Result<f32> {
-                Ok((x - y)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
+                (x - y)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
             };
             assert!(diff(&fused, &reference)? < 1e-5, "{act:?} forward");
             let gf = (&fused * &weights)?.sum_all()?.backward()?;
