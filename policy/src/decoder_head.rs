@@ -3,7 +3,7 @@
 //! a vectorisable tanh.
 
 use crate::kernels::{f32_slice, vec_of};
-use crate::matmul::{product, Mat};
+use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
@@ -55,10 +55,7 @@ impl DecoderHeadOp {
     fn hidden_layer(&self, z: &[f32], p: &[f32], m: usize, k: usize) -> Vec<f32> {
         let h = self.hidden;
         let (w1, b1) = (&p[..h * k], &p[h * k..h * k + h]);
-        let mut a = Vec::with_capacity(m * h);
-        for _ in 0..m {
-            a.extend_from_slice(b1);
-        }
+        let mut a = repeat_rows(b1, m);
         product(
             m,
             h,
@@ -107,10 +104,7 @@ impl CustomOp2 for DecoderHeadOp {
         let hdn = self.hidden_layer(z, p, m, k);
         let w2 = &p[h * k + h..h * k + h + o * h];
         let b2 = &p[h * k + h + o * h..];
-        let mut y = Vec::with_capacity(m * o);
-        for _ in 0..m {
-            y.extend_from_slice(b2);
-        }
+        let mut y = repeat_rows(b2, m);
         product(
             m,
             o,
@@ -154,11 +148,7 @@ impl CustomOp2 for DecoderHeadOp {
             Mat::rows(&hdn, h),
             false,
         );
-        for row in gy.chunks_exact(o) {
-            for (a, b) in gp[o_b2..].iter_mut().zip(row) {
-                *a += b;
-            }
-        }
+        add_column_sums(&mut gp[o_b2..], &gy);
         let mut ga = vec![0.0f32; m * h];
         product(
             m,
@@ -194,11 +184,7 @@ impl CustomOp2 for DecoderHeadOp {
             Mat::rows(&zv, k),
             false,
         );
-        for row in ga.chunks_exact(h) {
-            for (a, b) in gp[o_b1..o_w2].iter_mut().zip(row) {
-                *a += b;
-            }
-        }
+        add_column_sums(&mut gp[o_b1..o_w2], &ga);
         let mut gz = vec![0.0f32; m * k];
         product(
             m,

@@ -19,7 +19,7 @@
 //! [`LayerShape::offsets`]), so the op has three inputs: x, parameters, bias.
 
 use crate::kernels::{f32_slice, vec_of};
-use crate::matmul::{product, Mat};
+use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
@@ -118,14 +118,6 @@ fn add_rows(dst: &mut [f32], row: &[f32]) {
     }
 }
 
-fn add_rows_into(acc: &mut [f32], m: &[f32]) {
-    for r in m.chunks_exact(acc.len()) {
-        for (a, b) in acc.iter_mut().zip(r) {
-            *a += b;
-        }
-    }
-}
-
 /// LayerNorm of every `d`-wide row; returns the output and (mean, 1/σ) per row.
 fn layer_norm(x: &[f32], g: &[f32], b: &[f32], eps: f32) -> (Vec<f32>, Vec<(f32, f32)>) {
     let d = g.len();
@@ -186,10 +178,7 @@ impl EncoderLayerOp {
         let scale = 1.0 / (dh as f32).sqrt();
         let (h1, stats1) = layer_norm(x, &p[o.g1..o.b1], &p[o.b1..o.w_in], self.eps);
         // [q k v] = h1·W_inᵀ + b_in.
-        let mut qkv = Vec::with_capacity(m * 3 * d);
-        for _ in 0..m {
-            qkv.extend_from_slice(&p[o.b_in..o.w_o]);
-        }
+        let mut qkv = repeat_rows(&p[o.b_in..o.w_o], m);
         let w_in = Mat::transposed(&p[o.w_in..o.b_in], d);
         product(m, 3 * d, d, &mut qkv, 3 * d, Mat::rows(&h1, d), w_in, true);
         // Attention, one sample and head at a time.
@@ -242,10 +231,7 @@ impl EncoderLayerOp {
         let w_o = Mat::transposed(&p[o.w_o..o.b_o], d);
         product(m, d, d, &mut x1, d, Mat::rows(&out, d), w_o, true);
         let (h2, stats2) = layer_norm(&x1, &p[o.g2..o.b2], &p[o.b2..o.w_1], self.eps);
-        let mut f1 = Vec::with_capacity(m * ff);
-        for _ in 0..m {
-            f1.extend_from_slice(&p[o.b_1..o.w_2]);
-        }
+        let mut f1 = repeat_rows(&p[o.b_1..o.w_2], m);
         let w_1 = Mat::transposed(&p[o.w_1..o.b_1], d);
         product(m, ff, d, &mut f1, ff, Mat::rows(&h2, d), w_1, true);
         let r: Vec<f32> = f1.iter().map(|&v| v.max(0.0)).collect();
@@ -302,7 +288,7 @@ impl EncoderLayerOp {
             Mat::rows(&c.r, ff),
             false,
         );
-        add_rows_into(&mut gp[o.b_2..o.total], gy);
+        add_column_sums(&mut gp[o.b_2..o.total], gy);
         let mut gf1 = vec![0.0f32; m * ff];
         product(
             m,
@@ -329,7 +315,7 @@ impl EncoderLayerOp {
             Mat::rows(&c.h2, d),
             false,
         );
-        add_rows_into(&mut gp[o.b_1..o.w_2], &gf1);
+        add_column_sums(&mut gp[o.b_1..o.w_2], &gf1);
         let mut gh2 = vec![0.0f32; m * d];
         product(
             m,
@@ -366,7 +352,7 @@ impl EncoderLayerOp {
             Mat::rows(&c.o, d),
             false,
         );
-        add_rows_into(&mut gp[o.b_o..o.g2], &gx1);
+        add_column_sums(&mut gp[o.b_o..o.g2], &gx1);
         let mut go = vec![0.0f32; m * d];
         product(
             m,
@@ -457,7 +443,7 @@ impl EncoderLayerOp {
             Mat::rows(&c.h1, d),
             false,
         );
-        add_rows_into(&mut gp[o.b_in..o.w_o], &gqkv);
+        add_column_sums(&mut gp[o.b_in..o.w_o], &gqkv);
         let mut gh1 = vec![0.0f32; m * d];
         product(
             m,

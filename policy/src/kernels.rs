@@ -1,12 +1,13 @@
-//! Fused CPU kernels for the network's hot spots, as candle custom ops with
-//! hand-written backward passes: the linear layer (product and bias in one
-//! node), LayerNorm, row-broadcast addition (the position embedding) and the
-//! key-masked softmax. candle composes
-//! these from many small broadcast operations, each allocating and walking
-//! strided indices; fused, a PPO update runs several times faster. On other
-//! devices the composite candle versions run instead (same maths).
+//! Fused CPU kernels outside the encoder layers and decoder heads (which are
+//! fused whole, `encoder_layer.rs`, `decoder_head.rs`), as candle custom ops
+//! with hand-written backward passes: the linear layer (product and bias in
+//! one node) and row-broadcast addition (the position embedding); plus the
+//! composite LayerNorm and masked softmax that the encoder uses on other
+//! devices. candle composes these from many small broadcast operations, each
+//! allocating and walking strided indices. On other devices the composite
+//! candle versions run instead (same maths).
 
-use crate::matmul::{product, Mat};
+use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
 
 pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -22,86 +23,6 @@ pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result
 
 pub(crate) fn vec_of(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
-}
-
-/// `LayerNorm(x)·γ + β` over the last dimension.
-struct LayerNorm {
-    eps: f32,
-}
-
-impl CustomOp3 for LayerNorm {
-    fn name(&self) -> &'static str {
-        "preco-layer-norm"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1, "layer norm x")?;
-        let g = f32_slice(s2, l2, "layer norm weight")?;
-        let b = f32_slice(s3, l3, "layer norm bias")?;
-        let d = g.len();
-        let mut y = vec![0.0f32; x.len()];
-        for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-            let mean = xr.iter().sum::<f32>() / d as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let rstd = 1.0 / (var + self.eps).sqrt();
-            for i in 0..d {
-                yr[i] = (xr[i] - mean) * rstd * g[i] + b[i];
-            }
-        }
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        g: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (xv, gv, go) = (vec_of(x)?, vec_of(g)?, vec_of(grad)?);
-        let d = gv.len();
-        let mut dx = vec![0.0f32; xv.len()];
-        let mut dg = vec![0.0f32; d];
-        let mut db = vec![0.0f32; d];
-        let mut xhat = vec![0.0f32; d];
-        for ((xr, gr), dxr) in xv
-            .chunks_exact(d)
-            .zip(go.chunks_exact(d))
-            .zip(dx.chunks_exact_mut(d))
-        {
-            let mean = xr.iter().sum::<f32>() / d as f32;
-            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-            let rstd = 1.0 / (var + self.eps).sqrt();
-            let (mut s1, mut s2) = (0.0f32, 0.0f32);
-            for i in 0..d {
-                xhat[i] = (xr[i] - mean) * rstd;
-                let gy = gr[i] * gv[i];
-                s1 += gy;
-                s2 += gy * xhat[i];
-                dg[i] += gr[i] * xhat[i];
-                db[i] += gr[i];
-            }
-            let (m1, m2) = (s1 / d as f32, s2 / d as f32);
-            for i in 0..d {
-                dxr[i] = rstd * (gr[i] * gv[i] - m1 - xhat[i] * m2);
-            }
-        }
-        let dev = x.device();
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), dev)?),
-            Some(Tensor::from_vec(dg, g.shape(), dev)?),
-            Some(Tensor::from_vec(db, g.shape(), dev)?),
-        ))
-    }
 }
 
 /// `x + r` where `r` repeats along `x`'s flat storage (`x.len % r.len == 0`):
@@ -142,11 +63,7 @@ impl CustomOp2 for AddRepeated {
         let go = vec_of(grad)?;
         let n = r.elem_count();
         let mut dr = vec![0.0f32; n];
-        for gr in go.chunks_exact(n) {
-            for (a, b) in dr.iter_mut().zip(gr) {
-                *a += b;
-            }
-        }
+        add_column_sums(&mut dr, &go);
         Ok((
             Some(grad.clone()),
             Some(Tensor::from_vec(dr, r.shape(), r.device())?),
@@ -154,89 +71,9 @@ impl CustomOp2 for AddRepeated {
     }
 }
 
-/// `softmax(scale·scores + key_bias)` over the last dimension; scores
-/// `[B, H, Nq, Nk]`, key bias `[B, 1, 1, Nk]` (not differentiated).
-struct MaskedSoftmax {
-    scale: f32,
-}
-
-impl CustomOp2 for MaskedSoftmax {
-    fn name(&self) -> &'static str {
-        "preco-masked-softmax"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let s = f32_slice(s1, l1, "softmax scores")?;
-        let bias = f32_slice(s2, l2, "softmax key bias")?;
-        let (b, h, nq, nk) = l1.shape().dims4()?;
-        if bias.len() != b * nk {
-            candle_core::bail!("softmax key bias: {} values for {b}×{nk}", bias.len());
-        }
-        let mut y = vec![0.0f32; s.len()];
-        for bi in 0..b {
-            let kb = &bias[bi * nk..(bi + 1) * nk];
-            for row in 0..h * nq {
-                let off = (bi * h * nq + row) * nk;
-                let (src, dst) = (&s[off..off + nk], &mut y[off..off + nk]);
-                let mut max = f32::NEG_INFINITY;
-                for k in 0..nk {
-                    dst[k] = src[k] * self.scale + kb[k];
-                    max = max.max(dst[k]);
-                }
-                let mut sum = 0.0f32;
-                for v in dst.iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
-                }
-                let inv = 1.0 / sum;
-                for v in dst.iter_mut() {
-                    *v *= inv;
-                }
-            }
-        }
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        scores: &Tensor,
-        _bias: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (y, go) = (vec_of(res)?, vec_of(grad)?);
-        let nk = scores.dim(D::Minus1)?;
-        let mut ds = vec![0.0f32; y.len()];
-        for ((yr, gr), dr) in y
-            .chunks_exact(nk)
-            .zip(go.chunks_exact(nk))
-            .zip(ds.chunks_exact_mut(nk))
-        {
-            let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
-            for k in 0..nk {
-                dr[k] = self.scale * yr[k] * (gr[k] - dot);
-            }
-        }
-        Ok((
-            Some(Tensor::from_vec(ds, scores.shape(), scores.device())?),
-            None,
-        ))
-    }
-}
-
-/// LayerNorm over the last dimension with weight and bias.
+/// LayerNorm over the last dimension with weight and bias (composite ops; on
+/// the CPU the encoder layer is fused instead, `encoder_layer.rs`).
 pub fn layer_norm(x: &Tensor, g: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    if x.device().is_cpu() {
-        return x
-            .contiguous()?
-            .apply_op3(g, b, LayerNorm { eps: eps as f32 });
-    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -278,10 +115,7 @@ impl CustomOp3 for Linear {
                 l3.shape()
             );
         }
-        let mut y = Vec::with_capacity(m * n);
-        for _ in 0..m {
-            y.extend_from_slice(b);
-        }
+        let mut y = repeat_rows(b, m);
         // y += x · wᵀ, w read transposed in place.
         let xm = Mat::rows(x, k);
         let wt = Mat::transposed(w, k);
@@ -327,11 +161,7 @@ impl CustomOp3 for Linear {
         let gt = Mat::transposed(g, n);
         product(n, k, m, &mut dw, k, gt, Mat::rows(xv, k), false);
         let mut db = vec![0.0f32; n];
-        for row in g.chunks_exact(n.max(1)) {
-            for (a, v) in db.iter_mut().zip(row) {
-                *a += v;
-            }
-        }
+        add_column_sums(&mut db, g);
         let dev = x.device();
         let dx = Tensor::from_vec(dx, (m, k), dev)?;
         let dw = Tensor::from_vec(dw, (n, k), dev)?;
@@ -372,13 +202,8 @@ pub fn add_repeated(x: &Tensor, r: &Tensor) -> Result<Tensor> {
     x.broadcast_add(r)
 }
 
-/// `softmax(scale·scores + key_bias, last dim)`.
+/// `softmax(scale·scores + key_bias, last dim)` (composite ops; on the CPU
+/// the encoder layer is fused instead).
 pub fn masked_softmax(scores: &Tensor, key_bias: &Tensor, scale: f64) -> Result<Tensor> {
-    if scores.device().is_cpu() {
-        let op = MaskedSoftmax {
-            scale: scale as f32,
-        };
-        return scores.contiguous()?.apply_op2(&key_bias.contiguous()?, op);
-    }
     candle_nn::ops::softmax(&(scores * scale)?.broadcast_add(key_bias)?, D::Minus1)
 }

@@ -99,3 +99,25 @@ pub(crate) fn product(
         );
     }
 }
+
+/// `m` copies of `row`, back to back: the bias rows a product accumulates onto.
+pub(crate) fn repeat_rows(row: &[f32], m: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(m * row.len());
+    for _ in 0..m {
+        v.extend_from_slice(row);
+    }
+    v
+}
+
+/// Adds the column sums of the row-major matrix `m` (rows as wide as `acc`)
+/// to `acc`: a bias gradient.
+pub(crate) fn add_column_sums(acc: &mut [f32], m: &[f32]) {
+    if acc.is_empty() {
+        return;
+    }
+    for r in m.chunks_exact(acc.len()) {
+        for (a, b) in acc.iter_mut().zip(r) {
+            *a += b;
+        }
+    }
+}
