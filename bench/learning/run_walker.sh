@@ -1,26 +1,45 @@
 #!/usr/bin/env bash
-# Learning benchmark (issue 4): Walker-v0 co-design from scratch, 5×5, the
-# paper's network and PPO settings, 3 seeds, 200 iterations × 5120 steps
-# (1.02M environment steps each). Not a CI job: hours on 2 cores.
+# Learning benchmark (issue 4): Walker-v0 co-design from scratch, 5×5, PPO as
+# in the paper, 3 seeds, 200 iterations × 5120 steps (1.02M environment steps
+# each). Not a CI job: hours on 2 cores.
 #
 #   bench/learning/run_walker.sh [OUT_DIR] [ITERATIONS] [extra preco train args...]
+#   PRESET=small bench/learning/run_walker.sh ...   # 1 layer, d 64 (6× faster)
 #   python3 bench/learning/summarize.py OUT_DIR/seed*
 #
-# Runs the seeds one after another (each already uses every core); an
-# interrupted seed continues where its last checkpoint left off.
+# The learning rate decays as in the paper's 2000-iteration from-scratch run
+# (`--lr-horizon 2000`), so these are that run's first 1M steps rather than a
+# shorter run whose learning rate reaches 0 at 1M (decisions D15).
+#
+# PARALLEL=1 runs the three seeds at once, one thread each (same results as
+# one after another: the chunked update does not depend on the thread count);
+# otherwise they run one after another, each on every core. An interrupted
+# seed continues where its last checkpoint left off.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 out="${1:-runs/learning-walker}"
 iterations="${2:-200}"
 shift $(( $# > 2 ? 2 : $# ))
+preset="${PRESET:-paper}"
 cargo build --release -p preco
-for seed in 1 2 3; do
-    dir="$out/seed$seed"
+run_seed() {
+    local seed="$1"; shift
+    local dir="$out/seed$seed"
     if [[ -f "$dir/checkpoint.safetensors" ]]; then
         ./target/release/preco train --out "$dir" --resume --iterations "$iterations" --quiet
     else
-        ./target/release/preco train --tasks Walker-v0 --preset paper --iterations "$iterations" \
-            --seed "$seed" --eval-interval 5 --checkpoint-interval 5 --out "$dir" --quiet "$@"
+        ./target/release/preco train --tasks Walker-v0 --preset "$preset" --steps-per-task 5120 \
+            --iterations "$iterations" --lr-horizon 2000 --seed "$seed" --eval-interval 5 \
+            --checkpoint-interval 5 --out "$dir" --quiet "$@"
     fi
-done
-python3 bench/learning/summarize.py "$out"/seed*
+}
+if [[ "${PARALLEL:-0}" == 1 ]]; then
+    mkdir -p "$out"
+    for seed in 1 2 3; do
+        RAYON_NUM_THREADS=1 run_seed "$seed" "$@" > "$out/seed$seed.log" 2>&1 &
+    done
+    wait
+else
+    for seed in 1 2 3; do run_seed "$seed" "$@"; done
+fi
+python3 bench/learning/summarize.py "$out"/seed*/

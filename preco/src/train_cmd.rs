@@ -87,6 +87,12 @@ pub struct TrainArgs {
     /// Learning rate.
     #[arg(long)]
     lr: Option<f64>,
+    /// Iterations over which the learning rate decays linearly to 0
+    /// (default: `--iterations`). Give the planned length of a longer run
+    /// to reproduce its first iterations, e.g. 2000 for the first 1M steps
+    /// of the paper's from-scratch run.
+    #[arg(long)]
+    lr_horizon: Option<usize>,
     /// Control only: train a controller for this fixed robot file
     /// (`{"body": [[...]]}`) instead of co-designing.
     #[arg(long)]
@@ -143,6 +149,9 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     set!(c.ppo.epochs, a.epochs);
     set!(c.ppo.minibatches, a.minibatches);
     set!(c.ppo.lr, a.lr);
+    if a.lr_horizon.is_some() {
+        c.lr_horizon = a.lr_horizon;
+    }
     if let Some(path) = &a.robot {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("{}: cannot read", path.display()))?;

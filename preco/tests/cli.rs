@@ -417,6 +417,27 @@ fn train_rejects_bad_input_and_resumes_a_run() {
     let o = preco(&args);
     assert_code(&o, 2, "a second run into the same folder");
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    // --lr-horizon sets the decay horizon independently of --iterations:
+    // iteration 1 of 2 runs at lr0·(1 − 1/10), not lr0·(1 − 1/2).
+    let out_h = tmp.0.join("horizon");
+    let mut args = vec!["train", "--out", out_h.to_str().unwrap()];
+    let mut two = small;
+    two[3] = "2"; // --iterations
+    args.extend(two);
+    args.extend(["--lr-horizon", "10"]);
+    assert_code(&preco(&args), 0, "training run with --lr-horizon");
+    let csv = std::fs::read_to_string(out_h.join("metrics.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let lr_col = header.iter().position(|&h| h == "lr").unwrap();
+    let lrs: Vec<f64> = lines
+        .map(|l| l.split(',').nth(lr_col).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(lrs.len(), 2, "{csv}");
+    assert!(
+        (lrs[0] - 2.5e-4).abs() < 1e-12 && (lrs[1] - 2.25e-4).abs() < 1e-12,
+        "{lrs:?}"
+    );
     let ckpt = out.join("checkpoint.safetensors");
     let o = preco([
         "eval",
