@@ -4,7 +4,7 @@
 # each). Not a CI job: hours on 2 cores.
 #
 #   bench/learning/run_walker.sh [OUT_DIR] [ITERATIONS] [extra preco train args...]
-#   PRESET=small bench/learning/run_walker.sh ...   # 1 layer, d 64 (6× faster)
+#   PRESET=small bench/learning/run_walker.sh ...   # 1 layer, d 64 (much faster)
 #   python3 bench/learning/summarize.py OUT_DIR/seed*
 #
 # The learning rate decays as in the paper's 2000-iteration from-scratch run
@@ -35,10 +35,12 @@ run_seed() {
 }
 if [[ "${PARALLEL:-0}" == 1 ]]; then
     mkdir -p "$out"
+    pids=()
     for seed in 1 2 3; do
         RAYON_NUM_THREADS=1 run_seed "$seed" "$@" > "$out/seed$seed.log" 2>&1 &
+        pids+=("$!")
     done
-    wait
+    for pid in "${pids[@]}"; do wait "$pid"; done  # fails if any seed failed
 else
     for seed in 1 2 3; do run_seed "$seed" "$@"; done
 fi

@@ -19,7 +19,7 @@
 //! [`LayerShape::offsets`]), so the op has three inputs: x, parameters, bias.
 
 use crate::kernels::{f32_slice, vec_of};
-use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
+use crate::matmul::{add_column_sums, add_rows, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
@@ -107,15 +107,6 @@ struct EncoderLayerOp {
     eps: f32,
     /// Filled by the forward pass, taken by the backward pass.
     cache: Mutex<Option<Cache>>,
-}
-
-/// Adds `row` to every `row.len()`-wide row of `dst`.
-fn add_rows(dst: &mut [f32], row: &[f32]) {
-    for r in dst.chunks_exact_mut(row.len()) {
-        for (a, b) in r.iter_mut().zip(row) {
-            *a += b;
-        }
-    }
 }
 
 /// LayerNorm of every `d`-wide row; returns the output and (mean, 1/σ) per row.

@@ -7,7 +7,7 @@
 //! allocating and walking strided indices. On other devices the composite
 //! candle versions run instead (same maths).
 
-use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
+use crate::matmul::{add_column_sums, add_rows, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
 
 pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -46,10 +46,8 @@ impl CustomOp2 for AddRepeated {
         if r.is_empty() || !x.len().is_multiple_of(r.len()) {
             candle_core::bail!("add repeated: {} values do not tile {}", r.len(), x.len());
         }
-        let mut y = Vec::with_capacity(x.len());
-        for xr in x.chunks_exact(r.len()) {
-            y.extend(xr.iter().zip(r).map(|(a, b)| a + b));
-        }
+        let mut y = x.to_vec();
+        add_rows(&mut y, r);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 

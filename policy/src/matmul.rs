@@ -109,6 +109,16 @@ pub(crate) fn repeat_rows(row: &[f32], m: usize) -> Vec<f32> {
     v
 }
 
+/// Adds `row` to every `row.len()`-wide row of `dst`: a bias added after the
+/// product.
+pub(crate) fn add_rows(dst: &mut [f32], row: &[f32]) {
+    for r in dst.chunks_exact_mut(row.len()) {
+        for (a, b) in r.iter_mut().zip(row) {
+            *a += b;
+        }
+    }
+}
+
 /// Adds the column sums of the row-major matrix `m` (rows as wide as `acc`)
 /// to `acc`: a bias gradient.
 pub(crate) fn add_column_sums(acc: &mut [f32], m: &[f32]) {

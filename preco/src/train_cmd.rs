@@ -149,9 +149,7 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     set!(c.ppo.epochs, a.epochs);
     set!(c.ppo.minibatches, a.minibatches);
     set!(c.ppo.lr, a.lr);
-    if a.lr_horizon.is_some() {
-        c.lr_horizon = a.lr_horizon;
-    }
+    set!(c.lr_horizon, a.lr_horizon.map(Some));
     if let Some(path) = &a.robot {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("{}: cannot read", path.display()))?;
