@@ -6,6 +6,9 @@
 #   bench/learning/run_walker.sh [OUT_DIR] [ITERATIONS] [extra preco train args...]
 #   PRESET=small bench/learning/run_walker.sh ...   # 1 layer, d 64 (much faster)
 #   python3 bench/learning/summarize.py OUT_DIR/seed*
+#   # our per-cell PPO ratios (decisions D20) instead of the reference's joint ones:
+#   PARALLEL=1 PRESET=small bench/learning/run_walker.sh runs/lw-cell 200 \
+#       --design-ratio per-cell --control-ratio per-cell
 #
 # The learning rate decays as in the paper's 2000-iteration from-scratch run
 # (`--lr-horizon 2000`), so these are that run's first 1M steps rather than a

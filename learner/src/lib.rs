@@ -25,7 +25,9 @@ pub mod adam;
 pub mod ppo;
 
 pub use adam::Adam;
-pub use ppo::{compute_returns, linear_lr, Learner, LossStats, PpoConfig, UpdateStats};
+pub use ppo::{
+    compute_returns, linear_lr, ActionRatio, Learner, LossStats, PpoConfig, UpdateStats,
+};
 
 /// Errors of the learner.
 #[derive(Debug, thiserror::Error)]

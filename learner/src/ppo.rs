@@ -44,6 +44,31 @@ pub struct PpoConfig {
     /// so results do not depend on the thread count.
     #[serde(default = "default_chunk_rows")]
     pub chunk_rows: usize,
+    /// How a design step's PPO ratio is formed: the reference's joint
+    /// probability of the whole body ([`ActionRatio::Joint`], the default),
+    /// or one ratio per cell (our named option, decisions D20).
+    #[serde(default)]
+    pub design_ratio: ActionRatio,
+    /// How a control step's PPO ratio is formed: the joint density of all
+    /// actuators (the reference, default) or one ratio per actuator (D20).
+    #[serde(default)]
+    pub control_ratio: ActionRatio,
+}
+
+/// The PPO ratio of a step whose action has one component per cell (a
+/// material at a design step, an actuation at a control step).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionRatio {
+    /// One ratio of the joint probability over all cells, clipped once
+    /// (the reference code).
+    #[default]
+    Joint,
+    /// One ratio per cell, each clipped, the surrogates summed: the same
+    /// gradient at ratio 1, but the trust region bounds each cell's change
+    /// rather than the whole body's (each voxel an agent with shared
+    /// weights, as in multi-agent PPO), about 1.1^N times looser.
+    PerCell,
 }
 
 fn default_chunk_rows() -> usize {
@@ -64,6 +89,8 @@ impl Default for PpoConfig {
             epochs: 8,
             minibatches: 8,
             chunk_rows: default_chunk_rows(),
+            design_ratio: ActionRatio::Joint,
+            control_ratio: ActionRatio::Joint,
         }
     }
 }
@@ -102,8 +129,11 @@ pub struct LossStats {
     pub loss: f64,
     /// Mean of (ratio − 1) − ln ratio, an estimate of KL(old‖new).
     pub approx_kl: f64,
-    /// Share of rows whose ratio was clipped.
+    /// Share of rows whose joint ratio is outside the clip range.
     pub clip_fraction: f64,
+    /// With a per-cell ratio: share of the live cells' ratios outside the
+    /// clip range (NaN with joint ratios only).
+    pub cell_clip_fraction: f64,
     /// Gradient norm before clipping.
     pub grad_norm: f64,
 }
@@ -121,6 +151,47 @@ pub struct Targets {
     pub returns: Vec<f32>,
     /// Normalised advantages.
     pub advantages: Vec<f32>,
+    /// Per-cell log-probabilities of the design rows under the acting policy
+    /// (`n_design × N`, row-major); needed by a per-cell design ratio only.
+    pub old_design_cell_log_probs: Option<Vec<f32>>,
+    /// The same for the control rows (`n_control × N`, 0 at non-actuators);
+    /// needed by a per-cell control ratio only.
+    pub old_control_cell_log_probs: Option<Vec<f32>>,
+}
+
+/// Σ_k min(r_k·A, clip(r_k)·A) − (N − 1)·A per row, with `r_k` the cell
+/// ratios: equal to the joint surrogate at ratio 1. Cells whose log-probs
+/// are 0 in both (non-actuators) have ratio 1 and cancel. Also returns how
+/// many of the live cells' ratios are outside the clip range, and how many
+/// live cells there are.
+fn per_cell_surrogate(
+    cells: &Tensor,
+    old: Option<&Vec<f32>>,
+    adv: &Tensor,
+    clip: f64,
+) -> Result<(Tensor, usize, usize), LearnerError> {
+    let (m, n) = cells.dims2()?;
+    let old = old.ok_or_else(|| {
+        LearnerError::Trajectory(
+            "per-cell ratio without the acting policy's per-cell log-probabilities".into(),
+        )
+    })?;
+    let old_t = Tensor::from_slice(&old[..m * n], (m, n), cells.device())?;
+    let ratio = (cells - old_t)?.exp()?;
+    let a = adv.unsqueeze(1)?;
+    let s1 = ratio.broadcast_mul(&a)?;
+    let s2 = ratio.clamp(1.0 - clip, 1.0 + clip)?.broadcast_mul(&a)?;
+    let surrogate = (s1.minimum(&s2)?.sum(1)? - (adv * (n as f64 - 1.0))?)?;
+    // Live cells: those with a probability (non-actuators are 0 in both).
+    let new: Vec<f32> = cells.flatten_all()?.to_vec1()?;
+    let (mut clipped, mut live) = (0usize, 0usize);
+    for (&x, &o) in new.iter().zip(&old[..m * n]) {
+        if x != 0.0 || o != 0.0 {
+            live += 1;
+            clipped += usize::from((f64::from(x - o).exp() - 1.0).abs() > clip);
+        }
+    }
+    Ok((surrogate, clipped, live))
 }
 
 /// The PPO loss of one minibatch as a scalar tensor (graph recorded) and its
@@ -142,7 +213,42 @@ pub fn ppo_loss(
     let ratio = log_ratio.exp()?;
     let surr1 = (&ratio * &adv)?;
     let surr2 = (ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)? * &adv)?;
-    let policy_loss = surr1.minimum(&surr2)?.mean_all()?.neg()?;
+    let surrogate = surr1.minimum(&surr2)?;
+    // Rows 0..nd are design steps, the rest control steps.
+    let nd = input.n_design;
+    let mut parts = Vec::new();
+    let (mut cells_clipped, mut cells_live) = (0usize, 0usize);
+    let mut per_cell = |cells: &Tensor, old: Option<&Vec<f32>>, adv: &Tensor| {
+        let (s, c, l) = per_cell_surrogate(cells, old, adv, cfg.clip)?;
+        cells_clipped += c;
+        cells_live += l;
+        Ok::<Tensor, LearnerError>(s)
+    };
+    if nd > 0 {
+        parts.push(match (cfg.design_ratio, &ev.design_cell_log_probs) {
+            (ActionRatio::PerCell, Some(cells)) => per_cell(
+                cells,
+                t.old_design_cell_log_probs.as_ref(),
+                &adv.narrow(0, 0, nd)?,
+            )?,
+            _ => surrogate.narrow(0, 0, nd)?,
+        });
+    }
+    if b > nd {
+        parts.push(match (cfg.control_ratio, &ev.control_cell_log_probs) {
+            (ActionRatio::PerCell, Some(cells)) => per_cell(
+                cells,
+                t.old_control_cell_log_probs.as_ref(),
+                &adv.narrow(0, nd, b - nd)?,
+            )?,
+            _ => surrogate.narrow(0, nd, b - nd)?,
+        });
+    }
+    let surrogate = match (cfg.design_ratio, cfg.control_ratio) {
+        (ActionRatio::Joint, ActionRatio::Joint) => surrogate,
+        _ => Tensor::cat(&parts, 0)?,
+    };
+    let policy_loss = surrogate.mean_all()?.neg()?;
     let v = &ev.values;
     let v_clip = (&old_v + (v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
     let l1 = (v - &ret)?.sqr()?;
@@ -168,6 +274,11 @@ pub fn ppo_loss(
         loss: f64::from(loss.to_scalar::<f32>()?),
         approx_kl,
         clip_fraction: clipped as f64 / b as f64,
+        cell_clip_fraction: if cells_live == 0 {
+            f64::NAN
+        } else {
+            cells_clipped as f64 / cells_live as f64
+        },
         grad_norm: 0.0,
     };
     Ok((loss, stats))
@@ -207,6 +318,10 @@ pub struct UpdateStats {
     pub first_loss_after: f64,
     /// Mean value estimate and return, for explained-variance style checks.
     pub mean_return: f64,
+    /// Mean entropy of the design distribution (summed over cells) at the
+    /// design rows, before the update; NaN without design rows. It shows how
+    /// far the body distribution has narrowed.
+    pub design_entropy: f64,
 }
 
 /// The PPO learner: a policy, its optimiser and the version counter.
@@ -247,6 +362,7 @@ impl Learner {
         let mut obs = ObsBatch::new(self.policy.config());
         let (mut actions, mut old_lp, mut old_v, mut returns) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut stale = Vec::new();
         for t in batches {
             t.validate().map_err(LearnerError::Trajectory)?;
             if t.policy_version != self.version {
@@ -258,6 +374,10 @@ impl Learner {
                 );
             }
             obs.extend(&t.obs)?;
+            stale.extend(std::iter::repeat_n(
+                t.policy_version != self.version,
+                t.len(),
+            ));
             actions.extend_from_slice(&t.actions);
             old_lp.extend_from_slice(&t.log_probs);
             old_v.extend_from_slice(&t.values);
@@ -292,6 +412,11 @@ impl Learner {
             mean_return: returns.iter().map(|&r| f64::from(r)).sum::<f64>() / rows as f64,
             ..UpdateStats::default()
         };
+        let (old_cells, design_entropy) = self.cell_pass(&obs, &actions, &old_lp, &stale)?;
+        stats.design_entropy = design_entropy;
+        let old_cells = (cfg.design_ratio == ActionRatio::PerCell
+            || cfg.control_ratio == ActionRatio::PerCell)
+            .then_some(old_cells);
         let mut params = self.policy.values()?;
         let mut index: Vec<usize> = (0..rows).collect();
         let mut first: Option<Vec<usize>> = None;
@@ -307,8 +432,9 @@ impl Learner {
                 let parts = chunks
                     .par_iter()
                     .map(|chunk| {
-                        let (input, targets) =
-                            self.minibatch(&obs, chunk, &actions, &old_lp, &old_v, &returns, &adv)?;
+                        let (input, targets) = self.minibatch(
+                            &obs, chunk, &actions, &old_lp, &old_v, &returns, &adv, &old_cells,
+                        )?;
                         let (loss, s) = ppo_loss(&self.policy, &cfg, &input, &targets)?;
                         let grads = gradients(&loss, self.policy.vars())?;
                         Ok((chunk.len(), s, grads))
@@ -336,6 +462,7 @@ impl Learner {
                     s.loss += w * ps.loss;
                     s.approx_kl += w * ps.approx_kl;
                     s.clip_fraction += w * ps.clip_fraction;
+                    s.cell_clip_fraction += w * ps.cell_clip_fraction;
                 }
                 s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 self.adam.update(&mut params, &grads, lr);
@@ -353,12 +480,14 @@ impl Learner {
                 m.loss += s.loss;
                 m.approx_kl += s.approx_kl;
                 m.clip_fraction += s.clip_fraction;
+                m.cell_clip_fraction += s.cell_clip_fraction;
                 m.grad_norm += s.grad_norm;
             }
         }
         if let Some(sel) = first {
-            let (input, targets) =
-                self.minibatch(&obs, &sel, &actions, &old_lp, &old_v, &returns, &adv)?;
+            let (input, targets) = self.minibatch(
+                &obs, &sel, &actions, &old_lp, &old_v, &returns, &adv, &old_cells,
+            )?;
             stats.first_loss_after = ppo_loss(&self.policy, &cfg, &input, &targets)?.1.loss;
         }
         let k = stats.gradient_steps.max(1) as f64;
@@ -370,6 +499,7 @@ impl Learner {
             &mut m.loss,
             &mut m.approx_kl,
             &mut m.clip_fraction,
+            &mut m.cell_clip_fraction,
             &mut m.grad_norm,
         ] {
             *x /= k;
@@ -389,9 +519,20 @@ impl Learner {
         old_v: &[f32],
         returns: &[f32],
         adv: &[f32],
+        old_cells: &Option<Vec<f32>>,
     ) -> Result<(PolicyInput, Targets), LearnerError> {
         let n = obs.n_cells;
         let input = PolicyInput::new(obs, Some(sel), self.policy.device())?;
+        let rows_of = |range: &[usize]| {
+            old_cells.as_ref().map(|c| {
+                range
+                    .iter()
+                    .flat_map(|&i| c[i * n..(i + 1) * n].iter().copied())
+                    .collect::<Vec<f32>>()
+            })
+        };
+        let old_design_cell_log_probs = rows_of(&input.order[..input.n_design]);
+        let old_control_cell_log_probs = rows_of(&input.order[input.n_design..]);
         let gather = |src: &[f32]| input.order.iter().map(|&i| src[i]).collect::<Vec<f32>>();
         let targets = Targets {
             actions: input
@@ -403,8 +544,91 @@ impl Learner {
             old_values: gather(old_v),
             returns: gather(returns),
             advantages: gather(adv),
+            old_design_cell_log_probs,
+            old_control_cell_log_probs,
         };
         Ok((input, targets))
+    }
+
+    /// Per-cell log-probabilities of every row's action, `rows × N` (0 at
+    /// non-actuator cells of control rows), and the mean design entropy (NaN
+    /// without design rows). Design rows are always evaluated (for the
+    /// entropy, about 10 rows per task); control rows only when the control
+    /// ratio is per cell. The values come from the current weights, which
+    /// acted unless the row is `stale`; a stale row's cells are shifted
+    /// evenly so that they sum to its stored joint log-probability, so the
+    /// product of its cell ratios is still its true joint ratio (D20).
+    fn cell_pass(
+        &self,
+        obs: &ObsBatch,
+        actions: &[f32],
+        old_lp: &[f32],
+        stale: &[bool],
+    ) -> Result<(Vec<f32>, f64), LearnerError> {
+        let n = obs.n_cells;
+        let control = self.config.control_ratio == ActionRatio::PerCell;
+        let rows: Vec<usize> = (0..obs.len())
+            .filter(|&i| obs.design[i] || control)
+            .collect();
+        let parts = rows
+            .par_chunks(self.config.chunk_rows.max(1))
+            .map(|chunk| {
+                let input = PolicyInput::new(obs, Some(chunk), self.policy.device())?;
+                let acts: Vec<f32> = input
+                    .order
+                    .iter()
+                    .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
+                    .collect();
+                let ev = self.policy.evaluate(&input, &acts)?;
+                let nd = input.n_design;
+                let entropy = if nd > 0 {
+                    f64::from(ev.entropy.narrow(0, 0, nd)?.sum_all()?.to_scalar::<f32>()?)
+                } else {
+                    0.0
+                };
+                let mut lp = Vec::with_capacity(input.len());
+                for cells in [ev.design_cell_log_probs, ev.control_cell_log_probs]
+                    .into_iter()
+                    .flatten()
+                {
+                    lp.extend(cells.to_vec2::<f32>()?);
+                }
+                Ok((input.order, nd, entropy, lp))
+            })
+            .collect::<Result<Vec<_>, LearnerError>>()?;
+        let mut cells = vec![0.0f32; obs.len() * n];
+        let (mut entropy, mut n_design) = (0.0f64, 0usize);
+        for (order, nd, e, lp) in parts {
+            entropy += e;
+            n_design += nd;
+            for (&row, lp) in order.iter().zip(lp) {
+                let dst = &mut cells[row * n..(row + 1) * n];
+                dst.copy_from_slice(&lp);
+                if stale[row] {
+                    // Spread the difference over the cells that have a
+                    // probability: all at a design step, the actuators at a
+                    // control step.
+                    let live: Vec<usize> = if obs.design[row] {
+                        (0..n).collect()
+                    } else {
+                        (0..n).filter(|&k| obs.act_mask[row * n + k] == 0).collect()
+                    };
+                    if !live.is_empty() {
+                        let sum: f64 = lp.iter().map(|&x| f64::from(x)).sum();
+                        let shift = (f64::from(old_lp[row]) - sum) / live.len() as f64;
+                        for k in live {
+                            dst[k] = (f64::from(dst[k]) + shift) as f32;
+                        }
+                    }
+                }
+            }
+        }
+        let mean = if n_design == 0 {
+            f64::NAN
+        } else {
+            entropy / n_design as f64
+        };
+        Ok((cells, mean))
     }
 
     /// Writes weights, optimiser state and version into a checkpoint file.

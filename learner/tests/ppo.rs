@@ -3,7 +3,7 @@
 
 use candle_core::Device;
 use preco_learner::ppo::{gradients, ppo_loss, Targets};
-use preco_learner::{Learner, PpoConfig};
+use preco_learner::{ActionRatio, Learner, PpoConfig};
 use preco_policy::store::TensorFile;
 use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
@@ -64,14 +64,58 @@ fn ppo_loss_gradients_match_finite_differences() {
         advantages: (0..8)
             .map(|i| if i % 2 == 0 { 1.0 } else { -0.7 })
             .collect(),
+        old_design_cell_log_probs: None,
+        old_control_cell_log_probs: None,
     };
-    let cfg = PpoConfig::default();
-    let (loss, _) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+    check_gradients(&policy, &PpoConfig::default(), &input, &targets);
+    // Per-cell ratios, design and control, with each live cell's old
+    // log-probability offset by its share of the joint offset (4 design
+    // cells; 2 actuators per control row).
+    let cells = policy
+        .evaluate(&input, &targets.actions)
+        .unwrap()
+        .design_cell_log_probs
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let control = policy
+        .evaluate(&input, &targets.actions)
+        .unwrap()
+        .control_cell_log_probs
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let per_cell = Targets {
+        old_design_cell_log_probs: Some(cells.iter().map(|x| x + 0.03 / 4.0).collect()),
+        old_control_cell_log_probs: Some(
+            control
+                .iter()
+                .map(|&x| if x == 0.0 { 0.0 } else { x + 0.03 / 2.0 })
+                .collect(),
+        ),
+        ..targets
+    };
+    let cfg = PpoConfig {
+        design_ratio: ActionRatio::PerCell,
+        control_ratio: ActionRatio::PerCell,
+        ..PpoConfig::default()
+    };
+    check_gradients(&policy, &cfg, &input, &per_cell);
+}
+
+/// Backprop against central differences for the largest-gradient entry of
+/// every parameter tensor.
+fn check_gradients(policy: &Policy, cfg: &PpoConfig, input: &PolicyInput, targets: &Targets) {
+    let (loss, _) = ppo_loss(policy, cfg, input, targets).unwrap();
     let grads = gradients(&loss, policy.vars()).unwrap();
     let base = policy.values().unwrap();
     let eval = |values: &[Vec<f32>]| -> f64 {
         policy.set_values(values).unwrap();
-        let (l, _) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+        let (l, _) = ppo_loss(policy, cfg, input, targets).unwrap();
         f64::from(l.to_scalar::<f32>().unwrap())
     };
     let mut checked = 0;
@@ -106,6 +150,119 @@ fn ppo_loss_gradients_match_finite_differences() {
         checked >= 15,
         "only {checked} parameters had a usable gradient"
     );
+}
+
+/// At ratio 1 the per-cell surrogates (design and control) have the joint
+/// ones' value and gradient. Where a step's joint ratio has left the clip
+/// range but none of its cells' ratios has, only the per-cell form still
+/// moves the policy.
+#[test]
+fn per_cell_ratios_equal_joint_at_ratio_one_and_clip_each_cell() {
+    let c = tiny(10, 4);
+    let policy = Policy::new(c.clone(), 2, &Device::Cpu).unwrap();
+    let mut rng = StdRng::seed_from_u64(6);
+    let mut obs = ObsBatch::new(&c);
+    for i in 0..8 {
+        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // Control rows: actuators (flag 0) at cells 1 and 3, and at cell 0
+        // too in every other row.
+        let act: Vec<u8> = (0..4)
+            .map(|k| u8::from(i < 4 || !(k % 2 == 1 || (k == 0 && i % 2 == 0))))
+            .collect();
+        obs.push(ObsRow {
+            design: i < 4,
+            tokens: &tokens,
+            other: &[0.1, 0.4],
+            pad: &[0; 4],
+            act_mask: &act,
+        })
+        .unwrap();
+    }
+    let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
+    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
+    assert_eq!(input.n_design, 4);
+    let actions: Vec<f32> = input
+        .order
+        .iter()
+        .flat_map(|&i| acted.actions[i].clone())
+        .collect();
+    let ev = policy.evaluate(&input, &actions).unwrap();
+    let lp = ev.log_probs.to_vec1::<f32>().unwrap();
+    let values = ev.values.to_vec1::<f32>().unwrap();
+    let flat = |t: Option<candle_core::Tensor>| {
+        t.unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let design_cells = flat(ev.design_cell_log_probs);
+    let control_cells = flat(ev.control_cell_log_probs);
+    // Returns equal to the values: the value loss has no gradient, so what
+    // is left is the surrogate's (the entropy bonus is switched off). The
+    // old log-probabilities are lower than the current ones by `joint` per
+    // step and by `cell` per cell that has a probability.
+    let targets = |joint: f32, cell: f32| Targets {
+        actions: actions.clone(),
+        old_log_probs: lp.iter().map(|x| x - joint).collect(),
+        old_values: values.clone(),
+        returns: values.clone(),
+        advantages: vec![1.0, 0.5, 2.0, 1.5, 0.8, 1.2, 0.3, 1.1],
+        old_design_cell_log_probs: Some(design_cells.iter().map(|x| x - cell).collect()),
+        old_control_cell_log_probs: Some(
+            control_cells
+                .iter()
+                .map(|&x| if x == 0.0 { 0.0 } else { x - cell })
+                .collect(),
+        ),
+    };
+    let joint = PpoConfig {
+        entropy_coef: 0.0,
+        ..PpoConfig::default()
+    };
+    let per_cell = PpoConfig {
+        design_ratio: ActionRatio::PerCell,
+        control_ratio: ActionRatio::PerCell,
+        ..joint.clone()
+    };
+    let run = |cfg: &PpoConfig, t: &Targets| {
+        let (loss, _) = ppo_loss(&policy, cfg, &input, t).unwrap();
+        let grads = gradients(&loss, policy.vars()).unwrap();
+        let norm = grads.iter().flatten().map(|g| g * g).sum::<f32>().sqrt();
+        (loss.to_scalar::<f32>().unwrap(), grads, norm)
+    };
+    let (lj, gj, nj) = run(&joint, &targets(0.0, 0.0));
+    let (lc, gc, nc) = run(&per_cell, &targets(0.0, 0.0));
+    assert!((lj - lc).abs() < 1e-5, "loss: joint {lj}, per cell {lc}");
+    assert!(nj > 1e-3, "joint gradient norm {nj}");
+    let diff = gj
+        .iter()
+        .flatten()
+        .zip(gc.iter().flatten())
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum::<f32>()
+        .sqrt();
+    // Same gradient up to f32 rounding of two summation orders.
+    assert!(
+        diff <= 1e-4 * nj,
+        "gradients differ by {diff} (norm {nj}, {nc})"
+    );
+    // Joint ratio e^0.2 ≈ 1.22 > 1.1 with positive advantages: clipped, no
+    // gradient. Each cell's ratio e^0.03 ≈ 1.03 is inside: still a gradient,
+    // from the design rows and from the control rows alike.
+    let (_, _, nj) = run(&joint, &targets(0.2, 0.03));
+    assert!(
+        nj == 0.0,
+        "clipped joint ratio still has gradient norm {nj}"
+    );
+    for (design, control) in [
+        (ActionRatio::PerCell, ActionRatio::Joint),
+        (ActionRatio::Joint, ActionRatio::PerCell),
+    ] {
+        let cfg = PpoConfig {
+            design_ratio: design,
+            control_ratio: control,
+            ..joint.clone()
+        };
+        let (_, _, n) = run(&cfg, &targets(0.2, 0.03));
+        assert!(n > 1e-3, "{design:?}/{control:?}: gradient norm {n}");
+    }
 }
 
 /// A small co-design problem with the MDP's shape: one design step picks a

@@ -40,6 +40,13 @@ pub struct Evaluation {
     pub entropy: Tensor,
     /// `[B]` state values.
     pub values: Tensor,
+    /// `[n_design, N]` per-cell log-probabilities of the design rows (their
+    /// sums are the design rows of `log_probs`); `None` without design rows.
+    pub design_cell_log_probs: Option<Tensor>,
+    /// `[n_control, N]` per-cell log-probabilities of the control rows, 0 at
+    /// non-actuator cells (their sums are the control rows of `log_probs`);
+    /// `None` without control rows.
+    pub control_cell_log_probs: Option<Tensor>,
 }
 
 impl Policy {
@@ -119,6 +126,8 @@ impl Policy {
         let out = self.forward(input)?;
         let mut parts_lp = Vec::new();
         let mut parts_ent = Vec::new();
+        let mut design_cell_log_probs = None;
+        let mut control_cell_log_probs = None;
         if nd > 0 {
             let mut onehot = vec![0.0f32; nd * n * N_MATERIALS];
             for (i, &a) in actions[..nd * n].iter().enumerate() {
@@ -134,7 +143,9 @@ impl Policy {
             }
             let onehot = Tensor::from_vec(onehot, (nd, n, N_MATERIALS), dev)?;
             let ls = candle_nn::ops::log_softmax(&out.design_logits, D::Minus1)?;
-            parts_lp.push((&ls * &onehot)?.sum((1, 2))?);
+            let chosen = (&ls * &onehot)?;
+            parts_lp.push(chosen.sum((1, 2))?);
+            design_cell_log_probs = Some(chosen.sum(2)?);
             parts_ent.push((ls.exp()? * &ls)?.sum((1, 2))?.neg()?);
         }
         if nc > 0 {
@@ -142,7 +153,9 @@ impl Policy {
             let a = Tensor::from_slice(&actions[nd * n..], (nc, n), dev)?;
             let z = ((a - &out.control_mean)? / std)?;
             let per_cell = ((z.sqr()? * -0.5)? - (std.ln() + 0.918_938_533_204_672_7))?;
-            parts_lp.push((per_cell * &input.actuators)?.sum(1)?);
+            let chosen = (per_cell * &input.actuators)?;
+            parts_lp.push(chosen.sum(1)?);
+            control_cell_log_probs = Some(chosen);
             let h = dist::gaussian_entropy(std);
             let ent: Vec<f32> = input
                 .n_actuators
@@ -155,6 +168,8 @@ impl Policy {
             log_probs: Tensor::cat(&parts_lp, 0)?,
             entropy: Tensor::cat(&parts_ent, 0)?,
             values: out.values,
+            design_cell_log_probs,
+            control_cell_log_probs,
         })
     }
 }

@@ -6,6 +6,7 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::{StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::TaskId;
+use preco_learner::ActionRatio;
 use preco_policy::Variant;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -30,6 +31,24 @@ pub enum VariantArg {
     Shared,
     /// PreCo-Sep: separate design and control networks.
     Separate,
+}
+
+/// How a step's PPO ratio is formed.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum RatioArg {
+    /// The reference: one ratio of the joint probability of all cells.
+    Joint,
+    /// One clipped ratio per cell (our option, decisions D20).
+    PerCell,
+}
+
+impl From<RatioArg> for ActionRatio {
+    fn from(r: RatioArg) -> ActionRatio {
+        match r {
+            RatioArg::Joint => ActionRatio::Joint,
+            RatioArg::PerCell => ActionRatio::PerCell,
+        }
+    }
 }
 
 /// `preco train` options.
@@ -93,6 +112,14 @@ pub struct TrainArgs {
     /// of the paper's from-scratch run.
     #[arg(long)]
     lr_horizon: Option<usize>,
+    /// PPO ratio of design steps: `joint` (the reference, default) or
+    /// `per-cell` (each cell's ratio clipped on its own; decisions D20).
+    #[arg(long, value_enum)]
+    design_ratio: Option<RatioArg>,
+    /// PPO ratio of control steps: `joint` (the reference, default) or
+    /// `per-cell` (each actuator's ratio clipped on its own; decisions D20).
+    #[arg(long, value_enum)]
+    control_ratio: Option<RatioArg>,
     /// Control only: train a controller for this fixed robot file
     /// (`{"body": [[...]]}`) instead of co-designing.
     #[arg(long)]
@@ -150,6 +177,8 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     set!(c.ppo.minibatches, a.minibatches);
     set!(c.ppo.lr, a.lr);
     set!(c.lr_horizon, a.lr_horizon.map(Some));
+    set!(c.ppo.design_ratio, a.design_ratio.map(ActionRatio::from));
+    set!(c.ppo.control_ratio, a.control_ratio.map(ActionRatio::from));
     if let Some(path) = &a.robot {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("{}: cannot read", path.display()))?;

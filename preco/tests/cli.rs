@@ -438,6 +438,38 @@ fn train_rejects_bad_input_and_resumes_a_run() {
         (lrs[0] - 2.5e-4).abs() < 1e-12 && (lrs[1] - 2.25e-4).abs() < 1e-12,
         "{lrs:?}"
     );
+    let column = |csv: &str, name: &str| -> Vec<f64> {
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = header.iter().position(|&h| h == name).unwrap();
+        lines
+            .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+            .collect()
+    };
+    // Joint ratios (the default) report no per-cell clip fraction; the
+    // per-cell options do, and both report the design entropy (iteration 0
+    // starts every environment with a design step).
+    assert!(column(&csv, "cell_clip_fraction")[0].is_nan(), "{csv}");
+    let out_c = tmp.0.join("per-cell");
+    let mut args = vec!["train", "--out", out_c.to_str().unwrap()];
+    args.extend(small);
+    args.extend(["--design-ratio", "per-cell", "--control-ratio", "per-cell"]);
+    assert_code(&preco(&args), 0, "training run with per-cell ratios");
+    let csv = std::fs::read_to_string(out_c.join("metrics.csv")).unwrap();
+    let f = column(&csv, "cell_clip_fraction")[0];
+    assert!((0.0..=1.0).contains(&f), "cell_clip_fraction {f}: {csv}");
+    let h = column(&csv, "design_entropy")[0];
+    // 25 cells × ln 5 ≈ 40.2 is the most a 5×5 design distribution can have.
+    assert!(
+        h > 0.0 && h <= 25.0 * 5f64.ln() + 1e-6,
+        "design_entropy {h}"
+    );
+    let mut args = vec!["train", "--out", out_c.to_str().unwrap()];
+    args.extend(small);
+    args.extend(["--control-ratio", "sideways"]);
+    let o = preco(&args);
+    assert_code(&o, 2, "unknown --control-ratio");
+    assert!(stderr(&o).contains("sideways"), "{}", stderr(&o));
     let ckpt = out.join("checkpoint.safetensors");
     let o = preco([
         "eval",
