@@ -2,6 +2,8 @@
 //! (`modular-codesign.md` §3.3–3.5): GAE with time-limit masks, advantages
 //! normalised over the whole iteration, 8 epochs × 8 minibatches, the clipped
 //! surrogate and clipped value loss, entropy bonus, global-norm clipping, Adam.
+//! One named, non-default deviation: per-cell PPO ratios for design and/or
+//! control steps ([`ActionRatio`], decisions D20).
 
 use crate::adam::{clip_grad_norm, Adam};
 use crate::LearnerError;
@@ -176,6 +178,12 @@ fn per_cell_surrogate(
             "per-cell ratio without the acting policy's per-cell log-probabilities".into(),
         )
     })?;
+    if old.len() < m * n {
+        return Err(LearnerError::Trajectory(format!(
+            "{} per-cell log-probabilities for {m} rows of {n} cells",
+            old.len()
+        )));
+    }
     let old_t = Tensor::from_slice(&old[..m * n], (m, n), cells.device())?;
     let ratio = (cells - old_t)?.exp()?;
     let a = adv.unsqueeze(1)?;
