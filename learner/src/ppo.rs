@@ -531,23 +531,12 @@ impl Learner {
     ) -> Result<(PolicyInput, Targets), LearnerError> {
         let n = obs.n_cells;
         let input = PolicyInput::new(obs, Some(sel), self.policy.device())?;
-        let rows_of = |range: &[usize]| {
-            old_cells.as_ref().map(|c| {
-                range
-                    .iter()
-                    .flat_map(|&i| c[i * n..(i + 1) * n].iter().copied())
-                    .collect::<Vec<f32>>()
-            })
-        };
-        let old_design_cell_log_probs = rows_of(&input.order[..input.n_design]);
-        let old_control_cell_log_probs = rows_of(&input.order[input.n_design..]);
+        let (design, control) = input.order.split_at(input.n_design);
+        let old_design_cell_log_probs = old_cells.as_ref().map(|c| cell_rows(c, design, n));
+        let old_control_cell_log_probs = old_cells.as_ref().map(|c| cell_rows(c, control, n));
         let gather = |src: &[f32]| input.order.iter().map(|&i| src[i]).collect::<Vec<f32>>();
         let targets = Targets {
-            actions: input
-                .order
-                .iter()
-                .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
-                .collect(),
+            actions: cell_rows(actions, &input.order, n),
             old_log_probs: gather(old_lp),
             old_values: gather(old_v),
             returns: gather(returns),
@@ -582,12 +571,9 @@ impl Learner {
             .par_chunks(self.config.chunk_rows.max(1))
             .map(|chunk| {
                 let input = PolicyInput::new(obs, Some(chunk), self.policy.device())?;
-                let acts: Vec<f32> = input
-                    .order
-                    .iter()
-                    .flat_map(|&i| actions[i * n..(i + 1) * n].iter().copied())
-                    .collect();
-                let ev = self.policy.evaluate(&input, &acts)?;
+                let ev = self
+                    .policy
+                    .evaluate(&input, &cell_rows(actions, &input.order, n))?;
                 let nd = input.n_design;
                 let entropy = if nd > 0 {
                     f64::from(ev.entropy.narrow(0, 0, nd)?.sum_all()?.to_scalar::<f32>()?)
@@ -682,6 +668,13 @@ impl Learner {
         })?;
         Ok(learner)
     }
+}
+
+/// The N-wide rows `rows` of a row-major `src`, in that order.
+fn cell_rows(src: &[f32], rows: &[usize], n: usize) -> Vec<f32> {
+    rows.iter()
+        .flat_map(|&i| src[i * n..(i + 1) * n].iter().copied())
+        .collect()
 }
 
 /// Linear learning-rate decay `lr0·max(0, 1 − j/horizon)` (decisions D15).

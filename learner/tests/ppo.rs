@@ -71,24 +71,12 @@ fn ppo_loss_gradients_match_finite_differences() {
     // Per-cell ratios, design and control, with each live cell's old
     // log-probability offset by its share of the joint offset (4 design
     // cells; 2 actuators per control row).
-    let cells = policy
-        .evaluate(&input, &targets.actions)
-        .unwrap()
-        .design_cell_log_probs
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let control = policy
-        .evaluate(&input, &targets.actions)
-        .unwrap()
-        .control_cell_log_probs
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let ev = policy.evaluate(&input, &targets.actions).unwrap();
+    let flat = |t: Option<candle_core::Tensor>| {
+        t.unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let cells = flat(ev.design_cell_log_probs);
+    let control = flat(ev.control_cell_log_probs);
     let per_cell = Targets {
         old_design_cell_log_probs: Some(cells.iter().map(|x| x + 0.03 / 4.0).collect()),
         old_control_cell_log_probs: Some(
