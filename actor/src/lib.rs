@@ -24,6 +24,10 @@
 
 #![warn(missing_docs)]
 
+pub mod service;
 mod worker;
 
-pub use worker::{evaluate, EvalResult, TaskWorker, WorkerConfig, WorkerError};
+pub use worker::{
+    evaluate, extract_state, merge_shards, read_stats, write_stats, EvalResult, ShardStats,
+    TaskWorker, WorkerConfig, WorkerError,
+};

@@ -1,11 +1,10 @@
 //! One task's rollout worker and the deterministic evaluation.
 
 use preco_envs::{
-    CodesignConfig, CodesignEnv, CodesignObs, DesignEncoding, EnvError, Stage, TaskId,
+    CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId, CONTROL_TOKEN_DIM,
 };
-use preco_policy::config::MODULAR_DIM;
 use preco_policy::store::{ArrayData, TensorFile};
-use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
+use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyError, RunningMeanStd};
 use preco_sim::Body;
 use rand::Rng;
@@ -49,8 +48,12 @@ pub enum WorkerError {
 pub struct WorkerConfig {
     /// The task.
     pub task: TaskId,
-    /// Environments stepped in parallel.
+    /// Environments stepped in parallel (this shard's share).
     pub n_envs: usize,
+    /// Which shard of the task's environments this worker runs.
+    pub shard: usize,
+    /// Shards the task's environments are split into (1: not split).
+    pub shards: usize,
     /// The policy's task-vector width (this task's vector is zero-padded).
     pub other_dim: usize,
     /// The co-design MDP.
@@ -71,6 +74,8 @@ impl WorkerConfig {
         WorkerConfig {
             task,
             n_envs,
+            shard: 0,
+            shards: 1,
             other_dim,
             codesign: CodesignConfig::default(),
             fixed_body: None,
@@ -92,13 +97,19 @@ impl WorkerConfig {
     }
 
     fn n_cells(&self) -> usize {
-        self.codesign.width * self.codesign.height
+        self.codesign.n_cells()
     }
 
-    fn design_dim(&self) -> usize {
-        match self.codesign.design_encoding {
-            DesignEncoding::OneHot => 45,
-            DesignEncoding::Raw => 9,
+    fn stats_len(&self) -> usize {
+        self.codesign.control_obs_len(self.task)
+    }
+
+    /// The checkpoint namespace of this worker: `worker/<task>` for shard 0,
+    /// `worker/<task>/shard<s>` for the others.
+    pub fn prefix(&self) -> String {
+        match self.shard {
+            0 => format!("worker/{}", self.task.name()),
+            s => format!("worker/{}/shard{s}", self.task.name()),
         }
     }
 }
@@ -114,8 +125,8 @@ fn encode(
     batch: &mut ObsBatch,
 ) -> Result<(), PolicyError> {
     let n = cfg.n_cells();
-    let dd = cfg.design_dim();
-    let f = dd + MODULAR_DIM;
+    let dd = cfg.codesign.design_dim();
+    let f = cfg.codesign.token_dim();
     let design = obs.stage == Stage::Design;
     let mut tokens = vec![0.0f32; n * f];
     let mut other = vec![0.0f32; cfg.other_dim];
@@ -127,9 +138,9 @@ fn encode(
         rms.normalize(&raw, cfg.clip_obs, &mut norm);
         for cell in 0..n {
             tokens[cell * f + dd..(cell + 1) * f]
-                .copy_from_slice(&norm[cell * MODULAR_DIM..(cell + 1) * MODULAR_DIM]);
+                .copy_from_slice(&norm[cell * CONTROL_TOKEN_DIM..(cell + 1) * CONTROL_TOKEN_DIM]);
         }
-        other[..obs.other.len()].copy_from_slice(&norm[n * MODULAR_DIM..]);
+        other[..obs.other.len()].copy_from_slice(&norm[n * CONTROL_TOKEN_DIM..]);
     }
     for cell in 0..n {
         tokens[cell * f..cell * f + dd].copy_from_slice(&obs.design[cell * dd..(cell + 1) * dd]);
@@ -161,6 +172,10 @@ pub struct TaskWorker {
     current: Vec<CodesignObs>,
     obs_rms: RunningMeanStd,
     ret_rms: RunningMeanStd,
+    /// What this shard added to each statistic in its last collection, for
+    /// the merge of a split task's shards (count 0 when not split).
+    obs_delta: RunningMeanStd,
+    ret_delta: RunningMeanStd,
     discounted: Vec<f64>,
     episode_return: Vec<f64>,
     episode_len: Vec<usize>,
@@ -189,11 +204,13 @@ impl TaskWorker {
             .map(|_| config.make_env())
             .collect::<Result<Vec<_>, _>>()?;
         let current: Vec<CodesignObs> = envs.iter().map(CodesignEnv::observation).collect();
-        let n = config.n_cells();
         let e = config.n_envs;
+        let len = config.stats_len();
         let mut w = TaskWorker {
-            obs_rms: RunningMeanStd::new(n * MODULAR_DIM + k),
+            obs_rms: RunningMeanStd::new(len),
             ret_rms: RunningMeanStd::new(1),
+            obs_delta: RunningMeanStd::zero(len),
+            ret_delta: RunningMeanStd::zero(1),
             discounted: vec![0.0; e],
             episode_return: vec![0.0; e],
             episode_len: vec![0; e],
@@ -242,10 +259,84 @@ impl TaskWorker {
         self.steps
     }
 
+    /// Counters and training score, as a batch reports them.
+    pub fn report(&self) -> ActorReport {
+        ActorReport {
+            steps: self.steps,
+            episodes: self.episodes,
+            recent_score: self.train_score(),
+        }
+    }
+
+    /// Observation and return statistics, and what the last collection
+    /// added to them.
+    pub fn stats(&self) -> ShardStats {
+        ShardStats {
+            obs: self.obs_rms.clone(),
+            ret: self.ret_rms.clone(),
+            obs_delta: self.obs_delta.clone(),
+            ret_delta: self.ret_delta.clone(),
+        }
+    }
+
+    /// Takes merged statistics (a split task's shards all continue from the
+    /// same ones; see [`merge_shards`]).
+    pub fn adopt_stats(
+        &mut self,
+        obs: RunningMeanStd,
+        ret: RunningMeanStd,
+    ) -> Result<(), WorkerError> {
+        let task = self.config.task.name();
+        for (what, expected, got) in [
+            (
+                "observation statistics width",
+                self.obs_rms.len(),
+                obs.len(),
+            ),
+            ("return statistics width", 1, ret.len()),
+        ] {
+            if expected != got {
+                return Err(WorkerError::Shape {
+                    task,
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        self.obs_rms = obs;
+        self.ret_rms = ret;
+        Ok(())
+    }
+
+    /// Takes the merged statistics of a snapshot written by [`write_stats`].
+    pub fn adopt_stats_snapshot(&mut self, f: &TensorFile, path: &Path) -> Result<(), WorkerError> {
+        let p = self.config.prefix();
+        let obs = RunningMeanStd::read(f, &format!("{p}/obs_rms"), self.config.stats_len(), path)?;
+        let ret = RunningMeanStd::read(f, &format!("{p}/ret_rms"), 1, path)?;
+        self.adopt_stats(obs, ret)
+    }
+
+    /// This worker's snapshot alone, as bytes (what an actor sends with a
+    /// batch).
+    pub fn state_bytes(&self) -> Result<Vec<u8>, WorkerError> {
+        let mut f = TensorFile::default();
+        self.write(&mut f);
+        f.to_bytes().map_err(|message| {
+            WorkerError::Policy(PolicyError::File {
+                path: "worker_state".into(),
+                message,
+            })
+        })
+    }
+
     fn update_obs_stats(&mut self) {
         let rows: Vec<Vec<f64>> = self.current.iter().filter_map(stats_row).collect();
         let refs: Vec<&[f64]> = rows.iter().map(|r| r.as_slice()).collect();
         self.obs_rms.update(&refs);
+        if self.config.shards > 1 {
+            self.obs_delta.update(&refs);
+        }
     }
 
     fn check_policy(&self, policy: &Policy) -> Result<(), WorkerError> {
@@ -256,7 +347,7 @@ impl TaskWorker {
             (
                 "token width",
                 pc.token_dim,
-                self.config.design_dim() + MODULAR_DIM,
+                self.config.codesign.token_dim(),
             ),
             ("task-vector width", pc.other_dim, self.config.other_dim),
         ];
@@ -296,8 +387,12 @@ impl TaskWorker {
         let n = self.config.n_cells();
         let task = self.config.task.name();
         let rows = e * horizon;
+        self.obs_delta = RunningMeanStd::zero(self.obs_rms.len());
+        self.ret_delta = RunningMeanStd::zero(1);
         let mut t = TrajectoryBatch {
             task: task.to_string(),
+            shard: self.config.shard,
+            report: ActorReport::default(),
             policy_version: version,
             n_envs: e,
             horizon,
@@ -373,6 +468,9 @@ impl TaskWorker {
             let rets: Vec<[f64; 1]> = self.discounted.iter().map(|&r| [r]).collect();
             let refs: Vec<&[f64]> = rets.iter().map(|r| r.as_slice()).collect();
             self.ret_rms.update(&refs);
+            if self.config.shards > 1 {
+                self.ret_delta.update(&refs);
+            }
             let scale = (self.ret_rms.var[0] + 1e-8).sqrt();
             for (i, r) in raw_rewards.iter().enumerate() {
                 let clip = self.config.clip_reward;
@@ -389,16 +487,23 @@ impl TaskWorker {
         }
         let batch = self.observation_batch(policy)?;
         t.last_values = policy.act(&batch, ActMode::Deterministic, rng)?.values;
+        t.report = self.report();
         Ok(t)
     }
 
     /// Stores everything needed to continue exactly: statistics, counters and
-    /// each environment's current-episode actions, under `worker/<task>/`.
+    /// each environment's current-episode actions, under
+    /// [`WorkerConfig::prefix`] (and, for a split task, what the last
+    /// collection added to the statistics).
     pub fn write(&self, f: &mut TensorFile) {
-        let p = format!("worker/{}", self.config.task.name());
+        let p = self.config.prefix();
         let e = self.envs.len();
         self.obs_rms.write(f, &format!("{p}/obs_rms"));
         self.ret_rms.write(f, &format!("{p}/ret_rms"));
+        if self.config.shards > 1 {
+            self.obs_delta.write(f, &format!("{p}/obs_delta"));
+            self.ret_delta.write(f, &format!("{p}/ret_delta"));
+        }
         f.insert(
             format!("{p}/discounted"),
             vec![e],
@@ -445,15 +550,13 @@ impl TaskWorker {
         path: &Path,
     ) -> Result<TaskWorker, WorkerError> {
         let task = config.task.name();
-        let p = format!("worker/{task}");
+        let p = config.prefix();
         let e = config.n_envs;
         let n = config.n_cells();
-        let k = config.task.task_observation_len();
         let envs = (0..e)
             .map(|_| config.make_env())
             .collect::<Result<Vec<_>, _>>()?;
-        let obs_rms = RunningMeanStd::read(f, &format!("{p}/obs_rms"), n * MODULAR_DIM + k, path)?;
-        let ret_rms = RunningMeanStd::read(f, &format!("{p}/ret_rms"), 1, path)?;
+        let stats = read_stats(&config, f, path)?;
         let recent_len = f
             .array(&format!("{p}/recent"), path)?
             .shape
@@ -463,8 +566,10 @@ impl TaskWorker {
         let counters = f.i64(&format!("{p}/counters"), &[2], path)?;
         let mut w = TaskWorker {
             current: Vec::new(),
-            obs_rms,
-            ret_rms,
+            obs_rms: stats.obs,
+            ret_rms: stats.ret,
+            obs_delta: stats.obs_delta,
+            ret_delta: stats.ret_delta,
             discounted: f.f64(&format!("{p}/discounted"), &[e], path)?.to_vec(),
             episode_return: f.f64(&format!("{p}/episode_return"), &[e], path)?.to_vec(),
             episode_len: f
@@ -507,6 +612,88 @@ impl TaskWorker {
         }
         Ok(w)
     }
+}
+
+/// A shard's statistics: the running ones and what its last collection
+/// added (count 0 for a task that is not split).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ShardStats {
+    /// Observation statistics.
+    pub obs: RunningMeanStd,
+    /// Discounted-return statistics (reward scale).
+    pub ret: RunningMeanStd,
+    /// Observation samples of the last collection.
+    pub obs_delta: RunningMeanStd,
+    /// Return samples of the last collection.
+    pub ret_delta: RunningMeanStd,
+}
+
+/// The statistics of the worker `config` names, from a snapshot written by
+/// [`TaskWorker::write`] (a checkpoint or a shard state).
+pub fn read_stats(
+    config: &WorkerConfig,
+    f: &TensorFile,
+    path: &Path,
+) -> Result<ShardStats, WorkerError> {
+    let p = config.prefix();
+    let len = config.stats_len();
+    let split = config.shards > 1;
+    let delta = |name: &str, len: usize| -> Result<RunningMeanStd, WorkerError> {
+        Ok(if split {
+            RunningMeanStd::read(f, &format!("{p}/{name}"), len, path)?
+        } else {
+            RunningMeanStd::zero(len)
+        })
+    };
+    Ok(ShardStats {
+        obs: RunningMeanStd::read(f, &format!("{p}/obs_rms"), len, path)?,
+        ret: RunningMeanStd::read(f, &format!("{p}/ret_rms"), 1, path)?,
+        obs_delta: delta("obs_delta", len)?,
+        ret_delta: delta("ret_delta", 1)?,
+    })
+}
+
+/// The arrays of the worker `config` names in a checkpoint (its shard's
+/// keys only), as a snapshot of their own.
+pub fn extract_state(config: &WorkerConfig, f: &TensorFile) -> TensorFile {
+    let p = format!("{}/", config.prefix());
+    let mut out = TensorFile::default();
+    for (name, a) in &f.arrays {
+        if let Some(rest) = name.strip_prefix(&p) {
+            if !rest.starts_with("shard") {
+                out.arrays.insert(name.clone(), a.clone());
+            }
+        }
+    }
+    out
+}
+
+/// Replaces the running statistics in a snapshot of the worker `config`
+/// names (the merged statistics of a split task).
+pub fn write_stats(
+    config: &WorkerConfig,
+    f: &mut TensorFile,
+    obs: &RunningMeanStd,
+    ret: &RunningMeanStd,
+) {
+    let p = config.prefix();
+    obs.write(f, &format!("{p}/obs_rms"));
+    ret.write(f, &format!("{p}/ret_rms"));
+}
+
+/// The statistics every shard of a split task continues from: shard 0's
+/// own, then what each further shard added, in shard order. With one shard
+/// they are that shard's, untouched, so an unsplit task runs exactly as a
+/// single worker.
+pub fn merge_shards(stats: &[ShardStats]) -> Option<(RunningMeanStd, RunningMeanStd)> {
+    let (first, rest) = stats.split_first()?;
+    let mut obs = first.obs.clone();
+    let mut ret = first.ret.clone();
+    for s in rest {
+        obs.merge(&s.obs_delta);
+        ret.merge(&s.ret_delta);
+    }
+    Some((obs, ret))
 }
 
 /// One deterministic episode.

@@ -2,9 +2,8 @@
 
 use crate::train::{TrainConfig, TrainError};
 use candle_core::Device;
-use preco_actor::{evaluate, EvalResult, WorkerConfig};
-use preco_envs::{CodesignConfig, TaskId};
-use preco_policy::config::MODULAR_DIM;
+use preco_actor::{evaluate, read_stats, EvalResult};
+use preco_envs::{TaskId, CONTROL_TOKEN_DIM};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, RunningMeanStd};
 use std::path::Path;
@@ -40,12 +39,12 @@ impl TrainedPolicy {
         let pc = preco_policy::weights::config_from_file(&f, path)?;
         let policy = Policy::new(pc, 0, &Device::Cpu)?;
         policy.load_tensor_file(&f, path)?;
-        let n = policy.config().n_cells;
         let mut stats = Vec::new();
-        for task in config.task_ids()? {
-            let len = n * MODULAR_DIM + task.task_observation_len();
-            let prefix = format!("worker/{}/obs_rms", task.name());
-            stats.push((task, RunningMeanStd::read(&f, &prefix, len, path)?));
+        for shards in config.worker_configs()? {
+            // Shard 0 holds a split task's merged statistics.
+            if let Some(w) = shards.first() {
+                stats.push((w.task, read_stats(w, &f, path)?.obs));
+            }
         }
         Ok(TrainedPolicy {
             policy,
@@ -64,7 +63,7 @@ impl TrainedPolicy {
         if let Some((_, s)) = self.stats.iter().find(|(t, _)| *t == task) {
             return (s.clone(), StatsSource::Own);
         }
-        let n = self.policy.config().n_cells * MODULAR_DIM;
+        let n = self.policy.config().n_cells * CONTROL_TOKEN_DIM;
         let k = task.task_observation_len();
         let mut out = RunningMeanStd::new(n + k);
         let mut used = Vec::new();
@@ -109,12 +108,10 @@ impl TrainedPolicy {
                 pc.other_dim
             )));
         }
-        let mut w = WorkerConfig::new(task, 1, pc.other_dim);
-        w.codesign = CodesignConfig {
-            width: self.config.width,
-            height: self.config.height,
-            ..CodesignConfig::default()
-        };
+        // The run's own worker settings (a control-only run's fixed body
+        // included), one environment.
+        let mut w = self.config.worker_config(task);
+        w.n_envs = 1;
         let (stats, source) = self.stats_for(task);
         Ok((evaluate(&self.policy, &w, &stats)?, source))
     }

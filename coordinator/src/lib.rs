@@ -13,9 +13,21 @@
 
 #![warn(missing_docs)]
 
+pub mod core;
 mod eval;
+pub mod learner_node;
+pub mod remote;
+pub mod service;
+pub mod sides;
+mod spec;
+pub mod store;
 mod train;
+pub mod wire;
 
 pub use eval::{StatsSource, TrainedPolicy};
-
-pub use train::{IterationReport, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE};
+pub use sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
+pub use spec::{Preset, RunSpec};
+pub use train::{
+    finetune_config, finetune_stats, read_run, resume_config, IterationReport, RunProgress,
+    TrainConfig, TrainError, Trainer, CHECKPOINT_FILE,
+};

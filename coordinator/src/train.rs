@@ -1,17 +1,16 @@
 //! The embedded training loop (PreCo's multi-task PPO, or co-design from
 //! scratch on one task when K = 1).
 
+use crate::sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 use candle_core::Device;
-use preco_actor::{evaluate, EvalResult, TaskWorker, WorkerConfig, WorkerError};
+use preco_actor::{EvalResult, WorkerConfig, WorkerError};
 use preco_envs::{CodesignConfig, EnvError, TaskId};
 use preco_learner::{linear_lr, Learner, LearnerError, PpoConfig, UpdateStats};
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::TrajectoryBatch;
 use preco_policy::{Policy, PolicyConfig, PolicyError};
+use preco_streams::{stream, UPDATE_STREAM};
 use preco_telemetry::MetricsSink;
-use rand::rngs::StdRng;
-use rand::SeedableRng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -45,6 +44,10 @@ pub enum TrainError {
     /// Design pictures.
     #[error(transparent)]
     Render(#[from] preco_render::RenderError),
+    /// The rollout side failed outside a worker (a lost connection, a bad
+    /// message, a cancelled job).
+    #[error("rollouts: {0}")]
+    Rollouts(String),
     /// Other file output.
     #[error("{path}: {source}")]
     Io {
@@ -67,6 +70,11 @@ pub struct TrainConfig {
     pub steps_per_task: usize,
     /// Parallel environments per task (`steps_per_task` must divide evenly).
     pub envs_per_task: usize,
+    /// Shards each task's environments are split into, each with its own
+    /// random stream (`envs_per_task` must divide evenly); statistics are
+    /// merged in shard order after every collection.
+    #[serde(default = "one")]
+    pub shards_per_task: usize,
     /// Master seed: weights, sampling, minibatches.
     pub seed: u64,
     /// Design-space width.
@@ -98,6 +106,7 @@ impl TrainConfig {
             iterations: 2000,
             steps_per_task: 5120,
             envs_per_task: 8,
+            shards_per_task: 1,
             seed: 0,
             width: 5,
             height: 5,
@@ -158,6 +167,12 @@ impl TrainConfig {
         if self.steps_per_task == 0 {
             return bad("steps_per_task is 0".into());
         }
+        if self.shards_per_task == 0 || !self.envs_per_task.is_multiple_of(self.shards_per_task) {
+            return bad(format!(
+                "envs_per_task {} is not a multiple of shards_per_task {}",
+                self.envs_per_task, self.shards_per_task
+            ));
+        }
         if self.steps_per_task * ids.len() < self.ppo.minibatches {
             return bad(format!(
                 "{} transitions per iteration cannot fill {} minibatches",
@@ -166,12 +181,14 @@ impl TrainConfig {
             ));
         }
         self.policy.n_cells = self.width * self.height;
-        // Zero-pad every task vector to the largest (decisions D16).
+        // Zero-pad every task vector to the largest (decisions D16), or to
+        // the network's width when it starts from wider trained weights.
         self.policy.other_dim = ids
             .iter()
             .map(|t| t.task_observation_len())
             .max()
-            .unwrap_or(0);
+            .unwrap_or(0)
+            .max(self.policy.other_dim);
         self.policy.validate()?;
         if let Some(rows) = &self.fixed_robot {
             let body = preco_sim::Body::from_codes(rows)
@@ -195,7 +212,48 @@ impl TrainConfig {
         Ok((self, ids))
     }
 
-    fn worker_config(&self, task: TaskId) -> WorkerConfig {
+    /// The resolved config (derived sizes filled in), checked.
+    pub fn resolved(self) -> Result<TrainConfig, TrainError> {
+        Ok(self.resolve()?.0)
+    }
+
+    /// This config on the network and design space of a trained run's
+    /// `source` (what a fine-tune run keeps of it).
+    pub fn on_network_of(mut self, source: &TrainConfig) -> TrainConfig {
+        self.policy = source.policy.clone();
+        self.width = source.width;
+        self.height = source.height;
+        self.fixed_robot = source.fixed_robot.clone();
+        self
+    }
+
+    /// Steps each environment takes per iteration.
+    pub fn horizon(&self) -> usize {
+        self.steps_per_task / self.envs_per_task.max(1)
+    }
+
+    /// The workers of every task, each task's shards in shard order.
+    pub fn worker_configs(&self) -> Result<Vec<Vec<WorkerConfig>>, TrainError> {
+        let shards = self.shards_per_task.max(1);
+        Ok(self
+            .task_ids()?
+            .into_iter()
+            .map(|t| {
+                (0..shards)
+                    .map(|s| WorkerConfig {
+                        n_envs: self.envs_per_task / shards,
+                        shard: s,
+                        shards,
+                        ..self.worker_config(t)
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
+    /// The worker configuration of `task` (all its environments, unsplit):
+    /// what evaluation uses, fixed body included.
+    pub fn worker_config(&self, task: TaskId) -> WorkerConfig {
         let mut w = WorkerConfig::new(task, self.envs_per_task, self.policy.other_dim);
         w.codesign = CodesignConfig {
             width: self.width,
@@ -238,26 +296,85 @@ pub struct IterationReport {
     pub update_seconds: f64,
     /// Wall-clock seconds since the run started (all resumed segments).
     pub wall_seconds: f64,
+    /// Transitions collected in this iteration, all tasks.
+    pub iteration_steps: u64,
 }
 
-/// A training run.
-#[derive(Debug)]
+fn one() -> usize {
+    1
+}
+
+impl IterationReport {
+    /// An iteration's metrics row, by column name (what `metrics.csv`
+    /// holds and the service reports).
+    pub fn metrics(&self) -> Vec<(String, f64)> {
+        let r = self;
+        let u = &r.update;
+        let steps = r.iteration_steps as f64;
+        let mut values: Vec<(String, f64)> = vec![
+            ("timesteps".into(), r.timesteps as f64),
+            ("episodes".into(), r.episodes as f64),
+            ("train_score".into(), r.train_score),
+            ("policy_loss".into(), u.mean.policy_loss),
+            ("value_loss".into(), u.mean.value_loss),
+            ("entropy".into(), u.mean.entropy),
+            ("approx_kl".into(), u.mean.approx_kl),
+            ("clip_fraction".into(), u.mean.clip_fraction),
+            ("cell_clip_fraction".into(), u.mean.cell_clip_fraction),
+            ("grad_norm".into(), u.mean.grad_norm),
+            ("loss_first_minibatch".into(), u.first_loss),
+            ("loss_first_minibatch_after".into(), u.first_loss_after),
+            ("lr".into(), u.lr),
+            ("design_success_rate".into(), r.design_success_rate),
+            ("design_entropy".into(), u.design_entropy),
+            ("rollout_seconds".into(), r.rollout_seconds),
+            ("update_seconds".into(), r.update_seconds),
+            (
+                "env_steps_per_second".into(),
+                steps / r.rollout_seconds.max(1e-9),
+            ),
+            ("wall_seconds".into(), r.wall_seconds),
+        ];
+        if let Some(s) = r.eval_score {
+            values.push(("eval_score".into(), s));
+            for (task, ret) in &r.eval {
+                values.push((format!("eval/{task}"), *ret));
+            }
+        }
+        values
+    }
+}
+
+/// A training run: the loop over iterations between a rollout side and an
+/// update side, with evaluation, metrics, the best design and checkpoints.
 pub struct Trainer {
     config: TrainConfig,
     tasks: Vec<TaskId>,
-    learner: Learner,
-    workers: Vec<TaskWorker>,
+    rollouts: Box<dyn RolloutSide>,
+    updates: Box<dyn UpdateSide>,
     iteration: usize,
     out_dir: PathBuf,
     best_eval: f64,
     wall_before: f64,
     started: Instant,
     metrics: Option<MetricsSink>,
+    /// The iteration the run (re)started at.
+    resumed_at: usize,
+}
+
+impl std::fmt::Debug for Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trainer")
+            .field("config", &self.config)
+            .field("iteration", &self.iteration)
+            .field("out_dir", &self.out_dir)
+            .finish_non_exhaustive()
+    }
 }
 
 /// The run config and completed iterations stored in a checkpoint, after
 /// checking its format tag.
-pub(crate) fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usize), TrainError> {
+pub fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usize), TrainError> {
     let err = |message: String| {
         TrainError::Policy(PolicyError::File {
             path: path.to_path_buf(),
@@ -279,18 +396,91 @@ pub(crate) fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usiz
     Ok((config, iteration))
 }
 
-/// Independent streams from one seed (SplitMix64 of seed, iteration, stream).
-fn stream(seed: u64, iteration: usize, stream: u64) -> StdRng {
-    let mut z = seed
-        ^ (iteration as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    StdRng::seed_from_u64(z ^ (z >> 31))
+/// Where a resumed run continues: the loop's own counters in a checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunProgress {
+    /// Iterations completed.
+    pub iteration: usize,
+    /// Best mean evaluation return so far.
+    pub best_eval: f64,
+    /// Wall-clock seconds of the earlier segments.
+    pub wall_seconds: f64,
 }
 
-/// Stream id of the minibatch permutations (task rollouts use 0..K).
-const UPDATE_STREAM: u64 = 1 << 32;
+impl RunProgress {
+    /// A run that has not started.
+    pub fn start() -> RunProgress {
+        RunProgress {
+            iteration: 0,
+            best_eval: f64::NEG_INFINITY,
+            wall_seconds: 0.0,
+        }
+    }
+
+    /// The counters saved in a checkpoint.
+    pub fn read(f: &TensorFile, path: &Path) -> Result<RunProgress, TrainError> {
+        let (_, iteration) = read_run(f, path)?;
+        let scalar = |name: &str| -> Result<f64, TrainError> { Ok(f.f64(name, &[1], path)?[0]) };
+        Ok(RunProgress {
+            iteration,
+            best_eval: scalar("train/best_eval")?,
+            wall_seconds: scalar("train/wall_seconds")?,
+        })
+    }
+}
+
+/// A checkpoint's config made ready to continue: the learning-rate horizon
+/// pinned to the first run's, and `iterations`, if given, as the new total.
+pub fn resume_config(
+    f: &TensorFile,
+    path: &Path,
+    iterations: Option<usize>,
+) -> Result<TrainConfig, TrainError> {
+    let (mut config, _) = read_run(f, path)?;
+    if config.lr_horizon.is_none() {
+        config.lr_horizon = Some(config.iterations);
+    }
+    if let Some(n) = iterations {
+        config.iterations = n;
+    }
+    Ok(config.resolve()?.0)
+}
+
+/// A fine-tune run's config: `config` with the trained policy's network and
+/// design space, resolved.
+pub fn finetune_config(
+    mut config: TrainConfig,
+    source: &crate::TrainedPolicy,
+) -> Result<TrainConfig, TrainError> {
+    config = config.on_network_of(&source.config);
+    config.policy = source.policy.config().clone();
+    let (config, _) = config.resolve()?;
+    if config.policy != *source.policy.config() {
+        return Err(TrainError::Config(format!(
+            "the fine-tune tasks need a {}-wide task vector; the trained network takes {}",
+            config.policy.other_dim,
+            source.policy.config().other_dim
+        )));
+    }
+    Ok(config)
+}
+
+/// The observation statistics a fine-tune run starts from, one per task
+/// of `config` (decisions D17).
+pub fn finetune_stats(
+    config: &TrainConfig,
+    source: &crate::TrainedPolicy,
+) -> Result<Vec<preco_policy::RunningMeanStd>, TrainError> {
+    Ok(config
+        .task_ids()?
+        .into_iter()
+        .map(|t| {
+            let (stats, from) = source.stats_for(t);
+            tracing::info!(task = t.name(), statistics = ?from, "fine-tune observation statistics");
+            stats
+        })
+        .collect())
+}
 
 impl Trainer {
     /// A fresh run writing into `out_dir`, on the CPU.
@@ -305,24 +495,78 @@ impl Trainer {
         out_dir: PathBuf,
         device: &Device,
     ) -> Result<Trainer, TrainError> {
-        let (config, tasks) = config.resolve()?;
+        let (config, _) = config.resolve()?;
         let policy = Policy::new(config.policy.clone(), config.seed, device)?;
         let learner = Learner::new(policy, config.ppo.clone());
-        let workers = tasks
-            .iter()
-            .map(|&t| TaskWorker::new(config.worker_config(t)))
-            .collect::<Result<Vec<_>, _>>()?;
+        let rollouts =
+            EmbeddedRollouts::new(config.worker_configs()?, config.seed, config.horizon())?;
+        Trainer::from_sides(
+            config,
+            out_dir,
+            Box::new(rollouts),
+            Box::new(learner),
+            RunProgress::start(),
+        )
+    }
+
+    /// A fine-tune run (PreCo-FT): a new run on `config`'s tasks from a
+    /// trained policy's weights, with a fresh optimiser and each task's
+    /// observation statistics from the trained run, pooled for unseen tasks
+    /// (decisions D17, D21). The network and design space are the trained
+    /// policy's; `config` gives everything else.
+    pub fn finetune_on(
+        config: TrainConfig,
+        out_dir: PathBuf,
+        source: &crate::TrainedPolicy,
+        device: &Device,
+    ) -> Result<Trainer, TrainError> {
+        let config = finetune_config(config, source)?;
+        let policy = Policy::new(config.policy.clone(), config.seed, device)?;
+        policy.set_values(&source.policy.values()?)?;
+        let learner = Learner::new(policy, config.ppo.clone());
+        let stats = finetune_stats(&config, source)?;
+        let rollouts = EmbeddedRollouts::with_stats(
+            config.worker_configs()?,
+            config.seed,
+            config.horizon(),
+            &stats,
+        )?;
+        Trainer::from_sides(
+            config,
+            out_dir,
+            Box::new(rollouts),
+            Box::new(learner),
+            RunProgress::start(),
+        )
+    }
+
+    /// A run over given sides (the service's learner node passes a rollout
+    /// side fed by remote actors), continuing from `progress`.
+    pub fn from_sides(
+        config: TrainConfig,
+        out_dir: PathBuf,
+        rollouts: Box<dyn RolloutSide>,
+        updates: Box<dyn UpdateSide>,
+        progress: RunProgress,
+    ) -> Result<Trainer, TrainError> {
+        let (config, tasks) = config.resolve()?;
+        if updates.policy().config() != &config.policy {
+            return Err(TrainError::Config(
+                "the weights' network config differs from the run's".into(),
+            ));
+        }
         Ok(Trainer {
             config,
             tasks,
-            learner,
-            workers,
-            iteration: 0,
+            rollouts,
+            updates,
+            iteration: progress.iteration,
             out_dir,
-            best_eval: f64::NEG_INFINITY,
-            wall_before: 0.0,
+            best_eval: progress.best_eval,
+            wall_before: progress.wall_seconds,
             started: Instant::now(),
             metrics: None,
+            resumed_at: progress.iteration,
         })
     }
 
@@ -344,44 +588,29 @@ impl Trainer {
         device: &Device,
     ) -> Result<Trainer, TrainError> {
         let f = TensorFile::load(checkpoint)?;
-        let (mut config, iteration) = read_run(&f, checkpoint)?;
-        let file_err = |message: String| {
-            TrainError::Policy(PolicyError::File {
-                path: checkpoint.to_path_buf(),
-                message,
-            })
-        };
-        if config.lr_horizon.is_none() {
-            config.lr_horizon = Some(config.iterations);
-        }
-        if let Some(n) = iterations {
-            config.iterations = n;
-        }
-        let (config, tasks) = config.resolve()?;
+        let config = resume_config(&f, checkpoint, iterations)?;
         let learner = Learner::read(&f, checkpoint, device)?;
         if learner.policy.config() != &config.policy {
-            return Err(file_err(
-                "the weights' config differs from `train/config`".into(),
-            ));
+            return Err(TrainError::Policy(PolicyError::File {
+                path: checkpoint.to_path_buf(),
+                message: "the weights' config differs from `train/config`".into(),
+            }));
         }
-        let workers = tasks
-            .iter()
-            .map(|&t| TaskWorker::restore(config.worker_config(t), &f, checkpoint))
-            .collect::<Result<Vec<_>, _>>()?;
-        let scalar =
-            |name: &str| -> Result<f64, TrainError> { Ok(f.f64(name, &[1], checkpoint)?[0]) };
-        Ok(Trainer {
-            best_eval: scalar("train/best_eval")?,
-            wall_before: scalar("train/wall_seconds")?,
+        let rollouts = EmbeddedRollouts::restore(
+            config.worker_configs()?,
+            config.seed,
+            config.horizon(),
+            &f,
+            checkpoint,
+        )?;
+        let progress = RunProgress::read(&f, checkpoint)?;
+        Trainer::from_sides(
             config,
-            tasks,
-            learner,
-            workers,
-            iteration,
             out_dir,
-            started: Instant::now(),
-            metrics: None,
-        })
+            Box::new(rollouts),
+            Box::new(learner),
+            progress,
+        )
     }
 
     /// The resolved configuration.
@@ -394,9 +623,9 @@ impl Trainer {
         self.iteration
     }
 
-    /// The learner (policy, optimiser, version).
-    pub fn learner(&self) -> &Learner {
-        &self.learner
+    /// The current weights.
+    pub fn policy(&self) -> &Policy {
+        self.updates.policy()
     }
 
     /// The run directory.
@@ -404,7 +633,7 @@ impl Trainer {
         &self.out_dir
     }
 
-    /// Rollouts of every task in parallel, then one PPO update.
+    /// Rollouts of every task, then one PPO update.
     pub fn step(&mut self) -> Result<IterationReport, TrainError> {
         let j = self.iteration;
         let lr = linear_lr(
@@ -412,24 +641,14 @@ impl Trainer {
             j,
             self.config.lr_horizon.unwrap_or(self.config.iterations),
         );
-        let horizon = self.config.steps_per_task / self.config.envs_per_task;
         let t0 = Instant::now();
-        let policy = &self.learner.policy;
-        let version = self.learner.version;
-        let seed = self.config.seed;
-        let batches: Vec<TrajectoryBatch> = self
-            .workers
-            .par_iter_mut()
-            .enumerate()
-            .map(|(k, w)| {
-                let mut rng = stream(seed, j, k as u64);
-                w.collect(policy, version, horizon, &mut rng)
-            })
-            .collect::<Result<_, _>>()?;
+        let version = self.updates.version();
+        let batches: Vec<TrajectoryBatch> =
+            self.rollouts.collect(self.updates.policy(), version, j)?;
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let mut rng = stream(seed, j, UPDATE_STREAM);
-        let update = self.learner.update(&batches, lr, &mut rng)?;
+        let mut rng = stream(self.config.seed, j, UPDATE_STREAM);
+        let update = self.updates.update(&batches, lr, &mut rng)?;
         let update_seconds = t1.elapsed().as_secs_f64();
         let finished: Vec<_> = batches.iter().flat_map(|b| b.episodes.iter()).collect();
         let design_success_rate = if finished.is_empty() {
@@ -438,16 +657,15 @@ impl Trainer {
             finished.iter().filter(|e| e.design_success).count() as f64 / finished.len() as f64
         };
         self.iteration += 1;
-        let scores: Vec<f64> = self
-            .workers
+        let scores: Vec<f64> = batches
             .iter()
-            .map(TaskWorker::train_score)
+            .map(|b| b.report.recent_score)
             .filter(|s| s.is_finite())
             .collect();
         Ok(IterationReport {
             iteration: j,
-            timesteps: self.workers.iter().map(TaskWorker::steps).sum(),
-            episodes: self.workers.iter().map(TaskWorker::episodes).sum(),
+            timesteps: batches.iter().map(|b| b.report.steps).sum(),
+            episodes: batches.iter().map(|b| b.report.episodes).sum(),
             train_score: if scores.is_empty() {
                 f64::NAN
             } else {
@@ -461,18 +679,14 @@ impl Trainer {
             rollout_seconds,
             update_seconds,
             wall_seconds: self.wall_before + self.started.elapsed().as_secs_f64(),
+            iteration_steps: batches.iter().map(|b| b.len() as u64).sum(),
         })
     }
 
     /// Deterministic episodes (argmax design, mean actions), one per task,
     /// with each task's training statistics frozen.
     pub fn evaluate(&self) -> Result<Vec<EvalResult>, TrainError> {
-        let policy = &self.learner.policy;
-        Ok(self
-            .workers
-            .par_iter()
-            .map(|w| evaluate(policy, w.config(), w.obs_stats()))
-            .collect::<Result<Vec<_>, _>>()?)
+        self.rollouts.evaluate(self.updates.policy())
     }
 
     /// Runs until the planned number of iterations: evaluation every
@@ -514,8 +728,8 @@ impl Trainer {
             }
         }
         let notes = serde_json::json!({ "tasks": self.config.tasks, "iteration": self.iteration });
-        self.learner
-            .policy
+        self.updates
+            .policy()
             .save(&self.out_dir.join("policy.safetensors"), notes)?;
         Ok(())
     }
@@ -554,40 +768,14 @@ impl Trainer {
         if self.metrics.is_none() {
             let cols = self.metric_columns();
             let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
-            self.metrics = Some(MetricsSink::new(&self.out_dir, &refs)?);
+            // A resumed run drops the rows written after its checkpoint.
+            self.metrics = Some(MetricsSink::resume_at(
+                &self.out_dir,
+                &refs,
+                self.resumed_at as i64,
+            )?);
         }
-        let u = &r.update;
-        let steps = (self.config.steps_per_task * self.tasks.len()) as f64;
-        let mut values: Vec<(String, f64)> = vec![
-            ("timesteps".into(), r.timesteps as f64),
-            ("episodes".into(), r.episodes as f64),
-            ("train_score".into(), r.train_score),
-            ("policy_loss".into(), u.mean.policy_loss),
-            ("value_loss".into(), u.mean.value_loss),
-            ("entropy".into(), u.mean.entropy),
-            ("approx_kl".into(), u.mean.approx_kl),
-            ("clip_fraction".into(), u.mean.clip_fraction),
-            ("cell_clip_fraction".into(), u.mean.cell_clip_fraction),
-            ("grad_norm".into(), u.mean.grad_norm),
-            ("loss_first_minibatch".into(), u.first_loss),
-            ("loss_first_minibatch_after".into(), u.first_loss_after),
-            ("lr".into(), u.lr),
-            ("design_success_rate".into(), r.design_success_rate),
-            ("design_entropy".into(), u.design_entropy),
-            ("rollout_seconds".into(), r.rollout_seconds),
-            ("update_seconds".into(), r.update_seconds),
-            (
-                "env_steps_per_second".into(),
-                steps / r.rollout_seconds.max(1e-9),
-            ),
-            ("wall_seconds".into(), r.wall_seconds),
-        ];
-        if let Some(s) = r.eval_score {
-            values.push(("eval_score".into(), s));
-            for (task, ret) in &r.eval {
-                values.push((format!("eval/{task}"), *ret));
-            }
-        }
+        let values = r.metrics();
         let refs: Vec<(&str, f64)> = values.iter().map(|(k, v)| (k.as_str(), *v)).collect();
         if let Some(m) = self.metrics.as_mut() {
             m.record(r.iteration as i64, &refs)?;
@@ -626,10 +814,8 @@ impl Trainer {
     /// statistics, environment logs, counters, config) atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<(), TrainError> {
         let mut f = TensorFile::default();
-        self.learner.write(&mut f)?;
-        for w in &self.workers {
-            w.write(&mut f);
-        }
+        self.updates.snapshot(&mut f)?;
+        self.rollouts.snapshot(&mut f)?;
         let config =
             serde_json::to_string(&self.config).map_err(|e| TrainError::Config(e.to_string()))?;
         f.metadata

@@ -2,6 +2,7 @@
 //! run lowers the loss and writes its outputs; bad configs are rejected.
 
 use preco_coordinator::{TrainConfig, Trainer, CHECKPOINT_FILE};
+use preco_policy::store::TensorFile;
 use preco_policy::PolicyConfig;
 use std::path::PathBuf;
 
@@ -34,7 +35,9 @@ fn dir(name: &str) -> PathBuf {
 fn two_halves_equal_one_whole_run() {
     let tasks = ["Walker-v0", "UpStepper-v0"];
     let whole_dir = dir("whole");
-    let mut whole = Trainer::new(tiny(&tasks, 4), whole_dir.clone()).unwrap();
+    let mut whole_config = tiny(&tasks, 4);
+    whole_config.lr_horizon = Some(4);
+    let mut whole = Trainer::new(whole_config, whole_dir.clone()).unwrap();
     whole.run(|_| {}).unwrap();
 
     let half_dir = dir("half");
@@ -50,20 +53,31 @@ fn two_halves_equal_one_whole_run() {
     assert_eq!(second.iteration(), 2);
     second.run(|_| {}).unwrap();
 
-    let (a, b) = (whole.learner(), second.learner());
-    assert_eq!(a.version, 4);
-    assert_eq!(a.version, b.version);
+    assert_eq!(whole.iteration(), 4);
     assert!(
-        a.policy.values().unwrap() == b.policy.values().unwrap(),
+        whole.policy().values().unwrap() == second.policy().values().unwrap(),
         "weights differ"
     );
-    assert!(a.adam == b.adam, "optimiser state differs");
-    // Both wrote the same final checkpoint content (wall-clock aside).
-    for d in [&whole_dir, &half_dir] {
-        assert!(d.join("metrics.csv").exists());
-        assert!(d.join("policy.safetensors").exists() && d.join("policy.json").exists());
-        assert!(d.join("best_design.json").exists());
+    // The final weights files are the same bytes, and the checkpoints hold
+    // the same arrays (optimiser, statistics, episode logs) and metadata,
+    // wall-clock time aside.
+    let bytes = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert!(bytes(&whole_dir, "policy.safetensors") == bytes(&half_dir, "policy.safetensors"));
+    let load = |d: &std::path::Path| {
+        let mut f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
+        f.arrays.remove("train/wall_seconds");
+        f
+    };
+    let (ca, cb) = (load(&whole_dir), load(&half_dir));
+    assert_eq!(ca.metadata, cb.metadata);
+    assert_eq!(ca.arrays.len(), cb.arrays.len());
+    for (name, x) in &ca.arrays {
+        assert!(
+            cb.arrays.get(name) == Some(x),
+            "checkpoint array {name} differs"
+        );
     }
+    assert_eq!(ca.meta("learner/version", &whole_dir).unwrap(), "4");
     std::fs::remove_dir_all(&whole_dir).ok();
     std::fs::remove_dir_all(&half_dir).ok();
 }

@@ -47,6 +47,36 @@ pub struct CodesignConfig {
     pub design_encoding: DesignEncoding,
 }
 
+/// Width of a control token: 4 corner x, 4 corner y (relative to the COM)
+/// and the material code of one voxel.
+pub const CONTROL_TOKEN_DIM: usize = 9;
+
+impl CodesignConfig {
+    /// Cells of the design grid.
+    pub fn n_cells(&self) -> usize {
+        self.width * self.height
+    }
+
+    /// Width of one cell's design neighbourhood (45 one-hot, 9 raw).
+    pub fn design_dim(&self) -> usize {
+        match self.design_encoding {
+            DesignEncoding::OneHot => 45,
+            DesignEncoding::Raw => 9,
+        }
+    }
+
+    /// Width of one cell's token: design neighbourhood, then control token.
+    pub fn token_dim(&self) -> usize {
+        self.design_dim() + CONTROL_TOKEN_DIM
+    }
+
+    /// Width of the raw control observation of `task` (all control tokens,
+    /// then the task vector): what observation statistics cover.
+    pub fn control_obs_len(&self, task: TaskId) -> usize {
+        self.n_cells() * CONTROL_TOKEN_DIM + task.task_observation_len()
+    }
+}
+
 impl Default for CodesignConfig {
     fn default() -> Self {
         CodesignConfig {
@@ -343,10 +373,7 @@ impl CodesignEnv {
                 self.canvas.get(r as usize, c as usize).code()
             }
         };
-        let per = match self.config.design_encoding {
-            DesignEncoding::OneHot => 45,
-            DesignEncoding::Raw => 9,
-        };
+        let per = self.config.design_dim();
         let mut design = vec![0.0f32; n * per];
         for r in 0..h {
             for c in 0..w {
@@ -372,7 +399,7 @@ impl CodesignEnv {
         let (modular, other, obs_mask) = match (&self.env, self.stage) {
             (Some(env), Stage::Control) => self.control_tokens(env),
             _ => (
-                vec![0.0; n * 9],
+                vec![0.0; n * CONTROL_TOKEN_DIM],
                 vec![0.0; self.task.task_observation_len()],
                 self.canvas
                     .cells()

@@ -13,6 +13,7 @@
 //!     obs: ObsBatch::default(), actions: vec![], log_probs: vec![0.0; 2],
 //!     values: vec![0.5, 0.5], rewards: vec![1.0, 1.0], masks: vec![1.0, 0.0],
 //!     timeouts: vec![1.0, 1.0], last_values: vec![9.0], episodes: vec![],
+//!     shard: 0, report: Default::default(),
 //! };
 //! let r = compute_returns(&t, 0.99, 0.95);
 //! assert!((r[1] - 1.0).abs() < 1e-6); // terminal: R = r
@@ -22,12 +23,16 @@
 //! [`TrajectoryBatch`]: preco_policy::trajectory::TrajectoryBatch
 
 pub mod adam;
+pub mod inbox;
 pub mod ppo;
+pub mod service;
 
 pub use adam::Adam;
+pub use inbox::{Accepted, Inbox, InboxError, SlotPlan, Work};
 pub use ppo::{
     compute_returns, linear_lr, ActionRatio, Learner, LossStats, PpoConfig, UpdateStats,
 };
+pub use service::LearnerService;
 
 /// Errors of the learner.
 #[derive(Debug, thiserror::Error)]

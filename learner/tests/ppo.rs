@@ -325,6 +325,8 @@ fn collect(
         timeouts: vec![],
         last_values: vec![],
         episodes: vec![],
+        shard: 0,
+        report: Default::default(),
     };
     let rows = |envs: &[ToyEnv]| {
         let mut b = ObsBatch::new(&c);

@@ -27,6 +27,35 @@ impl RunningMeanStd {
         }
     }
 
+    /// Empty statistics of `len` elements (count 0): what one shard adds
+    /// during an iteration, before [`RunningMeanStd::merge`].
+    pub fn zero(len: usize) -> RunningMeanStd {
+        RunningMeanStd {
+            mean: vec![0.0; len],
+            var: vec![0.0; len],
+            count: 0.0,
+        }
+    }
+
+    /// Adds the samples summarised by `other` (Chan's parallel rule, the
+    /// same arithmetic as [`RunningMeanStd::update`]); a no-op for count 0.
+    pub fn merge(&mut self, other: &RunningMeanStd) {
+        if other.count <= 0.0 {
+            return;
+        }
+        let n = other.count;
+        for k in 0..self.len() {
+            let delta = other.mean[k] - self.mean[k];
+            let tot = self.count + n;
+            let new_mean = self.mean[k] + delta * n / tot;
+            let m2 =
+                self.var[k] * self.count + other.var[k] * n + delta * delta * self.count * n / tot;
+            self.mean[k] = new_mean;
+            self.var[k] = m2 / tot;
+        }
+        self.count += n;
+    }
+
     /// Number of elements.
     pub fn len(&self) -> usize {
         self.mean.len()

@@ -88,7 +88,8 @@ impl TensorFile {
             })
             .collect::<Result<Vec<_>, String>>()?;
         let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())
+        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())?;
+        canonical_header(bytes)
     }
 
     /// Parses bytes (`path` only names the source in errors).
@@ -213,6 +214,64 @@ impl TensorFile {
     }
 }
 
+/// The same safetensors bytes with the JSON header's keys sorted: the
+/// library writes metadata from a `HashMap`, whose order changes from process
+/// to process, and equal files must be equal bytes. Offsets in the header are
+/// relative to the data, so only the header is rewritten (padded with spaces
+/// to a multiple of 8, as the format asks).
+fn canonical_header(bytes: Vec<u8>) -> Result<Vec<u8>, String> {
+    let short = || "serialised safetensors file is truncated".to_string();
+    let len_bytes: [u8; 8] = bytes
+        .get(..8)
+        .ok_or_else(short)?
+        .try_into()
+        .map_err(|_| short())?;
+    let n = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|_| short())?;
+    let header = bytes.get(8..8 + n).ok_or_else(short)?;
+    let value: serde_json::Value = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    let mut text = String::with_capacity(n);
+    write_sorted(&value, &mut text);
+    while !text.len().is_multiple_of(8) {
+        text.push(' ');
+    }
+    let mut out = Vec::with_capacity(bytes.len() + text.len().saturating_sub(n));
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
+}
+
+/// Compact JSON with every object's keys in sorted order.
+fn write_sorted(v: &serde_json::Value, out: &mut String) {
+    match v {
+        serde_json::Value::Object(map) => {
+            let mut keys: Vec<&String> = map.keys().collect();
+            keys.sort();
+            out.push('{');
+            for (i, k) in keys.into_iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                out.push_str(&serde_json::Value::String(k.clone()).to_string());
+                out.push(':');
+                write_sorted(&map[k], out);
+            }
+            out.push('}');
+        }
+        serde_json::Value::Array(items) => {
+            out.push('[');
+            for (i, x) in items.iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                write_sorted(x, out);
+            }
+            out.push(']');
+        }
+        other => out.push_str(&other.to_string()),
+    }
+}
+
 fn file_err(path: &Path, message: String) -> PolicyError {
     PolicyError::File {
         path: path.to_path_buf(),
@@ -264,6 +323,14 @@ mod tests {
         assert!(e.contains("`a`") && e.contains("[2, 2]"), "{e}");
         let e = g.f32("zz", &[1], &path).unwrap_err().to_string();
         assert!(e.contains("missing"), "{e}");
+        // Equal contents, equal bytes, whatever the metadata map's order.
+        let mut h = f.clone();
+        for i in 0..20 {
+            h.metadata.insert(format!("key{i}"), i.to_string());
+        }
+        assert_eq!(h.to_bytes().unwrap(), h.clone().to_bytes().unwrap());
+        let again = TensorFile::from_bytes(&h.to_bytes().unwrap(), &path).unwrap();
+        assert_eq!(again, h);
         std::fs::write(&path, b"garbage").unwrap();
         assert!(TensorFile::load(&path).is_err());
         std::fs::remove_dir_all(&dir).ok();

@@ -15,11 +15,25 @@ pub struct EpisodeStats {
     pub design_success: bool,
 }
 
+/// Where the rollout side stood after collecting a batch: cumulative
+/// counters and the recent training score of the task shard that produced it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ActorReport {
+    /// Environment steps so far (design steps included).
+    pub steps: u64,
+    /// Finished episodes so far.
+    pub episodes: u64,
+    /// Mean raw return of the last finished episodes (NaN before any).
+    pub recent_score: f64,
+}
+
 /// `horizon` steps of `n_envs` environments, time-major: row `t·n_envs + e`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrajectoryBatch {
     /// Task name.
     pub task: String,
+    /// Shard of the task's environments (0 when a task is not split).
+    pub shard: usize,
     /// Version of the policy weights that acted.
     pub policy_version: u64,
     /// Environments stepped in parallel.
@@ -44,6 +58,8 @@ pub struct TrajectoryBatch {
     pub last_values: Vec<f32>,
     /// Episodes that finished during the rollout.
     pub episodes: Vec<EpisodeStats>,
+    /// The shard's counters after the rollout.
+    pub report: ActorReport,
 }
 
 impl TrajectoryBatch {

@@ -7,7 +7,10 @@
 
 mod bench;
 mod bench_train;
+mod client_cmd;
 mod env_cmd;
+mod node_cmd;
+mod serve;
 mod sim_cmd;
 mod train_cmd;
 
@@ -37,6 +40,21 @@ enum Command {
     Train(Box<train_cmd::TrainArgs>),
     /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
     Eval(train_cmd::EvalArgs),
+    /// The coordinator: job API, actor and learner registry, scheduling.
+    Coordinator(node_cmd::CoordinatorArgs),
+    /// A learner: runs a job's PPO, fed by actors.
+    Learner(node_cmd::LearnerArgs),
+    /// An actor: runs rollouts of the task shards it is assigned.
+    Actor(node_cmd::ActorArgs),
+    /// Coordinator, learner and N actors on loopback as child processes.
+    Cluster(node_cmd::ClusterArgs),
+    /// Submit a job to a coordinator.
+    Submit(Box<client_cmd::SubmitArgs>),
+    /// List, show, watch, cancel jobs and fetch their artifacts.
+    #[command(subcommand)]
+    Jobs(client_cmd::JobsCommand),
+    /// Check a server's grpc.health.v1 status (exit 0 when SERVING).
+    Healthcheck(node_cmd::HealthArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -86,5 +104,12 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Bench(c) => bench::run(c),
         Command::Train(a) => train_cmd::train(*a),
         Command::Eval(a) => train_cmd::eval(a),
+        Command::Coordinator(a) => node_cmd::coordinator(a),
+        Command::Learner(a) => node_cmd::learner(a),
+        Command::Actor(a) => node_cmd::actor(a),
+        Command::Cluster(a) => node_cmd::cluster(a),
+        Command::Submit(a) => client_cmd::submit(*a),
+        Command::Jobs(c) => client_cmd::jobs(c),
+        Command::Healthcheck(a) => node_cmd::healthcheck(a),
     }
 }

@@ -4,7 +4,9 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use preco_coordinator::{StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
+use preco_coordinator::{
+    Preset, RunSpec, StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE,
+};
 use preco_envs::TaskId;
 use preco_learner::ActionRatio;
 use preco_policy::Variant;
@@ -16,7 +18,7 @@ pub const PRETRAIN_TASKS: &str = "Walker-v0,PlatformJumper-v0,UpStepper-v0,Obsta
 
 /// Budget presets.
 #[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum Preset {
+pub enum PresetArg {
     /// 1 layer, d = 64, 1024 steps per task per iteration, 20 iterations:
     /// minutes on a laptop.
     Small,
@@ -51,22 +53,16 @@ impl From<RatioArg> for ActionRatio {
     }
 }
 
-/// `preco train` options.
-#[derive(Args, Debug)]
-pub struct TrainArgs {
+/// The settings of a run, shared by `preco train` and `preco submit`.
+#[derive(Args, Debug, Clone)]
+pub struct RunFlags {
     /// Comma-separated task names; one task trains from scratch, several
     /// pre-train on all at once.
     #[arg(long, default_value = PRETRAIN_TASKS)]
-    tasks: String,
+    pub tasks: String,
     /// Budget preset; the options below override it.
-    #[arg(long, value_enum, default_value_t = Preset::Small)]
-    preset: Preset,
-    /// Run directory (metrics, checkpoints, best design, final weights).
-    #[arg(long, default_value = "runs/pretrain")]
-    out: PathBuf,
-    /// Continue the run in `--out` from its checkpoint.
-    #[arg(long)]
-    resume: bool,
+    #[arg(long, value_enum, default_value_t = PresetArg::Small)]
+    preset: PresetArg,
     /// PPO iterations.
     #[arg(long)]
     iterations: Option<usize>,
@@ -76,6 +72,11 @@ pub struct TrainArgs {
     /// Parallel environments per task.
     #[arg(long)]
     envs_per_task: Option<usize>,
+    /// Split each task's environments into this many shards, each with its
+    /// own random stream (a distributed job with the same shards gives the
+    /// same bytes).
+    #[arg(long)]
+    shards_per_task: Option<usize>,
     /// Seed.
     #[arg(long)]
     seed: Option<u64>,
@@ -120,6 +121,19 @@ pub struct TrainArgs {
     /// `per-cell` (each actuator's ratio clipped on its own; decisions D20).
     #[arg(long, value_enum)]
     control_ratio: Option<RatioArg>,
+}
+
+/// `preco train` options.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    run: RunFlags,
+    /// Run directory (metrics, checkpoints, best design, final weights).
+    #[arg(long, default_value = "runs/pretrain")]
+    out: PathBuf,
+    /// Continue the run in `--out` from its checkpoint.
+    #[arg(long)]
+    resume: bool,
     /// Control only: train a controller for this fixed robot file
     /// (`{"body": [[...]]}`) instead of co-designing.
     #[arg(long)]
@@ -135,77 +149,84 @@ pub struct TrainArgs {
     device: String,
 }
 
-fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
-    let tasks: Vec<String> = a
-        .tasks
-        .split(',')
-        .map(|s| s.trim().to_string())
-        .filter(|s| !s.is_empty())
-        .collect();
-    let mut c = match &a.config {
+/// The run the flags describe, as the service's job specs describe runs.
+pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
+    let fixed_robot = match robot {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("{}: cannot read", path.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("{}: not a training config", path.display()))?
-        }
-        None => match a.preset {
-            Preset::Small => TrainConfig::small(tasks.clone()),
-            Preset::Paper => TrainConfig::paper(tasks.clone()),
-        },
-    };
-    if a.config.is_none() || a.tasks != PRETRAIN_TASKS {
-        c.tasks = tasks;
-    }
-    macro_rules! set {
-        ($field:expr, $opt:expr) => {
-            if let Some(v) = $opt {
-                $field = v;
-            }
-        };
-    }
-    set!(c.iterations, a.iterations);
-    set!(c.steps_per_task, a.steps_per_task);
-    set!(c.envs_per_task, a.envs_per_task);
-    set!(c.seed, a.seed);
-    set!(c.policy.layers, a.layers);
-    set!(c.policy.d_model, a.d_model);
-    set!(c.policy.d_ff, a.d_ff);
-    set!(c.eval_interval, a.eval_interval);
-    set!(c.checkpoint_interval, a.checkpoint_interval);
-    set!(c.ppo.epochs, a.epochs);
-    set!(c.ppo.minibatches, a.minibatches);
-    set!(c.ppo.lr, a.lr);
-    set!(c.lr_horizon, a.lr_horizon.map(Some));
-    set!(c.ppo.design_ratio, a.design_ratio.map(ActionRatio::from));
-    set!(c.ppo.control_ratio, a.control_ratio.map(ActionRatio::from));
-    if let Some(path) = &a.robot {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read", path.display()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        let rows: Vec<Vec<i64>> = serde_json::from_value(
-            v.get("body")
-                .cloned()
-                .with_context(|| format!("{}: missing field body", path.display()))?,
-        )
-        .with_context(|| {
-            format!(
-                "{}: field body must be rows of material codes",
-                path.display()
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not JSON", path.display()))?;
+            let rows: Vec<Vec<i64>> = serde_json::from_value(
+                v.get("body")
+                    .cloned()
+                    .with_context(|| format!("{}: missing field body", path.display()))?,
             )
-        })?;
-        c.height = rows.len();
-        c.width = rows.first().map_or(0, Vec::len);
-        c.fixed_robot = Some(rows);
-    }
-    if let Some(v) = a.variant {
-        c.policy.variant = match v {
+            .with_context(|| {
+                format!(
+                    "{}: field body must be rows of material codes",
+                    path.display()
+                )
+            })?;
+            Some(rows)
+        }
+        None => None,
+    };
+    Ok(RunSpec {
+        tasks: split_tasks(&a.tasks),
+        preset: match a.preset {
+            PresetArg::Small => Preset::Small,
+            PresetArg::Paper => Preset::Paper,
+        },
+        iterations: a.iterations,
+        steps_per_task: a.steps_per_task,
+        envs_per_task: a.envs_per_task,
+        shards_per_task: a.shards_per_task,
+        seed: a.seed,
+        layers: a.layers,
+        d_model: a.d_model,
+        d_ff: a.d_ff,
+        variant: a.variant.map(|v| match v {
             VariantArg::Shared => Variant::Shared,
             VariantArg::Separate => Variant::Separate,
-        };
-    }
-    Ok(c)
+        }),
+        eval_interval: a.eval_interval,
+        checkpoint_interval: a.checkpoint_interval,
+        epochs: a.epochs,
+        minibatches: a.minibatches,
+        lr: a.lr,
+        lr_horizon: a.lr_horizon,
+        design_ratio: a.design_ratio.map(ActionRatio::from),
+        control_ratio: a.control_ratio.map(ActionRatio::from),
+        fixed_robot,
+    })
+}
+
+/// Comma-separated task names, trimmed.
+pub fn split_tasks(s: &str) -> Vec<String> {
+    s.split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect()
+}
+
+fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let mut spec = run_spec(&a.run, a.robot.as_ref())?;
+    let base = match &a.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("{}: cannot read", path.display()))?;
+            let c: TrainConfig = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a training config", path.display()))?;
+            // A config file keeps its own tasks unless --tasks names others.
+            if a.run.tasks == PRETRAIN_TASKS {
+                spec.tasks.clear();
+            }
+            Some(c)
+        }
+        None => None,
+    };
+    Ok(spec.to_config(base))
 }
 
 fn fmt_score(x: f64) -> String {
@@ -223,7 +244,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         if !checkpoint.exists() {
             bail!("{}: no checkpoint to resume from", checkpoint.display());
         }
-        Trainer::resume_on(&checkpoint, a.out.clone(), a.iterations, &device)?
+        Trainer::resume_on(&checkpoint, a.out.clone(), a.run.iterations, &device)?
     } else {
         if checkpoint.exists() {
             bail!(
@@ -239,7 +260,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         tasks = %c.tasks.join(","),
         iterations = c.iterations,
         steps_per_task = c.steps_per_task,
-        params = trainer.learner().policy.n_params(),
+        params = trainer.policy().n_params(),
         out = %a.out.display(),
         "training"
     );

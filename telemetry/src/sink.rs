@@ -55,6 +55,31 @@ impl MetricsSink {
         })
     }
 
+    /// Opens the sink like [`MetricsSink::new`] for a run resumed at step
+    /// `step`: rows of `metrics.csv` from `step` on (written after the
+    /// checkpoint the run resumes from) are cut first, so every step has one
+    /// row.
+    pub fn resume_at(dir: impl AsRef<Path>, columns: &[&str], step: i64) -> Result<MetricsSink> {
+        let path = dir.as_ref().join(CSV_FILE_NAME);
+        if let Ok(text) = fs::read_to_string(&path) {
+            let mut kept = String::with_capacity(text.len());
+            for (i, line) in text.lines().enumerate() {
+                let row_step = line.split(',').next().and_then(|s| s.parse::<f64>().ok());
+                let keep = i == 0 || row_step.is_some_and(|s| s < step as f64);
+                if keep {
+                    kept.push_str(line);
+                    kept.push('\n');
+                }
+            }
+            if kept.len() != text.len() {
+                let tmp = path.with_extension("csv.tmp");
+                fs::write(&tmp, kept.as_bytes()).map_err(io_error("write", &tmp))?;
+                fs::rename(&tmp, &path).map_err(io_error("rename", &path))?;
+            }
+        }
+        MetricsSink::new(dir, columns)
+    }
+
     /// Records the metrics of training step `step`: one CSV row and, for each
     /// `(name, value)` pair, one TensorBoard scalar tagged `name` (all in one
     /// event, as `f32`). Each name must be one of the columns, at most once;

@@ -1,0 +1,757 @@
+//! The coordinator's logic, without the wire: jobs (submit, cancel, watch),
+//! the registry of actors and learners with their leases, and scheduling —
+//! a queued job goes to an idle learner; every task shard of a running job
+//! goes to a live actor, and a lost actor's shards move to others on the
+//! next scheduling pass (at most a lease plus the 250 ms tick after its last
+//! heartbeat).
+
+use crate::spec::RunSpec;
+use crate::store::{now_ms, JobKind, JobRecord, JobState, JobStore, StoreError};
+use crate::train::{TrainConfig, TrainError};
+use preco_proto::conversions::{SlotAssignment, SlotId};
+use preco_proto::v1;
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use tokio::sync::broadcast;
+
+/// Errors of the coordinator's operations.
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    /// A bad job spec or request field.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// No such job or artifact.
+    #[error("{0}")]
+    NotFound(String),
+    /// Not possible in the job's state.
+    #[error("{0}")]
+    State(String),
+    /// Over a limit.
+    #[error("{0}")]
+    Limit(String),
+    /// The store failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// A file failed.
+    #[error("{path}: {message}")]
+    Io {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        message: String,
+    },
+}
+
+fn invalid(field: &str, message: impl Into<String>) -> CoordinatorError {
+    CoordinatorError::Invalid {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+/// Limits on what one job may ask for.
+#[derive(Clone, Debug)]
+pub struct JobLimits {
+    /// Tasks per job.
+    pub max_tasks: usize,
+    /// Iterations per job.
+    pub max_iterations: usize,
+    /// Environments per task.
+    pub max_envs_per_task: usize,
+    /// Transitions per task per iteration.
+    pub max_steps_per_task: usize,
+    /// Jobs queued or running at once per owner.
+    pub max_active_jobs_per_owner: usize,
+}
+
+impl Default for JobLimits {
+    fn default() -> Self {
+        JobLimits {
+            max_tasks: 16,
+            max_iterations: 100_000,
+            max_envs_per_task: 1024,
+            max_steps_per_task: 1 << 18,
+            max_active_jobs_per_owner: 64,
+        }
+    }
+}
+
+/// Coordinator settings.
+#[derive(Clone, Debug)]
+pub struct CoordinatorOptions {
+    /// How long an actor or learner stays registered without a heartbeat.
+    pub lease: Duration,
+    /// Where uploaded artifacts are kept (one folder per job).
+    pub artifacts: PathBuf,
+    /// Per-job limits.
+    pub limits: JobLimits,
+}
+
+/// A submission, validated into domain terms.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Submission {
+    /// Kind.
+    pub kind: JobKind,
+    /// The run.
+    pub spec: RunSpec,
+    /// Source job.
+    pub from_job: Option<String>,
+}
+
+#[derive(Debug)]
+struct Member {
+    last_seen: Instant,
+    address: String,
+    job: Option<String>,
+}
+
+#[derive(Debug, Default)]
+struct Registry {
+    actors: BTreeMap<String, Member>,
+    learners: BTreeMap<String, Member>,
+    slots: BTreeMap<SlotId, String>,
+}
+
+/// The coordinator.
+#[derive(Debug)]
+pub struct CoordinatorCore {
+    store: JobStore,
+    registry: Mutex<Registry>,
+    events: Mutex<HashMap<String, broadcast::Sender<v1::JobEvent>>>,
+    options: CoordinatorOptions,
+}
+
+/// The artifact names a job may have.
+pub const ARTIFACTS: [&str; 8] = [
+    "policy.safetensors",
+    "policy.json",
+    "metrics.csv",
+    "best_design.json",
+    "best_design.png",
+    "checkpoint.safetensors",
+    "evaluation.json",
+    "train_config.json",
+];
+
+impl CoordinatorCore {
+    /// A coordinator over `store`.
+    pub fn new(store: JobStore, options: CoordinatorOptions) -> Arc<CoordinatorCore> {
+        Arc::new(CoordinatorCore {
+            store,
+            registry: Mutex::new(Registry::default()),
+            events: Mutex::new(HashMap::new()),
+            options,
+        })
+    }
+
+    /// The lease.
+    pub fn lease(&self) -> Duration {
+        self.options.lease
+    }
+
+    fn registry(&self) -> MutexGuard<'_, Registry> {
+        self.registry.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn sender(&self, job_id: &str) -> broadcast::Sender<v1::JobEvent> {
+        let mut map = self.events.lock().unwrap_or_else(|p| p.into_inner());
+        map.entry(job_id.to_string())
+            .or_insert_with(|| broadcast::channel(256).0)
+            .clone()
+    }
+
+    fn publish(&self, job_id: &str, event: v1::job_event::Event) {
+        let _ = self
+            .sender(job_id)
+            .send(v1::JobEvent { event: Some(event) });
+    }
+
+    fn save(&self, job: &mut JobRecord) -> Result<(), CoordinatorError> {
+        job.updated_ms = now_ms();
+        self.store.put(job)?;
+        self.publish(
+            &job.job_id,
+            v1::job_event::Event::Job(crate::wire::job_to_wire(job)),
+        );
+        Ok(())
+    }
+
+    /// A job by id.
+    pub fn job(&self, job_id: &str) -> Result<JobRecord, CoordinatorError> {
+        self.store
+            .get(job_id)?
+            .ok_or_else(|| CoordinatorError::NotFound(format!("job_id: no job {job_id:?}")))
+    }
+
+    /// Every job.
+    pub fn jobs(&self) -> Result<Vec<JobRecord>, CoordinatorError> {
+        Ok(self.store.list()?)
+    }
+
+    /// Validates and queues a job for `owner`.
+    pub fn submit(&self, s: Submission, owner: &str) -> Result<JobRecord, CoordinatorError> {
+        let limits = &self.options.limits;
+        let active = self
+            .store
+            .list()?
+            .iter()
+            .filter(|j| j.owner == owner && !j.state.is_terminal())
+            .count();
+        if active >= limits.max_active_jobs_per_owner {
+            return Err(CoordinatorError::Limit(format!(
+                "{active} jobs are queued or running for this client (limit {})",
+                limits.max_active_jobs_per_owner
+            )));
+        }
+        if s.spec.tasks.is_empty() {
+            return Err(invalid("spec.tasks", "no tasks given"));
+        }
+        if s.spec.tasks.len() > limits.max_tasks {
+            return Err(invalid(
+                "spec.tasks",
+                format!(
+                    "{} tasks, more than the limit of {}",
+                    s.spec.tasks.len(),
+                    limits.max_tasks
+                ),
+            ));
+        }
+        let source = match (&s.from_job, s.kind) {
+            (None, JobKind::Pretrain) => None,
+            (Some(_), JobKind::Pretrain) => {
+                return Err(invalid(
+                    "spec.from_job",
+                    "a pretrain job starts from scratch",
+                ))
+            }
+            (None, _) => {
+                return Err(invalid(
+                    "spec.from_job",
+                    "required for finetune and evaluate jobs",
+                ))
+            }
+            (Some(id), _) => {
+                let src = self
+                    .store
+                    .get(id)?
+                    .ok_or_else(|| invalid("spec.from_job", format!("no job {id:?}")))?;
+                if src.state != JobState::Succeeded || src.kind == JobKind::Evaluate {
+                    return Err(invalid(
+                        "spec.from_job",
+                        format!("job {id} is not a finished training job ({:?})", src.state),
+                    ));
+                }
+                let config: TrainConfig = serde_json::from_str(&src.train_config)
+                    .map_err(|e| invalid("spec.from_job", format!("job {id}'s config: {e}")))?;
+                Some(config)
+            }
+        };
+        let mut config = s.spec.to_config(None);
+        if let Some(src) = &source {
+            config = config.on_network_of(src);
+        }
+        let config = config.resolved().map_err(|e| match e {
+            TrainError::Task(e) => invalid("spec.tasks", e.to_string()),
+            other => invalid("spec", other.to_string()),
+        })?;
+        if let Some(src) = &source {
+            if config.policy != src.policy {
+                return Err(invalid(
+                    "spec.tasks",
+                    format!(
+                        "the tasks need a {}-wide task vector; job {}'s network takes {}",
+                        config.policy.other_dim,
+                        s.from_job.as_deref().unwrap_or_default(),
+                        src.policy.other_dim
+                    ),
+                ));
+            }
+        }
+        for (field, got, max) in [
+            ("spec.iterations", config.iterations, limits.max_iterations),
+            (
+                "spec.envs_per_task",
+                config.envs_per_task,
+                limits.max_envs_per_task,
+            ),
+            (
+                "spec.steps_per_task",
+                config.steps_per_task,
+                limits.max_steps_per_task,
+            ),
+        ] {
+            if got > max {
+                return Err(invalid(
+                    field,
+                    format!("{got} is more than the limit of {max}"),
+                ));
+            }
+        }
+        if config.iterations == 0 && s.kind != JobKind::Evaluate {
+            return Err(invalid("spec.iterations", "0"));
+        }
+        let train_config =
+            serde_json::to_string(&config).map_err(|e| invalid("spec", e.to_string()))?;
+        let now = now_ms();
+        let mut job = JobRecord {
+            job_id: self.store.next_id()?,
+            kind: s.kind,
+            iterations: if s.kind == JobKind::Evaluate {
+                0
+            } else {
+                config.iterations
+            },
+            spec: s.spec,
+            from_job: s.from_job,
+            train_config,
+            state: JobState::Queued,
+            iteration: 0,
+            error: String::new(),
+            last_eval: None,
+            learner: None,
+            artifacts: Vec::new(),
+            owner: owner.to_string(),
+            created_ms: now,
+            updated_ms: now,
+        };
+        self.save(&mut job)?;
+        tracing::info!(job = %job.job_id, kind = ?job.kind, tasks = ?job.spec.tasks, "job queued");
+        metrics::counter!("preco_jobs_submitted_total").increment(1);
+        self.schedule();
+        Ok(job)
+    }
+
+    /// Cancels a job that has not ended.
+    pub fn cancel(&self, job_id: &str) -> Result<JobRecord, CoordinatorError> {
+        let mut job = self.job(job_id)?;
+        if !job.state.is_terminal() {
+            job.state = JobState::Cancelled;
+            self.save(&mut job)?;
+            self.registry().slots.retain(|s, _| s.job_id != job_id);
+            tracing::info!(job = %job_id, "job cancelled");
+        }
+        Ok(job)
+    }
+
+    /// Events of a job from now on (subscribe before reading its state).
+    pub fn subscribe(&self, job_id: &str) -> broadcast::Receiver<v1::JobEvent> {
+        self.sender(job_id).subscribe()
+    }
+
+    /// An actor's heartbeat: renews its lease and returns its assignments.
+    pub fn actor_heartbeat(&self, actor_id: &str) -> Result<Vec<SlotAssignment>, CoordinatorError> {
+        if actor_id.is_empty() {
+            return Err(invalid("actor_id", "empty"));
+        }
+        {
+            let mut r = self.registry();
+            let fresh = !r.actors.contains_key(actor_id);
+            r.actors
+                .entry(actor_id.to_string())
+                .or_insert_with(|| Member {
+                    last_seen: Instant::now(),
+                    address: String::new(),
+                    job: None,
+                })
+                .last_seen = Instant::now();
+            if fresh {
+                tracing::info!(actor = %actor_id, "actor registered");
+            }
+        }
+        self.schedule();
+        let r = self.registry();
+        let mine: Vec<SlotId> = r
+            .slots
+            .iter()
+            .filter(|(_, a)| a.as_str() == actor_id)
+            .map(|(s, _)| s.clone())
+            .collect();
+        let learners: HashMap<String, String> = r
+            .learners
+            .iter()
+            .filter_map(|(_, m)| m.job.clone().map(|j| (j, m.address.clone())))
+            .collect();
+        drop(r);
+        let mut out = Vec::new();
+        let mut configs: HashMap<String, TrainConfig> = HashMap::new();
+        for slot in mine {
+            let Some(address) = learners.get(&slot.job_id) else {
+                continue;
+            };
+            if !configs.contains_key(&slot.job_id) {
+                let job = self.job(&slot.job_id)?;
+                let c: TrainConfig = serde_json::from_str(&job.train_config)
+                    .map_err(|e| invalid("train_config", e.to_string()))?;
+                configs.insert(slot.job_id.clone(), c);
+            }
+            let c = &configs[&slot.job_id];
+            if let Some(a) = assignment(c, &slot, address) {
+                out.push(a);
+            }
+        }
+        Ok(out)
+    }
+
+    /// A learner's heartbeat: renews its lease; returns the job it should
+    /// run, and whether its running job was cancelled.
+    pub fn learner_heartbeat(
+        &self,
+        learner_id: &str,
+        address: &str,
+        running: Option<&str>,
+        iteration: usize,
+    ) -> Result<(Option<JobRecord>, bool), CoordinatorError> {
+        if learner_id.is_empty() || address.is_empty() {
+            return Err(invalid("learner_id", "learner_id and address must be set"));
+        }
+        {
+            let mut r = self.registry();
+            let fresh = !r.learners.contains_key(learner_id);
+            let m = r
+                .learners
+                .entry(learner_id.to_string())
+                .or_insert_with(|| Member {
+                    last_seen: Instant::now(),
+                    address: address.to_string(),
+                    job: None,
+                });
+            m.last_seen = Instant::now();
+            m.address = address.to_string();
+            if fresh {
+                tracing::info!(learner = %learner_id, address, "learner registered");
+            }
+        }
+        // A learner that reports a job keeps it (a coordinator restart, a
+        // lease that lapsed while it kept running).
+        if let Some(job_id) = running {
+            let mut job = self.job(job_id)?;
+            if job.state.is_terminal() {
+                return Ok((None, true));
+            }
+            // Another live learner holds it (it was requeued and taken while
+            // this one was away): this one stops.
+            let held_elsewhere = job.learner.as_deref().is_some_and(|l| {
+                l != learner_id
+                    && self
+                        .registry()
+                        .learners
+                        .get(l)
+                        .is_some_and(|m| m.job.as_deref() == Some(job_id))
+            });
+            if held_elsewhere {
+                return Ok((None, true));
+            }
+            if job.learner.as_deref() != Some(learner_id) || job.state != JobState::Running {
+                job.learner = Some(learner_id.to_string());
+                job.state = JobState::Running;
+            }
+            if iteration > job.iteration {
+                job.iteration = iteration;
+            }
+            self.save(&mut job)?;
+            self.registry()
+                .learners
+                .get_mut(learner_id)
+                .map(|m| m.job = Some(job_id.to_string()));
+        }
+        self.schedule();
+        let current = self
+            .registry()
+            .learners
+            .get(learner_id)
+            .and_then(|m| m.job.clone());
+        match current {
+            Some(id) if running != Some(id.as_str()) => Ok((Some(self.job(&id)?), false)),
+            _ => Ok((None, false)),
+        }
+    }
+
+    /// An iteration's metrics or evaluation from the learner.
+    pub fn progress(
+        &self,
+        job_id: &str,
+        metrics: Option<v1::IterationMetrics>,
+        evaluation: Option<v1::EvaluationResult>,
+    ) -> Result<(), CoordinatorError> {
+        let mut job = self.job(job_id)?;
+        if job.state.is_terminal() {
+            return Err(CoordinatorError::State(format!("job {job_id} has ended")));
+        }
+        if let Some(m) = metrics {
+            let done = m.iteration as usize + 1;
+            if done > job.iteration {
+                job.iteration = done;
+                self.save(&mut job)?;
+            }
+            self.publish(job_id, v1::job_event::Event::Iteration(m));
+        }
+        if let Some(e) = evaluation {
+            job.last_eval = Some(e.mean_return);
+            self.save(&mut job)?;
+            self.publish(job_id, v1::job_event::Event::Evaluation(e));
+        }
+        Ok(())
+    }
+
+    /// The path an artifact of a job is kept at, checking the name.
+    pub fn artifact_path(&self, job_id: &str, name: &str) -> Result<PathBuf, CoordinatorError> {
+        if !ARTIFACTS.contains(&name) {
+            return Err(invalid(
+                "name",
+                format!(
+                    "{name:?} is not an artifact name (one of {})",
+                    ARTIFACTS.join(", ")
+                ),
+            ));
+        }
+        if job_id.is_empty()
+            || !job_id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-')
+        {
+            return Err(invalid("job_id", format!("{job_id:?} is not a job id")));
+        }
+        Ok(self.options.artifacts.join(job_id).join(name))
+    }
+
+    /// Stores an uploaded artifact of a running job.
+    pub fn store_artifact(
+        &self,
+        job_id: &str,
+        name: &str,
+        bytes: &[u8],
+    ) -> Result<(), CoordinatorError> {
+        let mut job = self.job(job_id)?;
+        let path = self.artifact_path(job_id, name)?;
+        preco_policy::store::write_atomic(&path, bytes).map_err(|e| CoordinatorError::Io {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        if !job.artifacts.iter().any(|a| a == name) {
+            job.artifacts.push(name.to_string());
+            job.artifacts.sort();
+            self.save(&mut job)?;
+        }
+        Ok(())
+    }
+
+    /// The learner's word that a job ended.
+    pub fn finish(
+        &self,
+        job_id: &str,
+        learner_id: &str,
+        succeeded: bool,
+        error: &str,
+        iteration: usize,
+    ) -> Result<(), CoordinatorError> {
+        let mut job = self.job(job_id)?;
+        if job.state.is_terminal() {
+            return Ok(());
+        }
+        if job.learner.as_deref() != Some(learner_id) {
+            return Err(CoordinatorError::State(format!(
+                "job {job_id} is not running on learner {learner_id}"
+            )));
+        }
+        job.state = if succeeded {
+            JobState::Succeeded
+        } else {
+            JobState::Failed
+        };
+        job.error = error.to_string();
+        job.iteration = job.iteration.max(iteration);
+        self.save(&mut job)?;
+        let mut r = self.registry();
+        r.slots.retain(|s, _| s.job_id != job_id);
+        if let Some(m) = r.learners.get_mut(learner_id) {
+            m.job = None;
+        }
+        drop(r);
+        tracing::info!(job = %job_id, state = ?job.state, "job ended");
+        self.schedule();
+        Ok(())
+    }
+
+    /// Live actors and learners.
+    pub fn live(&self) -> (usize, usize) {
+        let r = self.registry();
+        (r.actors.len(), r.learners.len())
+    }
+
+    /// One scheduling pass: expire silent members, give queued jobs to idle
+    /// learners, and every slot of a running job to a live actor.
+    pub fn schedule(&self) {
+        if let Err(e) = self.schedule_inner() {
+            tracing::warn!(error = %e, "scheduling pass failed");
+        }
+    }
+
+    fn schedule_inner(&self) -> Result<(), CoordinatorError> {
+        let lease = self.options.lease;
+        let jobs = self.store.list()?;
+        let mut changed: Vec<JobRecord> = Vec::new();
+        {
+            let mut r = self.registry();
+            let now = Instant::now();
+            let lost: Vec<String> = r
+                .actors
+                .iter()
+                .filter(|(_, m)| now.duration_since(m.last_seen) > lease)
+                .map(|(id, _)| id.clone())
+                .collect();
+            for id in lost {
+                r.actors.remove(&id);
+                r.slots.retain(|_, a| *a != id);
+                tracing::warn!(actor = %id, "actor lease expired; its slots move");
+                metrics::counter!("preco_actors_lost_total").increment(1);
+            }
+            let lost: Vec<String> = r
+                .learners
+                .iter()
+                .filter(|(_, m)| now.duration_since(m.last_seen) > lease)
+                .map(|(id, _)| id.clone())
+                .collect();
+            for id in lost {
+                r.learners.remove(&id);
+                tracing::warn!(learner = %id, "learner lease expired");
+            }
+            // Running jobs whose learner is gone go back to the queue.
+            for j in &jobs {
+                if j.state == JobState::Running {
+                    let alive = j
+                        .learner
+                        .as_ref()
+                        .is_some_and(|l| r.learners.contains_key(l));
+                    if !alive {
+                        let mut j = j.clone();
+                        j.state = JobState::Queued;
+                        j.learner = None;
+                        r.slots.retain(|s, _| s.job_id != j.job_id);
+                        changed.push(j);
+                    }
+                }
+            }
+            let assigned: Vec<String> = r.learners.values().filter_map(|m| m.job.clone()).collect();
+            for (_, m) in r.learners.iter_mut() {
+                if let Some(job) = &m.job {
+                    let ended = jobs
+                        .iter()
+                        .find(|j| &j.job_id == job)
+                        .is_none_or(|j| j.state.is_terminal());
+                    if ended {
+                        m.job = None;
+                    }
+                }
+            }
+            // Queued jobs in submission order to idle learners.
+            let mut queued: Vec<JobRecord> = jobs
+                .iter()
+                .filter(|j| {
+                    (j.state == JobState::Queued && !assigned.contains(&j.job_id))
+                        || changed.iter().any(|c| c.job_id == j.job_id)
+                })
+                .cloned()
+                .collect();
+            queued.sort_by(|a, b| a.job_id.cmp(&b.job_id));
+            for job in queued {
+                let idle = r
+                    .learners
+                    .iter()
+                    .find(|(_, m)| m.job.is_none())
+                    .map(|(id, _)| id.clone());
+                let Some(learner) = idle else { break };
+                if let Some(m) = r.learners.get_mut(&learner) {
+                    m.job = Some(job.job_id.clone());
+                }
+                let mut job = changed
+                    .iter()
+                    .find(|c| c.job_id == job.job_id)
+                    .cloned()
+                    .unwrap_or(job);
+                job.state = JobState::Running;
+                job.learner = Some(learner.clone());
+                tracing::info!(job = %job.job_id, learner = %learner, "job started");
+                changed.retain(|c| c.job_id != job.job_id);
+                changed.push(job);
+            }
+            // Slots of running jobs onto live actors, fewest slots first.
+            let running: Vec<(String, usize, usize)> = r
+                .learners
+                .values()
+                .filter_map(|m| m.job.clone())
+                .filter_map(|id| {
+                    let j = jobs.iter().find(|j| j.job_id == id)?;
+                    if j.kind == JobKind::Evaluate {
+                        return None;
+                    }
+                    let c: TrainConfig = serde_json::from_str(&j.train_config).ok()?;
+                    Some((id, c.tasks.len(), c.shards_per_task.max(1)))
+                })
+                .collect();
+            for (job_id, tasks, shards) in running {
+                for k in 0..tasks {
+                    for s in 0..shards {
+                        let slot = SlotId {
+                            job_id: job_id.clone(),
+                            task_index: k,
+                            shard: s,
+                        };
+                        if r.slots.contains_key(&slot) {
+                            continue;
+                        }
+                        let mut load: BTreeMap<&String, usize> =
+                            r.actors.keys().map(|a| (a, 0)).collect();
+                        for a in r.slots.values() {
+                            if let Some(n) = load.get_mut(a) {
+                                *n += 1;
+                            }
+                        }
+                        let best = load
+                            .iter()
+                            .min_by_key(|(id, n)| (**n, (**id).clone()))
+                            .map(|(id, _)| (*id).clone());
+                        if let Some(actor) = best {
+                            tracing::info!(job = %job_id, task = k, shard = s, actor = %actor, "slot assigned");
+                            r.slots.insert(slot, actor);
+                        }
+                    }
+                }
+            }
+            metrics::gauge!("preco_live_actors").set(r.actors.len() as f64);
+            metrics::gauge!("preco_live_learners").set(r.learners.len() as f64);
+        }
+        for mut j in changed {
+            self.save(&mut j)?;
+        }
+        let queued = jobs.iter().filter(|j| j.state == JobState::Queued).count();
+        metrics::gauge!("preco_queued_jobs").set(queued as f64);
+        Ok(())
+    }
+}
+
+/// The assignment of `slot` of a job with config `c`.
+fn assignment(c: &TrainConfig, slot: &SlotId, learner: &str) -> Option<SlotAssignment> {
+    let configs = c.worker_configs().ok()?;
+    let w = configs.get(slot.task_index)?.get(slot.shard)?;
+    Some(SlotAssignment {
+        slot: slot.clone(),
+        task: w.task,
+        shards: w.shards,
+        n_envs: w.n_envs,
+        horizon: c.horizon(),
+        seed: c.seed,
+        codesign: w.codesign,
+        gamma: w.gamma,
+        other_dim: w.other_dim,
+        fixed_body: w.fixed_body.clone(),
+        policy: c.policy.clone(),
+        learner_address: learner.to_string(),
+    })
+}

@@ -1,0 +1,518 @@
+//! The learner process's job loop: it holds a lease at the coordinator,
+//! takes one job at a time, and runs it — the same [`Trainer`] as
+//! `preco train`, with the update side in this process and the rollout side
+//! fed by actors through the learner service's inbox. A job resumes from
+//! its checkpoint in the data folder after a restart; when it ends, its
+//! artifacts go to the coordinator.
+
+use crate::eval::TrainedPolicy;
+use crate::remote::{initial_states, plan, InitialStates, RemoteRollouts};
+use crate::train::{
+    finetune_config, finetune_stats, resume_config, IterationReport, RunProgress, TrainConfig,
+    TrainError, Trainer, CHECKPOINT_FILE,
+};
+use candle_core::Device;
+use preco_learner::{Inbox, Learner, LearnerService};
+use preco_policy::store::TensorFile;
+use preco_policy::Policy;
+use preco_proto::chunks::{split, Reassembly};
+use preco_proto::v1;
+use preco_proto::v1::cluster_client::ClusterClient;
+use preco_proto::v1::coordinator_client::CoordinatorClient;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tonic::transport::Channel;
+
+/// Where the learner process reaches the cluster and keeps its files.
+#[derive(Clone, Debug)]
+pub struct LearnerNodeOptions {
+    /// This learner's id (stable across restarts: its jobs come back to it).
+    pub learner_id: String,
+    /// The address actors reach its Learner service at.
+    pub advertise: String,
+    /// Data folder: `jobs/<job_id>/` per job.
+    pub data: PathBuf,
+}
+
+/// Files a finished training job uploads.
+const TRAIN_ARTIFACTS: [&str; 7] = [
+    "policy.safetensors",
+    "policy.json",
+    "metrics.csv",
+    "best_design.json",
+    "best_design.png",
+    CHECKPOINT_FILE,
+    "train_config.json",
+];
+
+/// Name of the source checkpoint of a fine-tune or evaluate job.
+const SOURCE_FILE: &str = "source.safetensors";
+
+struct RunningJob {
+    job_id: String,
+    kind: v1::JobKind,
+    out: PathBuf,
+    iteration: Arc<AtomicUsize>,
+    cancelled: Arc<AtomicBool>,
+    shutdown: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<(), TrainError>>>,
+}
+
+impl RunningJob {
+    fn is_finished(&self) -> bool {
+        self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    fn join(&mut self) -> Result<(), TrainError> {
+        match self.thread.take() {
+            Some(t) => t.join().unwrap_or_else(|_| {
+                Err(TrainError::Rollouts("the training thread panicked".into()))
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Runs the learner's job loop until `shutdown` resolves.
+pub async fn run_learner_node(
+    options: LearnerNodeOptions,
+    coordinator: Channel,
+    service: LearnerService,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<(), TrainError> {
+    let mut cluster = ClusterClient::new(coordinator.clone());
+    let mut jobs = CoordinatorClient::new(coordinator);
+    let mut running: Option<RunningJob> = None;
+    let mut backoff = Duration::from_millis(100);
+    let (progress_tx, mut progress_rx) = tokio::sync::mpsc::channel::<v1::ProgressReport>(1024);
+    let mut reporter = cluster.clone();
+    tokio::spawn(async move {
+        while let Some(report) = progress_rx.recv().await {
+            if let Err(s) = reporter.report_progress(report).await {
+                tracing::debug!(error = %s.message(), "progress report dropped");
+            }
+        }
+    });
+    tokio::pin!(shutdown);
+    tracing::info!(learner = %options.learner_id, address = %options.advertise, "learner started");
+    loop {
+        // A finished job: upload its artifacts and report the end.
+        if running.as_ref().is_some_and(RunningJob::is_finished) {
+            if let Some(mut job) = running.take() {
+                let result = job.join();
+                service.clear();
+                if job.shutdown.load(Ordering::SeqCst) {
+                    break;
+                }
+                if !job.cancelled.load(Ordering::SeqCst) {
+                    finish(&mut cluster, &options, &job, result).await;
+                }
+            }
+        }
+        let beat = cluster
+            .learner_heartbeat(v1::LearnerHeartbeatRequest {
+                learner_id: options.learner_id.clone(),
+                address: options.advertise.clone(),
+                job_id: running
+                    .as_ref()
+                    .map(|r| r.job_id.clone())
+                    .unwrap_or_default(),
+                iteration: running
+                    .as_ref()
+                    .map_or(0, |r| r.iteration.load(Ordering::SeqCst) as u32),
+            })
+            .await;
+        let wait = match beat {
+            Ok(r) => {
+                backoff = Duration::from_millis(100);
+                let r = r.into_inner();
+                if r.cancel {
+                    if let Some(job) = &running {
+                        tracing::info!(job = %job.job_id, "job cancelled; stopping");
+                        job.cancelled.store(true, Ordering::SeqCst);
+                    }
+                }
+                if let (None, Some(job)) = (&running, r.job) {
+                    match start_job(&options, &mut jobs, &service, job, progress_tx.clone()).await {
+                        Ok(j) => running = Some(j),
+                        Err(e) => tracing::warn!(error = %e, "could not start the job; retrying"),
+                    }
+                }
+                Duration::from_millis(u64::from(r.lease_ms.clamp(300, 600_000)) / 3)
+            }
+            Err(s) => {
+                tracing::warn!(error = %s.message(), "heartbeat failed; retrying");
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                backoff
+            }
+        };
+        tokio::select! {
+            _ = &mut shutdown => {
+                if let Some(mut job) = running.take() {
+                    job.shutdown.store(true, Ordering::SeqCst);
+                    let _ = tokio::task::spawn_blocking(move || job.join()).await;
+                }
+                break;
+            }
+            _ = tokio::time::sleep(wait) => {}
+        }
+    }
+    tracing::info!(learner = %options.learner_id, "learner stopped");
+    Ok(())
+}
+
+async fn finish(
+    cluster: &mut ClusterClient<Channel>,
+    options: &LearnerNodeOptions,
+    job: &RunningJob,
+    result: Result<(), TrainError>,
+) {
+    let iteration = job.iteration.load(Ordering::SeqCst) as u32;
+    let (succeeded, error) = match &result {
+        Ok(()) => (true, String::new()),
+        Err(e) => (false, e.to_string()),
+    };
+    if succeeded {
+        let names: Vec<&str> = if job.kind == v1::JobKind::Evaluate {
+            vec!["evaluation.json"]
+        } else {
+            TRAIN_ARTIFACTS.to_vec()
+        };
+        for name in names {
+            let path = job.out.join(name);
+            let Ok(bytes) = tokio::fs::read(&path).await else {
+                continue;
+            };
+            let mut delay = Duration::from_millis(100);
+            loop {
+                match upload(cluster, &job.job_id, name, &bytes).await {
+                    Ok(()) => break,
+                    Err(s) => {
+                        tracing::warn!(job = %job.job_id, artifact = name, error = %s.message(), "upload failed; retrying");
+                        tokio::time::sleep(delay).await;
+                        delay = (delay * 2).min(Duration::from_secs(5));
+                    }
+                }
+            }
+        }
+    } else {
+        tracing::error!(job = %job.job_id, error = %error, "job failed");
+    }
+    let mut delay = Duration::from_millis(100);
+    loop {
+        let r = cluster
+            .finish_job(v1::FinishJobRequest {
+                job_id: job.job_id.clone(),
+                learner_id: options.learner_id.clone(),
+                succeeded,
+                error: error.clone(),
+                iteration,
+            })
+            .await;
+        match r {
+            Ok(_) => break,
+            Err(s)
+                if s.code() == tonic::Code::FailedPrecondition
+                    || s.code() == tonic::Code::NotFound =>
+            {
+                tracing::warn!(job = %job.job_id, error = %s.message(), "the coordinator no longer gives this job to us");
+                break;
+            }
+            Err(s) => {
+                tracing::warn!(job = %job.job_id, error = %s.message(), "finish report failed; retrying");
+                tokio::time::sleep(delay).await;
+                delay = (delay * 2).min(Duration::from_secs(5));
+            }
+        }
+    }
+    tracing::info!(job = %job.job_id, succeeded, "job reported");
+}
+
+async fn upload(
+    cluster: &mut ClusterClient<Channel>,
+    job_id: &str,
+    name: &str,
+    bytes: &[u8],
+) -> Result<(), tonic::Status> {
+    let total = bytes.len() as u64;
+    let chunks: Vec<v1::ArtifactUpload> = split(bytes)
+        .into_iter()
+        .map(|(offset, data)| v1::ArtifactUpload {
+            job_id: job_id.to_string(),
+            name: name.to_string(),
+            data: data.to_vec(),
+            offset,
+            total_size: total,
+        })
+        .collect();
+    cluster.upload_artifact(tokio_stream::iter(chunks)).await?;
+    Ok(())
+}
+
+/// Downloads an artifact of a job (the source of a fine-tune or evaluate
+/// job) to `path`.
+pub async fn download(
+    jobs: &mut CoordinatorClient<Channel>,
+    job_id: &str,
+    name: &str,
+    path: &Path,
+) -> Result<(), TrainError> {
+    let mut stream = jobs
+        .fetch_artifact(v1::FetchArtifactRequest {
+            job_id: job_id.to_string(),
+            name: name.to_string(),
+        })
+        .await
+        .map_err(|s| {
+            TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {}", s.message()))
+        })?
+        .into_inner();
+    let mut data: Option<Reassembly> = None;
+    while let Some(chunk) = stream.message().await.map_err(|s| {
+        TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {}", s.message()))
+    })? {
+        let r = match &mut data {
+            Some(r) => r,
+            None => data.insert(
+                Reassembly::new("total_size", chunk.total_size, 1 << 30)
+                    .map_err(|e| TrainError::Rollouts(e.to_string()))?,
+            ),
+        };
+        r.push(chunk.offset, &chunk.data)
+            .map_err(|e| TrainError::Rollouts(e.to_string()))?;
+    }
+    let bytes = data
+        .ok_or_else(|| TrainError::Rollouts(format!("{job_id}/{name}: empty")))?
+        .finish()
+        .map_err(|e| TrainError::Rollouts(e.to_string()))?;
+    preco_policy::store::write_atomic(path, &bytes)?;
+    Ok(())
+}
+
+async fn start_job(
+    options: &LearnerNodeOptions,
+    jobs: &mut CoordinatorClient<Channel>,
+    service: &LearnerService,
+    job: v1::LearnerJob,
+    progress: tokio::sync::mpsc::Sender<v1::ProgressReport>,
+) -> Result<RunningJob, TrainError> {
+    let spec = job.spec.clone().unwrap_or_default();
+    let kind = v1::JobKind::try_from(spec.kind).unwrap_or(v1::JobKind::Unspecified);
+    let config: TrainConfig = serde_json::from_str(&job.train_config_json)
+        .map_err(|e| TrainError::Config(format!("train_config_json: {e}")))?;
+    let out = options.data.join("jobs").join(&job.job_id);
+    std::fs::create_dir_all(&out).map_err(|source| TrainError::Io {
+        path: out.clone(),
+        source,
+    })?;
+    if kind != v1::JobKind::Pretrain {
+        let source = out.join(SOURCE_FILE);
+        if !source.exists() {
+            download(jobs, &spec.from_job, CHECKPOINT_FILE, &source).await?;
+        }
+    }
+    let iteration = Arc::new(AtomicUsize::new(0));
+    let cancelled = Arc::new(AtomicBool::new(false));
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let (job_id, learner_id) = (job.job_id.clone(), options.learner_id.clone());
+    let thread = {
+        let (job_out, service, iteration, cancelled, shutdown) = (
+            out.clone(),
+            service.clone(),
+            iteration.clone(),
+            cancelled.clone(),
+            shutdown.clone(),
+        );
+        let job_id = job_id.clone();
+        std::thread::Builder::new()
+            .name(format!("job-{job_id}"))
+            .spawn(move || {
+                let span = tracing::info_span!("job", job = %job_id);
+                let _enter = span.enter();
+                let stop: crate::remote::StopCheck = Box::new(move || {
+                    if cancelled.load(Ordering::SeqCst) {
+                        Some("job cancelled".into())
+                    } else if shutdown.load(Ordering::SeqCst) {
+                        Some("learner shutting down".into())
+                    } else {
+                        None
+                    }
+                });
+                let report = |r: &IterationReport| {
+                    iteration.store(r.iteration + 1, Ordering::SeqCst);
+                    let _ = progress.try_send(progress_report(&job_id, &learner_id, r));
+                };
+                match kind {
+                    v1::JobKind::Evaluate => {
+                        evaluate_job(&job_out, &config, &job_id, &learner_id, &progress)
+                    }
+                    _ => train_job(&job_out, config, kind, &job_id, &service, stop, report),
+                }
+            })
+            .map_err(|source| TrainError::Io {
+                path: out.clone(),
+                source,
+            })?
+    };
+    tracing::info!(job = %job.job_id, kind = ?kind, "job running");
+    Ok(RunningJob {
+        job_id,
+        kind,
+        out,
+        iteration,
+        cancelled,
+        shutdown: shutdown.clone(),
+        thread: Some(thread),
+    })
+}
+
+fn progress_report(job_id: &str, learner_id: &str, r: &IterationReport) -> v1::ProgressReport {
+    let metrics = v1::IterationMetrics {
+        iteration: r.iteration as u32,
+        metrics: r
+            .metrics()
+            .into_iter()
+            .map(|(name, value)| v1::Metric { name, value })
+            .collect(),
+    };
+    let evaluation = r.eval_score.map(|mean| v1::EvaluationResult {
+        iteration: r.iteration as u32,
+        mean_return: mean,
+        tasks: r
+            .eval
+            .iter()
+            .map(|(task, ret)| v1::TaskReturn {
+                task: task.clone(),
+                total_return: *ret,
+                ..Default::default()
+            })
+            .collect(),
+    });
+    v1::ProgressReport {
+        job_id: job_id.to_string(),
+        learner_id: learner_id.to_string(),
+        metrics: Some(metrics),
+        evaluation,
+    }
+}
+
+/// A pretrain or fine-tune job: fresh, fine-tuned from the source, or
+/// resumed from this learner's checkpoint of it.
+fn train_job(
+    out: &Path,
+    config: TrainConfig,
+    kind: v1::JobKind,
+    job_id: &str,
+    service: &LearnerService,
+    stop: crate::remote::StopCheck,
+    report: impl FnMut(&IterationReport),
+) -> Result<(), TrainError> {
+    let checkpoint = out.join(CHECKPOINT_FILE);
+    let device = Device::Cpu;
+    let (config, learner, states, progress) = if checkpoint.exists() {
+        let f = TensorFile::load(&checkpoint)?;
+        let config = resume_config(&f, &checkpoint, None)?;
+        let learner = Learner::read(&f, &checkpoint, &device)?;
+        let (_, configs) = plan(&config)?;
+        let states = initial_states(&configs, InitialStates::Checkpoint(&f, &checkpoint))?;
+        let progress = RunProgress::read(&f, &checkpoint)?;
+        tracing::info!(
+            iteration = progress.iteration,
+            "resuming from the checkpoint"
+        );
+        (config, learner, states, progress)
+    } else {
+        // A fresh start: nothing of an earlier attempt may stay behind.
+        for name in TRAIN_ARTIFACTS {
+            let _ = std::fs::remove_file(out.join(name));
+        }
+        if kind == v1::JobKind::Finetune {
+            let source = TrainedPolicy::load(&out.join(SOURCE_FILE))?;
+            let config = finetune_config(config, &source)?;
+            let policy = Policy::new(config.policy.clone(), config.seed, &device)?;
+            policy.set_values(&source.policy.values()?)?;
+            let stats = finetune_stats(&config, &source)?;
+            let (_, configs) = plan(&config)?;
+            let states = initial_states(&configs, InitialStates::WithStats(&stats))?;
+            let learner = Learner::new(policy, config.ppo.clone());
+            (config, learner, states, RunProgress::start())
+        } else {
+            let config = config.resolved()?;
+            let policy = Policy::new(config.policy.clone(), config.seed, &device)?;
+            let (_, configs) = plan(&config)?;
+            let states = initial_states(&configs, InitialStates::Fresh)?;
+            let learner = Learner::new(policy, config.ppo.clone());
+            (config, learner, states, RunProgress::start())
+        }
+    };
+    let text = serde_json::to_vec_pretty(&config).map_err(|e| TrainError::Config(e.to_string()))?;
+    preco_policy::store::write_atomic(&out.join("train_config.json"), &text)?;
+    let (slots, _) = plan(&config)?;
+    let inbox = Inbox::new(
+        job_id.to_string(),
+        config.policy.clone(),
+        slots,
+        states,
+        progress.iteration as u64,
+    );
+    service.serve(inbox.clone());
+    let rollouts = RemoteRollouts::new(&config, inbox.clone(), stop)?;
+    let mut trainer = Trainer::from_sides(
+        config,
+        out.to_path_buf(),
+        Box::new(rollouts),
+        Box::new(learner),
+        progress,
+    )?;
+    let result = trainer.run(report);
+    inbox.finish();
+    result
+}
+
+/// An evaluate job: one deterministic episode per task with the source's
+/// policy, written to `evaluation.json`.
+fn evaluate_job(
+    out: &Path,
+    config: &TrainConfig,
+    job_id: &str,
+    learner_id: &str,
+    progress: &tokio::sync::mpsc::Sender<v1::ProgressReport>,
+) -> Result<(), TrainError> {
+    let source = TrainedPolicy::load(&out.join(SOURCE_FILE))?;
+    let mut results = Vec::new();
+    let mut wire = Vec::new();
+    for t in config.task_ids()? {
+        let (r, from) = source.evaluate(t)?;
+        let codes = r.design.to_codes();
+        wire.push(v1::TaskReturn {
+            task: r.task.to_string(),
+            total_return: r.total_return,
+            steps: r.steps as u32,
+            design_success: r.design_success,
+            body_width: codes.first().map_or(0, Vec::len) as u32,
+            body: codes.iter().flatten().map(|&c| c as i32).collect(),
+        });
+        results.push(serde_json::json!({
+            "task": r.task, "return": r.total_return, "steps": r.steps,
+            "design_success": r.design_success, "body": codes,
+            "statistics": format!("{from:?}"),
+        }));
+    }
+    let mean = wire.iter().map(|t| t.total_return).sum::<f64>() / wire.len().max(1) as f64;
+    let json = serde_json::json!({ "iteration": source.iteration, "results": results });
+    let text = serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
+    preco_policy::store::write_atomic(&out.join("evaluation.json"), &text)?;
+    let _ = progress.try_send(v1::ProgressReport {
+        job_id: job_id.to_string(),
+        learner_id: learner_id.to_string(),
+        metrics: None,
+        evaluation: Some(v1::EvaluationResult {
+            iteration: source.iteration as u32,
+            mean_return: mean,
+            tasks: wire,
+        }),
+    });
+    Ok(())
+}

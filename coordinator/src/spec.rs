@@ -1,0 +1,132 @@
+//! A run as a user states it: a preset and the settings that override it.
+//! `preco train` flags and a service job spec both become a [`RunSpec`], so
+//! the same words give the same [`TrainConfig`] embedded and as a job.
+
+use crate::train::TrainConfig;
+use preco_learner::ActionRatio;
+use preco_policy::Variant;
+use serde::{Deserialize, Serialize};
+
+/// Budget presets.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// 1 layer, d = 64, 1024 steps per task per iteration, 20 iterations:
+    /// minutes on a laptop.
+    #[default]
+    Small,
+    /// The paper: 3 layers, d = 128, 5120 steps per task, 2000 iterations.
+    Paper,
+}
+
+impl Preset {
+    /// The preset by name (`small`, `paper`).
+    pub fn from_name(name: &str) -> Option<Preset> {
+        match name {
+            "small" => Some(Preset::Small),
+            "paper" => Some(Preset::Paper),
+            _ => None,
+        }
+    }
+
+    /// The preset's configuration on these tasks.
+    pub fn config(self, tasks: Vec<String>) -> TrainConfig {
+        match self {
+            Preset::Small => TrainConfig::small(tasks),
+            Preset::Paper => TrainConfig::paper(tasks),
+        }
+    }
+}
+
+/// A preset plus overrides; `None` keeps the preset's value.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// Task names.
+    pub tasks: Vec<String>,
+    /// Budget preset.
+    #[serde(default)]
+    pub preset: Preset,
+    /// PPO iterations.
+    pub iterations: Option<usize>,
+    /// Transitions per task per iteration.
+    pub steps_per_task: Option<usize>,
+    /// Parallel environments per task.
+    pub envs_per_task: Option<usize>,
+    /// Shards per task.
+    pub shards_per_task: Option<usize>,
+    /// Seed.
+    pub seed: Option<u64>,
+    /// Encoder layers.
+    pub layers: Option<usize>,
+    /// Embedding width.
+    pub d_model: Option<usize>,
+    /// Feed-forward width.
+    pub d_ff: Option<usize>,
+    /// Network variant.
+    pub variant: Option<Variant>,
+    /// Iterations between evaluations.
+    pub eval_interval: Option<usize>,
+    /// Iterations between checkpoints.
+    pub checkpoint_interval: Option<usize>,
+    /// PPO epochs per iteration.
+    pub epochs: Option<usize>,
+    /// Minibatches per epoch.
+    pub minibatches: Option<usize>,
+    /// Learning rate.
+    pub lr: Option<f64>,
+    /// Learning-rate decay horizon.
+    pub lr_horizon: Option<usize>,
+    /// PPO ratio of design steps.
+    pub design_ratio: Option<ActionRatio>,
+    /// PPO ratio of control steps.
+    pub control_ratio: Option<ActionRatio>,
+    /// Control only: a fixed body (rows of material codes, top first).
+    pub fixed_robot: Option<Vec<Vec<i64>>>,
+}
+
+impl RunSpec {
+    /// The configuration: `base` (a config file) or the preset on the
+    /// spec's tasks, then every override that is set.
+    pub fn to_config(&self, base: Option<TrainConfig>) -> TrainConfig {
+        let mut c = match base {
+            Some(mut c) => {
+                if !self.tasks.is_empty() {
+                    c.tasks = self.tasks.clone();
+                }
+                c
+            }
+            None => self.preset.config(self.tasks.clone()),
+        };
+        macro_rules! set {
+            ($field:expr, $opt:expr) => {
+                if let Some(v) = $opt {
+                    $field = v;
+                }
+            };
+        }
+        set!(c.iterations, self.iterations);
+        set!(c.steps_per_task, self.steps_per_task);
+        set!(c.envs_per_task, self.envs_per_task);
+        set!(c.shards_per_task, self.shards_per_task);
+        set!(c.seed, self.seed);
+        set!(c.policy.layers, self.layers);
+        set!(c.policy.d_model, self.d_model);
+        set!(c.policy.d_ff, self.d_ff);
+        set!(c.policy.variant, self.variant);
+        set!(c.eval_interval, self.eval_interval);
+        set!(c.checkpoint_interval, self.checkpoint_interval);
+        set!(c.ppo.epochs, self.epochs);
+        set!(c.ppo.minibatches, self.minibatches);
+        set!(c.ppo.lr, self.lr);
+        set!(c.lr_horizon, self.lr_horizon.map(Some));
+        set!(c.ppo.design_ratio, self.design_ratio);
+        set!(c.ppo.control_ratio, self.control_ratio);
+        if let Some(rows) = &self.fixed_robot {
+            c.height = rows.len();
+            c.width = rows.first().map_or(0, Vec::len);
+            c.fixed_robot = Some(rows.clone());
+        }
+        c
+    }
+}

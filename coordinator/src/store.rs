@@ -1,0 +1,238 @@
+//! The coordinator's durable job store: one redb file (decisions D22).
+//! Every change to a job is one committed write transaction, so a restart
+//! (or a crash) loses no job and no state change that was acknowledged.
+
+use crate::spec::RunSpec;
+use redb::{Database, ReadableTable, TableDefinition};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");
+const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+
+/// Errors of the job store.
+#[derive(Debug, thiserror::Error)]
+#[error("job store {path}: {message}")]
+pub struct StoreError {
+    /// The store file.
+    pub path: PathBuf,
+    /// What failed.
+    pub message: String,
+}
+
+/// What a job does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JobKind {
+    /// Training on the job's tasks.
+    Pretrain,
+    /// A new run from a finished job's weights.
+    Finetune,
+    /// Evaluation of a finished job's policy.
+    Evaluate,
+}
+
+/// Where a job is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JobState {
+    /// Waiting for a learner.
+    Queued,
+    /// On a learner.
+    Running,
+    /// Finished; artifacts can be fetched.
+    Succeeded,
+    /// Failed; see the error.
+    Failed,
+    /// Cancelled by a client.
+    Cancelled,
+}
+
+impl JobState {
+    /// No further changes.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
+    }
+}
+
+/// A job as stored.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    /// Id (`job-000001`, ...).
+    pub job_id: String,
+    /// Kind.
+    pub kind: JobKind,
+    /// The run as submitted.
+    pub spec: RunSpec,
+    /// Source job of a fine-tune or evaluate job.
+    pub from_job: Option<String>,
+    /// The resolved training config (JSON), fixed at submission.
+    pub train_config: String,
+    /// State.
+    pub state: JobState,
+    /// Iterations completed.
+    pub iteration: usize,
+    /// Iterations planned.
+    pub iterations: usize,
+    /// Why it failed.
+    pub error: String,
+    /// Last mean evaluation return.
+    pub last_eval: Option<f64>,
+    /// The learner running it.
+    pub learner: Option<String>,
+    /// Artifacts uploaded.
+    pub artifacts: Vec<String>,
+    /// Who submitted it (a token's name; empty without tokens).
+    #[serde(default)]
+    pub owner: String,
+    /// Milliseconds since the epoch.
+    pub created_ms: i64,
+    /// Milliseconds since the epoch.
+    pub updated_ms: i64,
+}
+
+/// The store.
+#[derive(Debug)]
+pub struct JobStore {
+    db: Database,
+    path: PathBuf,
+}
+
+impl JobStore {
+    /// Opens (or creates) the store file.
+    pub fn open(path: &Path) -> Result<JobStore, StoreError> {
+        let err = |m: String| StoreError {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+        }
+        let db = Database::create(path).map_err(|e| err(e.to_string()))?;
+        let store = JobStore {
+            db,
+            path: path.to_path_buf(),
+        };
+        store.write(|tx| {
+            tx.open_table(JOBS)?;
+            tx.open_table(META)?;
+            Ok(())
+        })?;
+        Ok(store)
+    }
+
+    fn err(&self, e: impl std::fmt::Display) -> StoreError {
+        StoreError {
+            path: self.path.clone(),
+            message: e.to_string(),
+        }
+    }
+
+    fn write<T>(
+        &self,
+        f: impl FnOnce(&redb::WriteTransaction) -> Result<T, redb::Error>,
+    ) -> Result<T, StoreError> {
+        let tx = self.db.begin_write().map_err(|e| self.err(e))?;
+        let out = f(&tx).map_err(|e| self.err(e))?;
+        tx.commit().map_err(|e| self.err(e))?;
+        Ok(out)
+    }
+
+    /// The next job id (`job-000001`, counting up, never reused).
+    pub fn next_id(&self) -> Result<String, StoreError> {
+        let n = self.write(|tx| {
+            let mut t = tx.open_table(META)?;
+            let n = t.get("next_job")?.map_or(1, |v| v.value());
+            t.insert("next_job", n + 1)?;
+            Ok(n)
+        })?;
+        Ok(format!("job-{n:06}"))
+    }
+
+    /// Writes a job (insert or replace).
+    pub fn put(&self, job: &JobRecord) -> Result<(), StoreError> {
+        let bytes = serde_json::to_vec(job).map_err(|e| self.err(e))?;
+        self.write(|tx| {
+            tx.open_table(JOBS)?
+                .insert(job.job_id.as_str(), bytes.as_slice())?;
+            Ok(())
+        })
+    }
+
+    /// A job by id.
+    pub fn get(&self, job_id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let tx = self.db.begin_read().map_err(|e| self.err(e))?;
+        let t = tx.open_table(JOBS).map_err(|e| self.err(e))?;
+        match t.get(job_id).map_err(|e| self.err(e))? {
+            None => Ok(None),
+            Some(v) => serde_json::from_slice(v.value())
+                .map(Some)
+                .map_err(|e| self.err(format!("job {job_id}: {e}"))),
+        }
+    }
+
+    /// Every job, by id.
+    pub fn list(&self) -> Result<Vec<JobRecord>, StoreError> {
+        let tx = self.db.begin_read().map_err(|e| self.err(e))?;
+        let t = tx.open_table(JOBS).map_err(|e| self.err(e))?;
+        let mut out = Vec::new();
+        for row in t.iter().map_err(|e| self.err(e))? {
+            let (k, v) = row.map_err(|e| self.err(e))?;
+            out.push(
+                serde_json::from_slice(v.value())
+                    .map_err(|e| self.err(format!("job {}: {e}", k.value())))?,
+            );
+        }
+        Ok(out)
+    }
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jobs_survive_reopening_and_ids_count_up() {
+        let dir = std::env::temp_dir().join(format!("preco-store-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        let path = dir.join("jobs.redb");
+        let store = JobStore::open(&path).unwrap();
+        let id = store.next_id().unwrap();
+        assert_eq!(id, "job-000001");
+        let job = JobRecord {
+            job_id: id.clone(),
+            kind: JobKind::Pretrain,
+            spec: RunSpec::default(),
+            from_job: None,
+            train_config: "{}".into(),
+            state: JobState::Queued,
+            iteration: 0,
+            iterations: 3,
+            error: String::new(),
+            last_eval: None,
+            learner: None,
+            artifacts: vec![],
+            owner: String::new(),
+            created_ms: now_ms(),
+            updated_ms: now_ms(),
+        };
+        store.put(&job).unwrap();
+        drop(store);
+        let store = JobStore::open(&path).unwrap();
+        assert_eq!(store.get(&id).unwrap(), Some(job));
+        assert_eq!(store.next_id().unwrap(), "job-000002");
+        assert_eq!(store.list().unwrap().len(), 1);
+        assert!(store.get("nope").unwrap().is_none());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

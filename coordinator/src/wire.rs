@@ -1,0 +1,193 @@
+//! Job API messages to and from the coordinator's domain types (the job
+//! spec becomes the same [`RunSpec`] `preco train` flags become).
+
+use crate::core::Submission;
+use crate::spec::{Preset, RunSpec};
+use crate::store::{JobKind, JobRecord, JobState};
+use preco_learner::ActionRatio;
+use preco_policy::Variant;
+use preco_proto::v1;
+use preco_proto::WireError;
+
+fn opt(v: Option<u32>) -> Option<usize> {
+    v.map(|x| x as usize)
+}
+
+fn ratio(field: &str, s: &str) -> Result<Option<ActionRatio>, WireError> {
+    match s {
+        "" => Ok(None),
+        "joint" => Ok(Some(ActionRatio::Joint)),
+        "per-cell" => Ok(Some(ActionRatio::PerCell)),
+        other => Err(WireError::new(
+            field,
+            format!("{other:?} is not a ratio (joint, per-cell)"),
+        )),
+    }
+}
+
+fn ratio_name(r: Option<ActionRatio>) -> String {
+    match r {
+        None => String::new(),
+        Some(ActionRatio::Joint) => "joint".into(),
+        Some(ActionRatio::PerCell) => "per-cell".into(),
+    }
+}
+
+/// A submitted spec, validated into a [`Submission`].
+pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, WireError> {
+    let s = spec.ok_or_else(|| WireError::new("spec", "missing"))?;
+    let kind = match v1::JobKind::try_from(s.kind) {
+        Ok(v1::JobKind::Pretrain) => JobKind::Pretrain,
+        Ok(v1::JobKind::Finetune) => JobKind::Finetune,
+        Ok(v1::JobKind::Evaluate) => JobKind::Evaluate,
+        _ => return Err(WireError::new(
+            "spec.kind",
+            format!(
+                "{} is not a job kind (JOB_KIND_PRETRAIN, JOB_KIND_FINETUNE, JOB_KIND_EVALUATE)",
+                s.kind
+            ),
+        )),
+    };
+    for (i, t) in s.tasks.iter().enumerate() {
+        preco_proto::conversions::task(&format!("spec.tasks[{i}]"), t)?;
+    }
+    let preset = match s.preset.as_str() {
+        "" => Preset::Small,
+        name => Preset::from_name(name).ok_or_else(|| {
+            WireError::new(
+                "spec.preset",
+                format!("{name:?} is not a preset (small, paper)"),
+            )
+        })?,
+    };
+    let variant = match s.variant.as_str() {
+        "" => None,
+        "shared" => Some(Variant::Shared),
+        "separate" => Some(Variant::Separate),
+        other => {
+            return Err(WireError::new(
+                "spec.variant",
+                format!("{other:?} is not a variant (shared, separate)"),
+            ))
+        }
+    };
+    if let Some(lr) = s.lr {
+        if !(lr.is_finite() && lr > 0.0) {
+            return Err(WireError::new(
+                "spec.lr",
+                format!("{lr} is not a positive number"),
+            ));
+        }
+    }
+    for (field, v) in [
+        ("spec.steps_per_task", s.steps_per_task),
+        ("spec.envs_per_task", s.envs_per_task),
+        ("spec.shards_per_task", s.shards_per_task),
+        ("spec.layers", s.layers),
+        ("spec.d_model", s.d_model),
+        ("spec.d_ff", s.d_ff),
+        ("spec.epochs", s.epochs),
+        ("spec.minibatches", s.minibatches),
+    ] {
+        if v == Some(0) {
+            return Err(WireError::new(field, "0"));
+        }
+    }
+    let from_job = (!s.from_job.is_empty()).then(|| s.from_job.clone());
+    Ok(Submission {
+        kind,
+        from_job,
+        spec: RunSpec {
+            tasks: s.tasks,
+            preset,
+            iterations: opt(s.iterations),
+            steps_per_task: opt(s.steps_per_task),
+            envs_per_task: opt(s.envs_per_task),
+            shards_per_task: opt(s.shards_per_task),
+            seed: s.seed,
+            layers: opt(s.layers),
+            d_model: opt(s.d_model),
+            d_ff: opt(s.d_ff),
+            variant,
+            eval_interval: opt(s.eval_interval),
+            checkpoint_interval: opt(s.checkpoint_interval),
+            epochs: opt(s.epochs),
+            minibatches: opt(s.minibatches),
+            lr: s.lr,
+            lr_horizon: opt(s.lr_horizon),
+            design_ratio: ratio("spec.design_ratio", &s.design_ratio)?,
+            control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
+            fixed_robot: None,
+        },
+    })
+}
+
+/// A spec as sent (the inverse of [`submission_from_wire`]).
+pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1::JobSpec {
+    let u = |v: Option<usize>| v.map(|x| x as u32);
+    v1::JobSpec {
+        kind: match kind {
+            JobKind::Pretrain => v1::JobKind::Pretrain,
+            JobKind::Finetune => v1::JobKind::Finetune,
+            JobKind::Evaluate => v1::JobKind::Evaluate,
+        } as i32,
+        tasks: spec.tasks.clone(),
+        iterations: u(spec.iterations),
+        seed: spec.seed,
+        steps_per_task: u(spec.steps_per_task),
+        envs_per_task: u(spec.envs_per_task),
+        layers: u(spec.layers),
+        d_model: u(spec.d_model),
+        d_ff: u(spec.d_ff),
+        from_job: from_job.unwrap_or_default().to_string(),
+        shards_per_task: u(spec.shards_per_task),
+        preset: match spec.preset {
+            Preset::Small => "small",
+            Preset::Paper => "paper",
+        }
+        .into(),
+        eval_interval: u(spec.eval_interval),
+        checkpoint_interval: u(spec.checkpoint_interval),
+        epochs: u(spec.epochs),
+        minibatches: u(spec.minibatches),
+        lr: spec.lr,
+        lr_horizon: u(spec.lr_horizon),
+        design_ratio: ratio_name(spec.design_ratio),
+        control_ratio: ratio_name(spec.control_ratio),
+        variant: match spec.variant {
+            None => String::new(),
+            Some(Variant::Shared) => "shared".into(),
+            Some(Variant::Separate) => "separate".into(),
+        },
+    }
+}
+
+/// A job as sent.
+pub fn job_to_wire(j: &JobRecord) -> v1::Job {
+    v1::Job {
+        job_id: j.job_id.clone(),
+        state: match j.state {
+            JobState::Queued => v1::JobState::Queued,
+            JobState::Running => v1::JobState::Running,
+            JobState::Succeeded => v1::JobState::Succeeded,
+            JobState::Failed => v1::JobState::Failed,
+            JobState::Cancelled => v1::JobState::Cancelled,
+        } as i32,
+        iteration: j.iteration as u32,
+        error: j.error.clone(),
+        spec: Some(spec_to_wire(j.kind, &j.spec, j.from_job.as_deref())),
+        iterations: j.iterations as u32,
+        last_eval: j.last_eval.unwrap_or(f64::NAN),
+        created_ms: j.created_ms,
+        updated_ms: j.updated_ms,
+        artifacts: j.artifacts.clone(),
+    }
+}
+
+/// Whether a wire job state is terminal.
+pub fn is_terminal(state: i32) -> bool {
+    matches!(
+        v1::JobState::try_from(state),
+        Ok(v1::JobState::Succeeded | v1::JobState::Failed | v1::JobState::Cancelled)
+    )
+}
