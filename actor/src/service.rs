@@ -128,7 +128,8 @@ pub async fn run_actor(
 ) -> Result<(), ActorError> {
     let channel = channel(&options.coordinator, options.tls.as_ref())?;
     let mut cluster = ClusterClient::new(channel);
-    let mut slots: BTreeMap<SlotId, tokio::task::JoinHandle<()>> = BTreeMap::new();
+    let mut slots: BTreeMap<SlotId, (SlotAssignment, tokio::task::JoinHandle<()>)> =
+        BTreeMap::new();
     let mut backoff = Backoff::default();
     tokio::pin!(shutdown);
     tracing::info!(actor = %options.actor_id, coordinator = %options.coordinator, "actor started");
@@ -153,8 +154,10 @@ pub async fn run_actor(
                         Err(e) => tracing::warn!(error = %e, "ignoring an invalid assignment"),
                     }
                 }
-                slots.retain(|slot, handle| {
-                    let keep = wanted.contains_key(slot) && !handle.is_finished();
+                // A slot whose assignment changed (a learner that came back
+                // at another address) restarts with the new one.
+                slots.retain(|slot, (held, handle)| {
+                    let keep = wanted.get(slot) == Some(held) && !handle.is_finished();
                     if !keep {
                         handle.abort();
                         tracing::info!(job = %slot.job_id, task = slot.task_index, shard = slot.shard, "slot released");
@@ -162,10 +165,10 @@ pub async fn run_actor(
                     keep
                 });
                 for (slot, a) in wanted {
-                    if !slots.contains_key(&slot) {
-                        tracing::info!(job = %slot.job_id, task = a.task.name(), shard = slot.shard, learner = %a.learner_address, "slot assigned");
+                    if let std::collections::btree_map::Entry::Vacant(e) = slots.entry(slot) {
+                        tracing::info!(job = %a.slot.job_id, task = a.task.name(), shard = a.slot.shard, learner = %a.learner_address, "slot assigned");
                         let tls = options.tls.clone();
-                        slots.insert(slot, tokio::spawn(run_slot(a, tls)));
+                        e.insert((a.clone(), tokio::spawn(run_slot(a, tls))));
                     }
                 }
                 lease / 3
@@ -181,7 +184,7 @@ pub async fn run_actor(
             _ = tokio::time::sleep(wait) => {}
         }
     }
-    for (_, h) in slots {
+    for (_, (_, h)) in slots {
         h.abort();
     }
     tracing::info!(actor = %options.actor_id, "actor stopped");

@@ -126,6 +126,7 @@ pub struct CoordinatorCore {
     registry: Mutex<Registry>,
     events: Mutex<HashMap<String, broadcast::Sender<v1::JobEvent>>>,
     options: CoordinatorOptions,
+    started: Instant,
 }
 
 /// The artifact names a job may have.
@@ -148,6 +149,7 @@ impl CoordinatorCore {
             registry: Mutex::new(Registry::default()),
             events: Mutex::new(HashMap::new()),
             options,
+            started: Instant::now(),
         })
     }
 
@@ -375,8 +377,8 @@ impl CoordinatorCore {
             .collect();
         let learners: HashMap<String, String> = r
             .learners
-            .iter()
-            .filter_map(|(_, m)| m.job.clone().map(|j| (j, m.address.clone())))
+            .values()
+            .filter_map(|m| m.job.clone().map(|j| (j, m.address.clone())))
             .collect();
         drop(r);
         let mut out = Vec::new();
@@ -456,10 +458,9 @@ impl CoordinatorCore {
                 job.iteration = iteration;
             }
             self.save(&mut job)?;
-            self.registry()
-                .learners
-                .get_mut(learner_id)
-                .map(|m| m.job = Some(job_id.to_string()));
+            if let Some(m) = self.registry().learners.get_mut(learner_id) {
+                m.job = Some(job_id.to_string());
+            }
         }
         self.schedule();
         let current = self
@@ -622,8 +623,10 @@ impl CoordinatorCore {
                 r.learners.remove(&id);
                 tracing::warn!(learner = %id, "learner lease expired");
             }
-            // Running jobs whose learner is gone go back to the queue.
-            for j in &jobs {
+            // Running jobs whose learner is gone go back to the queue; for
+            // two leases after a (re)start, their learners may still report.
+            let settled = now.duration_since(self.started) > 2 * lease;
+            for j in jobs.iter().filter(|_| settled) {
                 if j.state == JobState::Running {
                     let alive = j
                         .learner

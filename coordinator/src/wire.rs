@@ -40,13 +40,15 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
         Ok(v1::JobKind::Pretrain) => JobKind::Pretrain,
         Ok(v1::JobKind::Finetune) => JobKind::Finetune,
         Ok(v1::JobKind::Evaluate) => JobKind::Evaluate,
-        _ => return Err(WireError::new(
-            "spec.kind",
-            format!(
+        _ => {
+            return Err(WireError::new(
+                "spec.kind",
+                format!(
                 "{} is not a job kind (JOB_KIND_PRETRAIN, JOB_KIND_FINETUNE, JOB_KIND_EVALUATE)",
                 s.kind
             ),
-        )),
+            ))
+        }
     };
     for (i, t) in s.tasks.iter().enumerate() {
         preco_proto::conversions::task(&format!("spec.tasks[{i}]"), t)?;

@@ -231,18 +231,32 @@ impl LearnerRpc for LearnerService {
             .batch
             .ok_or_else(|| rejected("malformed", WireError::new("batch", "missing").into()))?;
         // A batch of an older version is a late duplicate: count and drop it
-        // before validating it against the current version.
-        if let Some((open, _)) = inbox.open_version() {
-            if header.version < open {
+        // unread. One for a version not being collected is refused.
+        let open = inbox.open_version().map(|(v, _)| v);
+        match open {
+            Some(v) if header.version < v => {
                 inbox.note_duplicate();
                 metrics::counter!("preco_learner_duplicates_total").increment(1);
                 return Ok(Response::new(v1::PushBatchResponse {
                     accepted: false,
                     reason: format!(
-                        "version {} is older than the open {open}: dropped",
+                        "version {} is older than the open {v}: dropped",
                         header.version
                     ),
                 }));
+            }
+            Some(v) if header.version == v => {}
+            _ => {
+                return Err(rejected(
+                    "stale_version",
+                    Status::failed_precondition(format!(
+                        "header.version: {} is not being collected ({})",
+                        header.version,
+                        open.map_or("collection is closed".to_string(), |v| format!(
+                            "version {v} is"
+                        ))
+                    )),
+                ))
             }
         }
         let batch = trajectory_from_wire(wire, &shape).map_err(|e| {

@@ -87,6 +87,23 @@ impl TensorFile {
                     .map_err(|e| format!("tensor `{k}`: {e}"))
             })
             .collect::<Result<Vec<_>, String>>()?;
+        if views.is_empty() {
+            // The library writes a broken header for a file without
+            // tensors; such a file is only its header.
+            let mut header = serde_json::Map::new();
+            if !self.metadata.is_empty() {
+                let meta = self
+                    .metadata
+                    .iter()
+                    .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
+                    .collect();
+                header.insert("__metadata__".into(), serde_json::Value::Object(meta));
+            }
+            let text = serde_json::Value::Object(header).to_string();
+            let mut bytes = (text.len() as u64).to_le_bytes().to_vec();
+            bytes.extend_from_slice(text.as_bytes());
+            return canonical_header(bytes);
+        }
         let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| e.to_string())?;
         canonical_header(bytes)
@@ -306,6 +323,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_without_tensors_round_trips() {
+        let mut f = TensorFile::default();
+        for meta in [false, true] {
+            if meta {
+                f.metadata.insert("k".into(), "v".into());
+            }
+            let bytes = f.to_bytes().unwrap();
+            let back = TensorFile::from_bytes(&bytes, Path::new("empty")).unwrap();
+            assert_eq!(back, f);
+        }
+    }
 
     #[test]
     fn round_trips_and_names_bad_shapes() {

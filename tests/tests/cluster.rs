@@ -1,0 +1,222 @@
+//! The service end to end: real coordinator, learner and actor processes on
+//! loopback. A job's weights are the same bytes as `preco train` with the
+//! same settings — undisturbed, through a killed actor, a killed learner and
+//! a killed coordinator.
+
+use preco_system_tests::{
+    embedded, metrics_without_timings, read, start_coordinator, wait_for, Cluster,
+};
+use std::time::Duration;
+
+/// A small 2-task job, as `preco train` / `preco submit` flags.
+fn job_flags(iterations: &str, steps: &str) -> Vec<String> {
+    [
+        "--tasks",
+        "Walker-v0,UpStepper-v0",
+        "--iterations",
+        iterations,
+        "--steps-per-task",
+        steps,
+        "--envs-per-task",
+        "4",
+        "--layers",
+        "1",
+        "--d-model",
+        "32",
+        "--d-ff",
+        "64",
+        "--eval-interval",
+        "2",
+        "--checkpoint-interval",
+        "1",
+        "--seed",
+        "3",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
+fn submit(c: &Cluster, kind: &str, flags: &[String]) -> String {
+    let mut args: Vec<&str> = vec!["submit", kind];
+    args.extend(flags.iter().map(String::as_str));
+    let (code, out, err) = c.client(&args);
+    assert_eq!(code, 0, "submit failed: {err}");
+    out.trim().to_string()
+}
+
+fn watch(c: &Cluster, job: &str) {
+    let (code, _, err) = c.client(&["jobs", "watch", job]);
+    assert_eq!(code, 0, "job {job} did not succeed: {err}");
+}
+
+fn iteration(c: &Cluster, job: &str) -> u64 {
+    c.job(job)["iteration"].as_u64().unwrap_or(0)
+}
+
+fn assert_same_run(embedded_dir: &std::path::Path, fetched: &std::path::Path) {
+    assert!(
+        read(&embedded_dir.join("policy.safetensors")) == read(&fetched.join("policy.safetensors")),
+        "policy.safetensors differs from preco train's"
+    );
+    assert_eq!(
+        metrics_without_timings(&embedded_dir.join("metrics.csv")),
+        metrics_without_timings(&fetched.join("metrics.csv")),
+        "metrics differ from preco train's"
+    );
+}
+
+#[test]
+fn a_cluster_job_gives_the_same_bytes_and_metrics_as_preco_train() {
+    let c = Cluster::start("same-bytes", 2);
+    let flags = job_flags("3", "128");
+    let job = submit(&c, "pretrain", &flags);
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    let shown = c.job(&job);
+    assert_eq!(shown["state"], "succeeded");
+    assert_eq!(shown["iteration"], 3);
+}
+
+#[test]
+fn an_actor_killed_mid_job_loses_nothing() {
+    let mut c = Cluster::start("actor-kill", 2);
+    let flags = job_flags("10", "256");
+    let job = submit(&c, "pretrain", &flags);
+    wait_for("iteration 2", Duration::from_secs(120), || {
+        iteration(&c, &job) >= 2
+    });
+    c.actors[0].kill();
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    let log = std::fs::read_to_string(&c.coordinator.log).unwrap_or_default();
+    assert!(
+        log.contains("actor lease expired"),
+        "the coordinator never saw the actor go"
+    );
+}
+
+#[test]
+fn a_learner_killed_and_restarted_resumes_to_the_same_bytes() {
+    let mut c = Cluster::start("learner-kill", 2);
+    let flags = job_flags("10", "256");
+    let job = submit(&c, "pretrain", &flags);
+    wait_for("iteration 3", Duration::from_secs(120), || {
+        iteration(&c, &job) >= 3
+    });
+    if let Some(l) = c.learner.as_mut() {
+        l.kill();
+    }
+    c.start_learner();
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    let learner_log = c
+        .learner
+        .as_ref()
+        .map(|l| l.log.clone())
+        .unwrap_or_default();
+    let log = std::fs::read_to_string(learner_log).unwrap_or_default();
+    assert!(
+        log.contains("resuming from the checkpoint"),
+        "the learner did not resume"
+    );
+}
+
+#[test]
+fn a_coordinator_killed_and_restarted_keeps_the_job_and_completes_it() {
+    let mut c = Cluster::start("coordinator-kill", 2);
+    let flags = job_flags("8", "256");
+    let job = submit(&c, "pretrain", &flags);
+    wait_for("iteration 2", Duration::from_secs(120), || {
+        iteration(&c, &job) >= 2
+    });
+    let addr = c.addr();
+    c.coordinator.kill();
+    std::thread::sleep(Duration::from_millis(1500));
+    c.coordinator = start_coordinator(&c.dir, &addr, c.lease_ms);
+    assert_eq!(c.addr(), addr);
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+}
+
+#[test]
+fn finetune_and_evaluate_jobs_run_from_a_finished_job() {
+    let c = Cluster::start("finetune", 2);
+    let pretrain = submit(&c, "pretrain", &job_flags("2", "128"));
+    watch(&c, &pretrain);
+    // Fine-tune on a task the pre-training never saw.
+    let mut ft = job_flags("2", "128");
+    ft[1] = "BridgeWalker-v0".into();
+    ft.extend(["--from-job".to_string(), pretrain.clone()]);
+    let finetune = submit(&c, "finetune", &ft);
+    watch(&c, &finetune);
+    let fetched = c.fetch(&finetune);
+    for f in [
+        "policy.safetensors",
+        "policy.json",
+        "metrics.csv",
+        "checkpoint.safetensors",
+        "best_design.json",
+    ] {
+        assert!(fetched.join(f).exists(), "fine-tune job has no {f}");
+    }
+    let rows = std::fs::read_to_string(fetched.join("metrics.csv")).unwrap_or_default();
+    assert_eq!(rows.lines().count(), 3, "two iterations of metrics");
+    assert!(rows.contains("eval/BridgeWalker-v0"));
+    // Evaluate the pre-trained policy on a trained and an unseen task.
+    let evaluate = submit(
+        &c,
+        "evaluate",
+        &["--tasks", "Walker-v0,Hurdler-v0", "--from-job", &pretrain]
+            .iter()
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>(),
+    );
+    watch(&c, &evaluate);
+    let fetched = c.fetch(&evaluate);
+    let eval: serde_json::Value =
+        serde_json::from_slice(&read(&fetched.join("evaluation.json"))).expect("evaluation JSON");
+    let results = eval["results"].as_array().cloned().unwrap_or_default();
+    assert_eq!(results.len(), 2);
+    assert_eq!(results[1]["task"], "Hurdler-v0");
+    assert!(results.iter().all(|r| r["return"].is_number()));
+    // A fine-tune from a job that does not exist is refused, naming the field.
+    let (code, _, err) = c.client(&[
+        "submit",
+        "finetune",
+        "--tasks",
+        "Walker-v0",
+        "--from-job",
+        "job-999999",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("from_job"), "{err}");
+}
+
+#[test]
+fn a_job_with_split_tasks_gives_the_same_bytes_as_preco_train_with_the_same_shards() {
+    let c = Cluster::start("shards", 3);
+    let mut flags = job_flags("3", "128");
+    flags.extend(["--shards-per-task".to_string(), "2".to_string()]);
+    let job = submit(&c, "pretrain", &flags);
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    // Splitting changes the random streams, so it is a different run.
+    let unsplit = embedded(&c.dir, "unsplit", &args[..args.len() - 2]);
+    assert!(read(&unsplit.join("policy.safetensors")) != read(&fetched.join("policy.safetensors")));
+}
