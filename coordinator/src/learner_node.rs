@@ -342,6 +342,7 @@ async fn start_job(
                 });
                 let report = |r: &IterationReport| {
                     iteration.store(r.iteration + 1, Ordering::SeqCst);
+                    record_metrics(r);
                     let _ = progress.try_send(progress_report(&job_id, &learner_id, r));
                 };
                 match kind {
@@ -366,6 +367,23 @@ async fn start_job(
         shutdown: shutdown.clone(),
         thread: Some(thread),
     })
+}
+
+/// The learner's Prometheus gauges of an iteration.
+fn record_metrics(r: &IterationReport) {
+    let u = &r.update;
+    // Transitions the update consumed per second (each seen `epochs` times).
+    let samples = u.samples as f64;
+    metrics::gauge!("preco_learner_iteration").set(r.iteration as f64);
+    metrics::gauge!("preco_learner_iteration_seconds").set(r.rollout_seconds + r.update_seconds);
+    metrics::gauge!("preco_learner_rollout_wait_seconds").set(r.rollout_seconds);
+    metrics::gauge!("preco_learner_update_seconds").set(r.update_seconds);
+    metrics::gauge!("preco_learner_samples_per_second").set(samples / r.update_seconds.max(1e-9));
+    metrics::gauge!("preco_env_steps_per_second")
+        .set(r.iteration_steps as f64 / r.rollout_seconds.max(1e-9));
+    // Synchronous mode: every batch was collected with the current weights.
+    metrics::gauge!("preco_policy_lag").set(0.0);
+    metrics::counter!("preco_learner_iterations_total").increment(1);
 }
 
 fn progress_report(job_id: &str, learner_id: &str, r: &IterationReport) -> v1::ProgressReport {

@@ -76,7 +76,9 @@ impl Coordinator for CoordinatorService {
         &self,
         request: Request<v1::GetJobRequest>,
     ) -> Result<Response<v1::Job>, Status> {
-        let job = self.core.job(&request.into_inner().job_id)?;
+        let job_id = request.into_inner().job_id;
+        tracing::Span::current().record("job", job_id.as_str());
+        let job = self.core.job(&job_id)?;
         Ok(Response::new(job_to_wire(&job)))
     }
 
@@ -232,6 +234,10 @@ impl Cluster for CoordinatorService {
         request: Request<v1::ProgressReport>,
     ) -> Result<Response<v1::ProgressAck>, Status> {
         let r = request.into_inner();
+        tracing::Span::current().record("job", r.job_id.as_str());
+        if let Some(m) = &r.metrics {
+            tracing::Span::current().record("iteration", m.iteration);
+        }
         self.core.progress(&r.job_id, r.metrics, r.evaluation)?;
         Ok(Response::new(v1::ProgressAck {}))
     }

@@ -60,12 +60,14 @@ fn two_halves_equal_one_whole_run() {
     );
     // The final weights files are the same bytes, and the checkpoints hold
     // the same arrays (optimiser, statistics, episode logs) and metadata,
-    // wall-clock time aside.
+    // wall-clock time aside, and the best evaluation: the first half ran the
+    // evaluation every run makes at its planned end, the whole run did not.
     let bytes = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).unwrap();
     assert!(bytes(&whole_dir, "policy.safetensors") == bytes(&half_dir, "policy.safetensors"));
     let load = |d: &std::path::Path| {
         let mut f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
         f.arrays.remove("train/wall_seconds");
+        f.arrays.remove("train/best_eval");
         f
     };
     let (ca, cb) = (load(&whole_dir), load(&half_dir));

@@ -99,6 +99,7 @@ impl LearnerService {
 
     fn slot(&self, slot: Option<v1::Slot>) -> Result<(Arc<Inbox>, usize), Status> {
         let slot = SlotId::try_from(slot).map_err(|e| rejected("malformed", e.into()))?;
+        tracing::Span::current().record("job", slot.job_id.as_str());
         let inbox = self
             .inbox(&slot.job_id)
             .map_err(|s| rejected("unknown_job", s))?;
@@ -123,6 +124,9 @@ impl LearnerRpc for LearnerService {
     ) -> Result<Response<v1::NextWorkResponse>, Status> {
         let r = request.into_inner();
         let (inbox, index) = self.slot(r.slot)?;
+        if let Some((_, iteration)) = inbox.open_version() {
+            tracing::Span::current().record("iteration", iteration);
+        }
         let mut work = inbox.work(index, r.collected);
         if work == Work::Wait {
             inbox.changed(LONG_POLL).await;

@@ -17,7 +17,7 @@ pub struct EpisodeStats {
 
 /// Where the rollout side stood after collecting a batch: cumulative
 /// counters and the recent training score of the task shard that produced it.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct ActorReport {
     /// Environment steps so far (design steps included).
     pub steps: u64,
@@ -25,6 +25,16 @@ pub struct ActorReport {
     pub episodes: u64,
     /// Mean raw return of the last finished episodes (NaN before any).
     pub recent_score: f64,
+}
+
+/// Equal when every field has the same bits (a NaN score before the first
+/// episode equals itself: reports compare as the bytes they are).
+impl PartialEq for ActorReport {
+    fn eq(&self, other: &ActorReport) -> bool {
+        self.steps == other.steps
+            && self.episodes == other.episodes
+            && self.recent_score.to_bits() == other.recent_score.to_bits()
+    }
 }
 
 /// `horizon` steps of `n_envs` environments, time-major: row `t·n_envs + e`.

@@ -73,6 +73,29 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The same small job embedded and as a loopback cluster (coordinator,
+    /// learner, N actor processes): seconds per iteration of both, the
+    /// overhead ratio, trajectory MB/s and the weight broadcast time.
+    Cluster {
+        /// Actor processes.
+        #[arg(long, default_value_t = 2)]
+        actors: usize,
+        /// Tasks.
+        #[arg(long, default_value = "Walker-v0,UpStepper-v0")]
+        tasks: String,
+        /// Iterations of each run.
+        #[arg(long, default_value_t = 6)]
+        iterations: usize,
+        /// Transitions per task per iteration.
+        #[arg(long, default_value_t = 1024)]
+        steps_per_task: usize,
+        /// Shards per task.
+        #[arg(long, default_value_t = 1)]
+        shards_per_task: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
@@ -94,6 +117,24 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             json,
         } => {
             crate::bench_train::bench_train(iterations, scale, chunk_rows, case, torch, json)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Cluster {
+            actors,
+            tasks,
+            iterations,
+            steps_per_task,
+            shards_per_task,
+            json,
+        } => {
+            crate::bench_cluster::bench_cluster(crate::bench_cluster::ClusterBench {
+                actors,
+                tasks,
+                iterations: iterations.max(2),
+                steps_per_task,
+                shards_per_task,
+                json,
+            })?;
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -6,6 +6,7 @@
 //! the services join it as their crates land.
 
 mod bench;
+mod bench_cluster;
 mod bench_train;
 mod client_cmd;
 mod env_cmd;

@@ -41,6 +41,16 @@ pub struct CoordinatorArgs {
     metrics: Option<String>,
 }
 
+/// The span of one rpc; handlers record the job and iteration they serve.
+fn rpc_span<B>(request: &tonic::codegen::http::Request<B>) -> tracing::Span {
+    tracing::info_span!(
+        "rpc",
+        path = %request.uri().path(),
+        job = tracing::field::Empty,
+        iteration = tracing::field::Empty,
+    )
+}
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -79,6 +89,7 @@ pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
             standard_services(&["preco.v1.Coordinator", "preco.v1.Cluster"]).await?;
         let (incoming, _) = bind(&a.listen, "coordinator").await?;
         tonic::transport::Server::builder()
+            .trace_fn(rpc_span)
             .add_service(health)
             .add_service(reflection)
             .add_service(CoordinatorServer::new(service.clone()))
@@ -151,6 +162,7 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
         let (incoming, local) = bind(&a.listen, "learner").await?;
         let advertise = endpoint(&a.advertise.unwrap_or_else(|| local.to_string()));
         let server = tonic::transport::Server::builder()
+            .trace_fn(rpc_span)
             .add_service(health)
             .add_service(reflection)
             .add_service(LearnerServer::new(service.clone()));
