@@ -381,8 +381,7 @@ fn record_metrics(r: &IterationReport) {
     metrics::gauge!("preco_learner_samples_per_second").set(samples / r.update_seconds.max(1e-9));
     metrics::gauge!("preco_env_steps_per_second")
         .set(r.iteration_steps as f64 / r.rollout_seconds.max(1e-9));
-    // Synchronous mode: every batch was collected with the current weights.
-    metrics::gauge!("preco_policy_lag").set(0.0);
+    metrics::gauge!("preco_policy_lag").set(r.policy_lag as f64);
     metrics::counter!("preco_learner_iterations_total").increment(1);
 }
 
@@ -429,18 +428,19 @@ fn train_job(
 ) -> Result<(), TrainError> {
     let checkpoint = out.join(CHECKPOINT_FILE);
     let device = Device::Cpu;
-    let (config, learner, states, progress) = if checkpoint.exists() {
+    let (config, learner, states, progress, acting) = if checkpoint.exists() {
         let f = TensorFile::load(&checkpoint)?;
         let config = resume_config(&f, &checkpoint, None)?;
         let learner = Learner::read(&f, &checkpoint, &device)?;
         let (_, configs) = plan(&config)?;
         let states = initial_states(&configs, InitialStates::Checkpoint(&f, &checkpoint))?;
         let progress = RunProgress::read(&f, &checkpoint)?;
+        let acting = crate::sides::read_acting(&f, &checkpoint, &learner.policy)?;
         tracing::info!(
             iteration = progress.iteration,
             "resuming from the checkpoint"
         );
-        (config, learner, states, progress)
+        (config, learner, states, progress, acting)
     } else {
         // A fresh start: nothing of an earlier attempt may stay behind.
         for name in TRAIN_ARTIFACTS {
@@ -455,14 +455,14 @@ fn train_job(
             let (_, configs) = plan(&config)?;
             let states = initial_states(&configs, InitialStates::WithStats(&stats))?;
             let learner = Learner::new(policy, config.ppo.clone());
-            (config, learner, states, RunProgress::start())
+            (config, learner, states, RunProgress::start(), None)
         } else {
             let config = config.resolved()?;
             let policy = Policy::new(config.policy.clone(), config.seed, &device)?;
             let (_, configs) = plan(&config)?;
             let states = initial_states(&configs, InitialStates::Fresh)?;
             let learner = Learner::new(policy, config.ppo.clone());
-            (config, learner, states, RunProgress::start())
+            (config, learner, states, RunProgress::start(), None)
         }
     };
     let text = serde_json::to_vec_pretty(&config).map_err(|e| TrainError::Config(e.to_string()))?;
@@ -476,7 +476,7 @@ fn train_job(
         progress.iteration as u64,
     );
     service.serve(inbox.clone());
-    let rollouts = RemoteRollouts::new(&config, inbox.clone(), stop)?;
+    let rollouts = RemoteRollouts::new(&config, inbox.clone(), stop, acting)?;
     let mut trainer = Trainer::from_sides(
         config,
         out.to_path_buf(),

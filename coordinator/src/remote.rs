@@ -85,6 +85,22 @@ pub struct RemoteRollouts {
     configs: Vec<WorkerConfig>,
     eval_configs: Vec<WorkerConfig>,
     stop: StopCheck,
+    /// The worker states after the last completed collection (what
+    /// evaluation and checkpoints see, whatever actors do meanwhile).
+    frozen: Vec<Arc<Vec<u8>>>,
+    /// Lagged runs (D25): the iterations planned, the iteration already
+    /// opened ahead, and the weights the next iteration collects with.
+    lagged: bool,
+    iterations: usize,
+    opened: Option<usize>,
+    acting: Option<(u64, Vec<u8>)>,
+}
+
+fn weights_bytes(policy: &Policy) -> Result<Vec<u8>, TrainError> {
+    policy
+        .to_tensor_file()?
+        .to_bytes()
+        .map_err(TrainError::Rollouts)
 }
 
 fn parse(bytes: &[u8]) -> Result<TensorFile, TrainError> {
@@ -94,10 +110,13 @@ fn parse(bytes: &[u8]) -> Result<TensorFile, TrainError> {
 impl RemoteRollouts {
     /// The rollout side of `config`'s run over `inbox` (built from
     /// [`plan`]).
+    /// `acting` are the weights a resumed lagged run's next iteration
+    /// collects with (from its checkpoint).
     pub fn new(
         config: &TrainConfig,
         inbox: Arc<Inbox>,
         stop: StopCheck,
+        acting: Option<(u64, Policy)>,
     ) -> Result<RemoteRollouts, TrainError> {
         let (_, configs) = plan(config)?;
         let eval_configs = config
@@ -105,11 +124,20 @@ impl RemoteRollouts {
             .into_iter()
             .map(|t| config.worker_config(t))
             .collect();
+        let acting = match acting {
+            Some((v, p)) => Some((v, weights_bytes(&p)?)),
+            None => None,
+        };
         Ok(RemoteRollouts {
+            frozen: inbox.states(),
             inbox,
             configs,
             eval_configs,
             stop,
+            lagged: config.max_policy_lag > 0,
+            iterations: config.iterations,
+            opened: None,
+            acting,
         })
     }
 
@@ -172,22 +200,38 @@ impl RolloutSide for RemoteRollouts {
         version: u64,
         iteration: usize,
     ) -> Result<Vec<TrajectoryBatch>, TrainError> {
-        let weights = policy
-            .to_tensor_file()?
-            .to_bytes()
-            .map_err(TrainError::Rollouts)?;
-        let merged = self.merged_stats()?;
-        self.inbox.publish(version, iteration, weights, merged);
+        if self.opened != Some(iteration) {
+            let (v, weights) = match (&self.acting, self.lagged) {
+                (Some((v, w)), true) => (*v, w.clone()),
+                _ => (version, weights_bytes(policy)?),
+            };
+            let merged = self.merged_stats()?;
+            self.inbox.publish(v, iteration, weights, merged);
+        }
+        self.opened = None;
         let batches = self
             .inbox
             .wait_batches(&*self.stop)
             .map_err(|e| TrainError::Rollouts(e.to_string()))?;
         self.merge_split_tasks()?;
+        self.frozen = self.inbox.states();
+        if self.lagged {
+            // Actors collect the next iteration with these weights while
+            // the learner updates.
+            let weights = weights_bytes(policy)?;
+            if iteration + 1 < self.iterations {
+                let merged = self.merged_stats()?;
+                self.inbox
+                    .publish(version, iteration + 1, weights.clone(), merged);
+                self.opened = Some(iteration + 1);
+            }
+            self.acting = Some((version, weights));
+        }
         Ok(batches)
     }
 
     fn evaluate(&self, policy: &Policy) -> Result<Vec<EvalResult>, TrainError> {
-        let states = self.inbox.states();
+        let states = &self.frozen;
         self.eval_configs
             .par_iter()
             .map(|ec| {
@@ -207,9 +251,12 @@ impl RolloutSide for RemoteRollouts {
     }
 
     fn snapshot(&self, f: &mut TensorFile) -> Result<(), TrainError> {
-        for state in self.inbox.states() {
-            let s = parse(&state)?;
+        for state in &self.frozen {
+            let s = parse(state)?;
             f.arrays.extend(s.arrays);
+        }
+        if let (true, Some((v, w))) = (self.lagged, &self.acting) {
+            crate::sides::write_acting(f, *v, parse(w)?)?;
         }
         Ok(())
     }

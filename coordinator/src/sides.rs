@@ -81,6 +81,52 @@ impl UpdateSide for Learner {
     }
 }
 
+/// Checkpoint prefix of the weights a lagged run collects its next
+/// iteration with (the rollout side's own namespace).
+const ACTING: &str = "rollouts/acting/";
+
+/// Writes the weights (`version`) that collect the next iteration of a
+/// lagged run into a checkpoint.
+pub fn write_acting(
+    f: &mut TensorFile,
+    version: u64,
+    weights: TensorFile,
+) -> Result<(), TrainError> {
+    for (name, a) in weights.arrays {
+        f.arrays.insert(format!("{ACTING}{name}"), a);
+    }
+    f.metadata
+        .insert(format!("{ACTING}version"), version.to_string());
+    Ok(())
+}
+
+/// The weights a lagged run's next iteration collects with, from a
+/// checkpoint, loaded into a copy of `like`'s network.
+pub fn read_acting(
+    f: &TensorFile,
+    path: &Path,
+    like: &Policy,
+) -> Result<Option<(u64, Policy)>, TrainError> {
+    let Some(version) = f.metadata.get(&format!("{ACTING}version")) else {
+        return Ok(None);
+    };
+    let version: u64 = version.parse().map_err(|_| {
+        TrainError::Policy(preco_policy::PolicyError::File {
+            path: path.to_path_buf(),
+            message: format!("metadata `{ACTING}version` is {version:?}, not a number"),
+        })
+    })?;
+    let mut weights = TensorFile::default();
+    for (name, a) in &f.arrays {
+        if let Some(rest) = name.strip_prefix(ACTING) {
+            weights.arrays.insert(rest.to_string(), a.clone());
+        }
+    }
+    let policy = Policy::new(like.config().clone(), 0, like.device())?;
+    policy.load_tensor_file(&weights, path)?;
+    Ok(Some((version, policy)))
+}
+
 /// Every task shard's worker in this process, collected in parallel.
 #[derive(Debug)]
 pub struct EmbeddedRollouts {
@@ -88,6 +134,10 @@ pub struct EmbeddedRollouts {
     tasks: Vec<Vec<TaskWorker>>,
     seed: u64,
     horizon: usize,
+    /// Lagged runs: collect with the weights of the iteration before.
+    lagged: bool,
+    /// The weights (and version) the next iteration collects with.
+    acting: Option<(u64, Policy)>,
 }
 
 impl EmbeddedRollouts {
@@ -110,7 +160,18 @@ impl EmbeddedRollouts {
             tasks,
             seed,
             horizon,
+            lagged: false,
+            acting: None,
         })
+    }
+
+    /// Collects every iteration after the first with the weights of the
+    /// iteration before (a lagged run, decisions D25); `acting` are the
+    /// weights a resumed run's next iteration collects with.
+    pub fn lagged(mut self, acting: Option<(u64, Policy)>) -> EmbeddedRollouts {
+        self.lagged = true;
+        self.acting = acting;
+        self
     }
 
     /// Fresh workers whose observation statistics start from `stats` (one
@@ -151,6 +212,8 @@ impl EmbeddedRollouts {
             tasks,
             seed,
             horizon,
+            lagged: false,
+            acting: None,
         })
     }
 }
@@ -163,6 +226,10 @@ impl RolloutSide for EmbeddedRollouts {
         iteration: usize,
     ) -> Result<Vec<TrajectoryBatch>, TrainError> {
         let (seed, horizon) = (self.seed, self.horizon);
+        let (acting, acting_version) = match (&self.acting, self.lagged) {
+            (Some((v, p)), true) => (p, *v),
+            _ => (policy, version),
+        };
         let mut workers: Vec<(usize, &mut TaskWorker)> = self
             .tasks
             .iter_mut()
@@ -173,9 +240,18 @@ impl RolloutSide for EmbeddedRollouts {
             .par_iter_mut()
             .map(|(k, w)| {
                 let mut rng = stream(seed, iteration, rollout_stream(*k, w.config().shard));
-                w.collect(policy, version, horizon, &mut rng)
+                w.collect(acting, acting_version, horizon, &mut rng)
             })
             .collect::<Result<Vec<_>, _>>()?;
+        if self.lagged {
+            // The next iteration collects with the weights of this one.
+            let next = match self.acting.take() {
+                Some((_, p)) => p,
+                None => Policy::new(policy.config().clone(), 0, policy.device())?,
+            };
+            next.set_values(&policy.values()?)?;
+            self.acting = Some((version, next));
+        }
         for shards in self.tasks.iter_mut().filter(|s| s.len() > 1) {
             let stats: Vec<_> = shards.iter().map(TaskWorker::stats).collect();
             if let Some((obs, ret)) = merge_shards(&stats) {
@@ -199,6 +275,9 @@ impl RolloutSide for EmbeddedRollouts {
     fn snapshot(&self, f: &mut TensorFile) -> Result<(), TrainError> {
         for w in self.tasks.iter().flatten() {
             w.write(f);
+        }
+        if let (true, Some((v, p))) = (self.lagged, &self.acting) {
+            write_acting(f, *v, p.to_tensor_file()?)?;
         }
         Ok(())
     }

@@ -81,6 +81,9 @@ pub struct RunSpec {
     pub design_ratio: Option<ActionRatio>,
     /// PPO ratio of control steps.
     pub control_ratio: Option<ActionRatio>,
+    /// Policy lag (0: synchronous).
+    #[serde(default)]
+    pub max_policy_lag: Option<usize>,
     /// Control only: a fixed body (rows of material codes, top first).
     pub fixed_robot: Option<Vec<Vec<i64>>>,
 }
@@ -122,6 +125,7 @@ impl RunSpec {
         set!(c.lr_horizon, self.lr_horizon.map(Some));
         set!(c.ppo.design_ratio, self.design_ratio);
         set!(c.ppo.control_ratio, self.control_ratio);
+        set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();
             c.width = rows.first().map_or(0, Vec::len);

@@ -91,6 +91,12 @@ pub struct TrainConfig {
     pub checkpoint_interval: usize,
     /// Learning-rate decay horizon in iterations (default: `iterations`).
     pub lr_horizon: Option<usize>,
+    /// Policy lag: 0 (the default) is synchronous, every iteration collected
+    /// with the newest weights; 1 collects iteration j with the weights of
+    /// iteration j − 1, so actors collect while the learner updates
+    /// (decisions D25). Larger values pipeline no deeper than 1.
+    #[serde(default)]
+    pub max_policy_lag: usize,
     /// Control only: this fixed body (rows of material codes, top first)
     /// instead of designing one (ModularEvoGym's fixed-robot mode).
     #[serde(default)]
@@ -115,6 +121,7 @@ impl TrainConfig {
             eval_interval: 10,
             checkpoint_interval: 10,
             lr_horizon: None,
+            max_policy_lag: 0,
             fixed_robot: None,
         }
     }
@@ -298,6 +305,9 @@ pub struct IterationReport {
     pub wall_seconds: f64,
     /// Transitions collected in this iteration, all tasks.
     pub iteration_steps: u64,
+    /// How many versions behind the updated weights the oldest batch was
+    /// (0 in synchronous runs; Sample Factory's `version_diff`).
+    pub policy_lag: u64,
 }
 
 fn one() -> usize {
@@ -334,6 +344,7 @@ impl IterationReport {
                 steps / r.rollout_seconds.max(1e-9),
             ),
             ("wall_seconds".into(), r.wall_seconds),
+            ("policy_lag".into(), r.policy_lag as f64),
         ];
         if let Some(s) = r.eval_score {
             values.push(("eval_score".into(), s));
@@ -498,8 +509,11 @@ impl Trainer {
         let (config, _) = config.resolve()?;
         let policy = Policy::new(config.policy.clone(), config.seed, device)?;
         let learner = Learner::new(policy, config.ppo.clone());
-        let rollouts =
+        let mut rollouts =
             EmbeddedRollouts::new(config.worker_configs()?, config.seed, config.horizon())?;
+        if config.max_policy_lag > 0 {
+            rollouts = rollouts.lagged(None);
+        }
         Trainer::from_sides(
             config,
             out_dir,
@@ -525,12 +539,15 @@ impl Trainer {
         policy.set_values(&source.policy.values()?)?;
         let learner = Learner::new(policy, config.ppo.clone());
         let stats = finetune_stats(&config, source)?;
-        let rollouts = EmbeddedRollouts::with_stats(
+        let mut rollouts = EmbeddedRollouts::with_stats(
             config.worker_configs()?,
             config.seed,
             config.horizon(),
             &stats,
         )?;
+        if config.max_policy_lag > 0 {
+            rollouts = rollouts.lagged(None);
+        }
         Trainer::from_sides(
             config,
             out_dir,
@@ -596,13 +613,17 @@ impl Trainer {
                 message: "the weights' config differs from `train/config`".into(),
             }));
         }
-        let rollouts = EmbeddedRollouts::restore(
+        let mut rollouts = EmbeddedRollouts::restore(
             config.worker_configs()?,
             config.seed,
             config.horizon(),
             &f,
             checkpoint,
         )?;
+        if config.max_policy_lag > 0 {
+            let acting = crate::sides::read_acting(&f, checkpoint, &learner.policy)?;
+            rollouts = rollouts.lagged(acting);
+        }
         let progress = RunProgress::read(&f, checkpoint)?;
         Trainer::from_sides(
             config,
@@ -680,6 +701,11 @@ impl Trainer {
             update_seconds,
             wall_seconds: self.wall_before + self.started.elapsed().as_secs_f64(),
             iteration_steps: batches.iter().map(|b| b.len() as u64).sum(),
+            policy_lag: batches
+                .iter()
+                .map(|b| version.saturating_sub(b.policy_version))
+                .max()
+                .unwrap_or(0),
         })
     }
 
@@ -756,6 +782,7 @@ impl Trainer {
             "update_seconds",
             "env_steps_per_second",
             "wall_seconds",
+            "policy_lag",
         ]
         .iter()
         .map(|s| s.to_string())

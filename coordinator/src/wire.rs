@@ -119,6 +119,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             lr_horizon: opt(s.lr_horizon),
             design_ratio: ratio("spec.design_ratio", &s.design_ratio)?,
             control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
+            max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
         },
     })
@@ -161,6 +162,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
             Some(Variant::Shared) => "shared".into(),
             Some(Variant::Separate) => "separate".into(),
         },
+        max_policy_lag: u(spec.max_policy_lag),
     }
 }
 

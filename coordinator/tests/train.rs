@@ -85,6 +85,37 @@ fn two_halves_equal_one_whole_run() {
 }
 
 #[test]
+fn a_lagged_run_resumes_exactly_and_differs_from_a_synchronous_one() {
+    let tasks = ["Walker-v0"];
+    let mut config = tiny(&tasks, 4);
+    config.lr_horizon = Some(4);
+    config.max_policy_lag = 1;
+    let whole_dir = dir("lag-whole");
+    let mut whole = Trainer::new(config.clone(), whole_dir.clone()).unwrap();
+    whole.run(|_| {}).unwrap();
+    let half_dir = dir("lag-half");
+    let mut half = config.clone();
+    half.iterations = 2;
+    Trainer::new(half, half_dir.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    let mut second =
+        Trainer::resume(&half_dir.join(CHECKPOINT_FILE), half_dir.clone(), Some(4)).unwrap();
+    second.run(|_| {}).unwrap();
+    assert!(whole.policy().values().unwrap() == second.policy().values().unwrap());
+    let sync_dir = dir("lag-sync");
+    let mut sync = config;
+    sync.max_policy_lag = 0;
+    let mut sync = Trainer::new(sync, sync_dir.clone()).unwrap();
+    sync.run(|_| {}).unwrap();
+    assert!(whole.policy().values().unwrap() != sync.policy().values().unwrap());
+    for d in [whole_dir, half_dir, sync_dir] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
 fn a_short_run_lowers_the_loss_on_its_data() {
     let d = dir("loss");
     let mut c = tiny(&["Walker-v0"], 3);

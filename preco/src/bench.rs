@@ -92,6 +92,13 @@ pub enum BenchCommand {
         /// Shards per task.
         #[arg(long, default_value_t = 1)]
         shards_per_task: usize,
+        /// Policy lag (0: synchronous; 1: actors collect while the learner
+        /// updates).
+        #[arg(long, default_value_t = 0)]
+        max_policy_lag: usize,
+        /// Embedded/cluster pairs, alternating; the median ratio is reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -125,6 +132,8 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             iterations,
             steps_per_task,
             shards_per_task,
+            max_policy_lag,
+            repeats,
             json,
         } => {
             crate::bench_cluster::bench_cluster(crate::bench_cluster::ClusterBench {
@@ -133,6 +142,8 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 iterations: iterations.max(2),
                 steps_per_task,
                 shards_per_task,
+                max_policy_lag,
+                repeats,
                 json,
             })?;
             Ok(ExitCode::SUCCESS)

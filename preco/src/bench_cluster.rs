@@ -29,6 +29,10 @@ pub struct ClusterBench {
     pub steps_per_task: usize,
     /// Shards per task.
     pub shards_per_task: usize,
+    /// Policy lag (0: synchronous).
+    pub max_policy_lag: usize,
+    /// Embedded/cluster pairs (alternating); the median ratio is reported.
+    pub repeats: usize,
     /// Print JSON.
     pub json: bool,
 }
@@ -57,6 +61,12 @@ fn spawn(dir: &Path, name: &str, args: &[String], server: bool) -> Result<(Child
     let log = std::fs::File::create(dir.join(format!("{name}.log")))?;
     let mut child = Command::new(std::env::current_exe()?)
         .args(args)
+        // This process set RAYON_NUM_THREADS=1 for candle's products (D18);
+        // children size their own pools as this one was sized.
+        .env(
+            "RAYON_NUM_THREADS",
+            rayon::current_num_threads().to_string(),
+        )
         .stdout(Stdio::piped())
         .stderr(log)
         .spawn()
@@ -134,19 +144,12 @@ pub fn bench_cluster(b: ClusterBench) -> Result<()> {
         iterations: Some(b.iterations),
         steps_per_task: Some(b.steps_per_task),
         shards_per_task: Some(b.shards_per_task),
+        max_policy_lag: Some(b.max_policy_lag),
         eval_interval: Some(b.iterations * 10),
         checkpoint_interval: Some(b.iterations * 10),
         seed: Some(1),
         ..RunSpec::default()
     };
-    // Embedded.
-    let embedded_dir = dir.join("embedded");
-    let t = Instant::now();
-    let mut trainer = Trainer::new(spec.to_config(None), embedded_dir.clone())?;
-    trainer.run(|_| {})?;
-    let embedded_wall = t.elapsed().as_secs_f64();
-    drop(trainer);
-    let embedded_spi = seconds_per_iteration(&embedded_dir.join("metrics.csv"))?;
     // The same job on a loopback cluster.
     let lease = "3000".to_string();
     let mut children = Children(Vec::new());
@@ -207,58 +210,54 @@ pub fn bench_cluster(b: ClusterBench) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let (job_id, cluster_wall) = rt.block_on(async {
-        let mut client = connect(&coordinator).await?;
+    // Embedded and cluster runs alternate, so both see the same machine.
+    let mut pairs: Vec<(f64, f64)> = Vec::new();
+    let (mut embedded_wall, mut cluster_wall, mut same) = (0.0, 0.0, true);
+    for r in 0..b.repeats.max(1) {
+        let embedded_dir = dir.join(format!("embedded{r}"));
         let t = Instant::now();
-        let job = client
-            .submit_job(v1::SubmitJobRequest {
-                spec: Some(spec_to_wire(JobKind::Pretrain, &spec, None)),
-            })
-            .await
-            .map_err(|s| anyhow::anyhow!("submit: {}", s.message()))?
-            .into_inner();
-        loop {
-            let j = client
-                .get_job(v1::GetJobRequest {
-                    job_id: job.job_id.clone(),
-                })
-                .await
-                .map_err(|s| anyhow::anyhow!("get: {}", s.message()))?
-                .into_inner();
-            if is_terminal(j.state) {
-                if j.state != v1::JobState::Succeeded as i32 {
-                    bail!("the cluster job ended {}: {}", j.state, j.error);
-                }
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        Ok::<_, anyhow::Error>((job.job_id, t.elapsed().as_secs_f64()))
-    })?;
-    let job_dir: PathBuf = dir.join("learner/jobs").join(&job_id);
-    let cluster_spi = seconds_per_iteration(&job_dir.join("metrics.csv"))?;
-    let same = std::fs::read(embedded_dir.join("policy.safetensors"))?
-        == std::fs::read(job_dir.join("policy.safetensors"))?;
-    let batch_bytes = scrape(&learner_metrics, "preco_learner_batch_bytes_total")?;
+        let mut trainer = Trainer::new(spec.to_config(None), embedded_dir.clone())?;
+        trainer.run(|_| {})?;
+        embedded_wall += t.elapsed().as_secs_f64();
+        drop(trainer);
+        let embedded_spi = seconds_per_iteration(&embedded_dir.join("metrics.csv"))?;
+        let (job_id, wall) = rt.block_on(run_job(&coordinator, &spec))?;
+        cluster_wall += wall;
+        let job_dir: PathBuf = dir.join("learner/jobs").join(&job_id);
+        let cluster_spi = seconds_per_iteration(&job_dir.join("metrics.csv"))?;
+        same &= std::fs::read(embedded_dir.join("policy.safetensors"))?
+            == std::fs::read(job_dir.join("policy.safetensors"))?;
+        pairs.push((embedded_spi, cluster_spi));
+    }
+    drop(rt);
+    let n = pairs.len() as f64;
+    let batch_bytes = scrape(&learner_metrics, "preco_learner_batch_bytes_total")? / n;
     let (mut pull_sum, mut pull_count) = (0.0, 0.0);
     for m in &actor_metrics {
         pull_sum += scrape(m, "preco_actor_weight_pull_seconds_sum")?;
         pull_count += scrape(m, "preco_actor_weight_pull_seconds_count")?;
     }
+    let weights_bytes = std::fs::metadata(dir.join("embedded0/policy.safetensors"))?.len();
     drop(children);
-    let weights_bytes = std::fs::metadata(job_dir.join("policy.safetensors"))?.len();
-    let ratio = cluster_spi / embedded_spi;
+    let mut ratios: Vec<f64> = pairs.iter().map(|(e, c)| c / e).collect();
+    ratios.sort_by(f64::total_cmp);
+    let ratio = ratios[ratios.len() / 2];
+    let embedded_spi = pairs.iter().map(|p| p.0).sum::<f64>() / n;
+    let cluster_spi = pairs.iter().map(|p| p.1).sum::<f64>() / n;
     let result = serde_json::json!({
         "actors": b.actors,
         "tasks": b.tasks,
         "iterations": b.iterations,
         "steps_per_task": b.steps_per_task,
         "shards_per_task": b.shards_per_task,
+        "max_policy_lag": b.max_policy_lag,
         "embedded_seconds_per_iteration": embedded_spi,
         "cluster_seconds_per_iteration": cluster_spi,
         "overhead_ratio": ratio,
-        "embedded_wall_seconds": embedded_wall,
-        "cluster_wall_seconds": cluster_wall,
+        "embedded_wall_seconds": embedded_wall / n,
+        "cluster_wall_seconds": cluster_wall / n,
+        "repeats": pairs.len(),
+        "overhead_ratios": ratios,
         "trajectory_bytes_per_iteration": batch_bytes / b.iterations as f64,
         "trajectory_mb_per_second": batch_bytes / 1e6 / (cluster_spi * b.iterations as f64),
         "weights_bytes": weights_bytes,
@@ -270,8 +269,8 @@ pub fn bench_cluster(b: ClusterBench) -> Result<()> {
         println!("{result}");
     } else {
         println!(
-            "{} actors, {} × {} steps, {} iterations: embedded {:.3} s/iteration, cluster {:.3} s/iteration, overhead ratio {:.3}",
-            b.actors, b.tasks, b.steps_per_task, b.iterations, embedded_spi, cluster_spi, ratio
+            "{} actors, {} × {} steps, {} iterations, {} pairs: embedded {:.3} s/iteration, cluster {:.3} s/iteration, overhead ratio {:.3} (median; each pair {:?})",
+            b.actors, b.tasks, b.steps_per_task, b.iterations, pairs.len(), embedded_spi, cluster_spi, ratio, ratios
         );
         println!(
             "trajectories {:.1} MB/iteration ({:.1} MB/s), weights {} bytes pulled in {:.2} ms on average; final weights byte-identical: {same}",
@@ -285,4 +284,33 @@ pub fn bench_cluster(b: ClusterBench) -> Result<()> {
         bail!("the cluster's weights differ from the embedded run's");
     }
     Ok(())
+}
+
+/// Submits the bench job to the cluster and waits for it: (job id, seconds).
+async fn run_job(coordinator: &str, spec: &RunSpec) -> Result<(String, f64)> {
+    let mut client = connect(coordinator).await?;
+    let t = Instant::now();
+    let job = client
+        .submit_job(v1::SubmitJobRequest {
+            spec: Some(spec_to_wire(JobKind::Pretrain, spec, None)),
+        })
+        .await
+        .map_err(|s| anyhow::anyhow!("submit: {}", s.message()))?
+        .into_inner();
+    loop {
+        let j = client
+            .get_job(v1::GetJobRequest {
+                job_id: job.job_id.clone(),
+            })
+            .await
+            .map_err(|s| anyhow::anyhow!("get: {}", s.message()))?
+            .into_inner();
+        if is_terminal(j.state) {
+            if j.state != v1::JobState::Succeeded as i32 {
+                bail!("the cluster job ended {}: {}", j.state, j.error);
+            }
+            return Ok((job.job_id, t.elapsed().as_secs_f64()));
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }

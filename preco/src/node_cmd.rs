@@ -41,6 +41,24 @@ pub struct CoordinatorArgs {
     metrics: Option<String>,
 }
 
+/// Waits for a server to finish its in-flight rpcs after the shutdown
+/// signal, at most 5 s (watch streams and idle client connections would
+/// hold a graceful shutdown open forever).
+async fn drain(
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    role: &str,
+) -> Result<()> {
+    match tokio::time::timeout(Duration::from_secs(5), server).await {
+        Ok(joined) => joined
+            .context("server task")?
+            .with_context(|| format!("{role} server")),
+        Err(_) => {
+            tracing::warn!(role, "open streams after 5 s; stopping anyway");
+            Ok(())
+        }
+    }
+}
+
 /// The span of one rpc; handlers record the job and iteration they serve.
 fn rpc_span<B>(request: &tonic::codegen::http::Request<B>) -> tracing::Span {
     tracing::info_span!(
@@ -88,15 +106,21 @@ pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
         let (_reporter, health, reflection) =
             standard_services(&["preco.v1.Coordinator", "preco.v1.Cluster"]).await?;
         let (incoming, _) = bind(&a.listen, "coordinator").await?;
-        tonic::transport::Server::builder()
-            .trace_fn(rpc_span)
-            .add_service(health)
-            .add_service(reflection)
-            .add_service(CoordinatorServer::new(service.clone()))
-            .add_service(ClusterServer::new(service))
-            .serve_with_incoming_shutdown(incoming, shutdown_signal())
-            .await
-            .context("coordinator server")?;
+        let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+        let server = tokio::spawn(
+            tonic::transport::Server::builder()
+                .trace_fn(rpc_span)
+                .add_service(health)
+                .add_service(reflection)
+                .add_service(CoordinatorServer::new(service.clone()))
+                .add_service(ClusterServer::new(service))
+                .serve_with_incoming_shutdown(incoming, async move {
+                    let _ = stop_rx.changed().await;
+                }),
+        );
+        shutdown_signal().await;
+        let _ = stop_tx.send(true);
+        drain(server, "coordinator").await?;
         tracing::info!("coordinator stopped");
         Ok(ExitCode::SUCCESS)
     })
@@ -188,7 +212,7 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
         shutdown_signal().await;
         let _ = stop_tx.send(true);
         node.await.context("learner loop")??;
-        server.await.context("learner server")??;
+        drain(server, "learner").await?;
         tracing::info!("learner stopped");
         Ok(ExitCode::SUCCESS)
     })
@@ -301,6 +325,12 @@ pub fn cluster(a: ClusterArgs) -> Result<ExitCode> {
         let err = log(name)?;
         std::process::Command::new(&exe)
             .args(&args)
+            // This process set RAYON_NUM_THREADS=1 for candle's products
+            // (D18); children size their own pools as this one was sized.
+            .env(
+                "RAYON_NUM_THREADS",
+                rayon::current_num_threads().to_string(),
+            )
             .stdout(std::process::Stdio::null())
             .stderr(err)
             .spawn()

@@ -121,6 +121,11 @@ pub struct RunFlags {
     /// `per-cell` (each actuator's ratio clipped on its own; decisions D20).
     #[arg(long, value_enum)]
     control_ratio: Option<RatioArg>,
+    /// 1: collect iteration j with the weights of iteration j − 1, so that
+    /// actors collect while the learner updates (decisions D25); 0, the
+    /// default: synchronous.
+    #[arg(long)]
+    max_policy_lag: Option<usize>,
 }
 
 /// `preco train` options.
@@ -198,6 +203,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         lr_horizon: a.lr_horizon,
         design_ratio: a.design_ratio.map(ActionRatio::from),
         control_ratio: a.control_ratio.map(ActionRatio::from),
+        max_policy_lag: a.max_policy_lag,
         fixed_robot,
     })
 }

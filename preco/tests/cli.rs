@@ -509,3 +509,48 @@ fn train_rejects_bad_input_and_resumes_a_run() {
         stderr(&o)
     );
 }
+
+#[test]
+fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
+    let tmp = TempDir::new("eval-fixed");
+    let robot = tmp.path("robot.json");
+    let body = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
+    std::fs::write(&robot, serde_json::json!({ "body": body }).to_string()).unwrap();
+    let out = tmp.path("run");
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--robot",
+        robot.to_str().unwrap(),
+        "--iterations",
+        "1",
+        "--steps-per-task",
+        "64",
+        "--envs-per-task",
+        "2",
+        "--layers",
+        "1",
+        "--d-model",
+        "16",
+        "--d-ff",
+        "32",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "control-only train");
+    let checkpoint = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval");
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["results"][0]["body"], serde_json::json!(body), "{v}");
+    assert_eq!(v["results"][0]["design_success"], true);
+}

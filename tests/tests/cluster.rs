@@ -79,6 +79,58 @@ fn a_cluster_job_gives_the_same_bytes_and_metrics_as_preco_train() {
     let shown = c.job(&job);
     assert_eq!(shown["state"], "succeeded");
     assert_eq!(shown["iteration"], 3);
+    // Every process stops cleanly on SIGTERM.
+    let mut c = c;
+    let mut all: Vec<&mut preco_system_tests::Proc> = c.actors.iter_mut().collect();
+    all.extend(c.learner.as_mut());
+    all.push(&mut c.coordinator);
+    for p in all {
+        let name = p.name.clone();
+        let status = p.terminate(Duration::from_secs(15));
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "{name} did not exit cleanly on SIGTERM: {status:?}"
+        );
+    }
+}
+
+#[test]
+fn a_lagged_cluster_job_gives_the_same_bytes_as_a_lagged_preco_train() {
+    let mut c = Cluster::start("lagged", 2);
+    let mut flags = job_flags("6", "128");
+    flags.extend(["--max-policy-lag".to_string(), "1".to_string()]);
+    let job = submit(&c, "pretrain", &flags);
+    wait_for("iteration 3", Duration::from_secs(120), || {
+        iteration(&c, &job) >= 3
+    });
+    // A restart in a lagged run resumes with the weights its next
+    // iteration was opened with (kept in the checkpoint).
+    if let Some(l) = c.learner.as_mut() {
+        l.kill();
+    }
+    c.start_learner();
+    watch(&c, &job);
+    let fetched = c.fetch(&job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    let metrics = std::fs::read_to_string(fetched.join("metrics.csv")).unwrap_or_default();
+    let header: Vec<&str> = metrics
+        .lines()
+        .next()
+        .unwrap_or_default()
+        .split(',')
+        .collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "policy_lag")
+        .expect("policy_lag column");
+    let lags: Vec<&str> = metrics
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap_or(""))
+        .collect();
+    assert_eq!(lags, ["0", "1", "1", "1", "1", "1"]);
 }
 
 #[test]
