@@ -147,22 +147,7 @@ impl EmbeddedRollouts {
         seed: u64,
         horizon: usize,
     ) -> Result<EmbeddedRollouts, TrainError> {
-        let tasks = configs
-            .into_iter()
-            .map(|shards| {
-                shards
-                    .into_iter()
-                    .map(TaskWorker::new)
-                    .collect::<Result<Vec<_>, _>>()
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(EmbeddedRollouts {
-            tasks,
-            seed,
-            horizon,
-            lagged: false,
-            acting: None,
-        })
+        EmbeddedRollouts::build(configs, seed, horizon, TaskWorker::new)
     }
 
     /// Collects every iteration after the first with the weights of the
@@ -199,14 +184,21 @@ impl EmbeddedRollouts {
         f: &TensorFile,
         path: &Path,
     ) -> Result<EmbeddedRollouts, TrainError> {
+        EmbeddedRollouts::build(configs, seed, horizon, |c| TaskWorker::restore(c, f, path))
+    }
+}
+
+impl EmbeddedRollouts {
+    /// Every task's shards' workers, made by `make`.
+    fn build(
+        configs: Vec<Vec<WorkerConfig>>,
+        seed: u64,
+        horizon: usize,
+        make: impl Fn(WorkerConfig) -> Result<TaskWorker, preco_actor::WorkerError>,
+    ) -> Result<EmbeddedRollouts, TrainError> {
         let tasks = configs
             .into_iter()
-            .map(|shards| {
-                shards
-                    .into_iter()
-                    .map(|c| TaskWorker::restore(c, f, path))
-                    .collect::<Result<Vec<_>, _>>()
-            })
+            .map(|shards| shards.into_iter().map(&make).collect::<Result<Vec<_>, _>>())
             .collect::<Result<Vec<_>, _>>()?;
         Ok(EmbeddedRollouts {
             tasks,

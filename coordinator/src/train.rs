@@ -197,6 +197,7 @@ impl TrainConfig {
             .unwrap_or(0)
             .max(self.policy.other_dim);
         self.policy.validate()?;
+        self.ppo.validate()?;
         if let Some(rows) = &self.fixed_robot {
             let body = preco_sim::Body::from_codes(rows)
                 .map_err(|e| TrainError::Config(format!("fixed_robot: {e}")))?;
@@ -509,11 +510,24 @@ impl Trainer {
         let (config, _) = config.resolve()?;
         let policy = Policy::new(config.policy.clone(), config.seed, device)?;
         let learner = Learner::new(policy, config.ppo.clone());
-        let mut rollouts =
+        let rollouts =
             EmbeddedRollouts::new(config.worker_configs()?, config.seed, config.horizon())?;
-        if config.max_policy_lag > 0 {
-            rollouts = rollouts.lagged(None);
-        }
+        Trainer::start_embedded(config, out_dir, learner, rollouts)
+    }
+
+    /// A run that starts at iteration 0 in this process (lagged if its
+    /// config says so).
+    fn start_embedded(
+        config: TrainConfig,
+        out_dir: PathBuf,
+        learner: Learner,
+        rollouts: EmbeddedRollouts,
+    ) -> Result<Trainer, TrainError> {
+        let rollouts = if config.max_policy_lag > 0 {
+            rollouts.lagged(None)
+        } else {
+            rollouts
+        };
         Trainer::from_sides(
             config,
             out_dir,
@@ -539,22 +553,13 @@ impl Trainer {
         policy.set_values(&source.policy.values()?)?;
         let learner = Learner::new(policy, config.ppo.clone());
         let stats = finetune_stats(&config, source)?;
-        let mut rollouts = EmbeddedRollouts::with_stats(
+        let rollouts = EmbeddedRollouts::with_stats(
             config.worker_configs()?,
             config.seed,
             config.horizon(),
             &stats,
         )?;
-        if config.max_policy_lag > 0 {
-            rollouts = rollouts.lagged(None);
-        }
-        Trainer::from_sides(
-            config,
-            out_dir,
-            Box::new(rollouts),
-            Box::new(learner),
-            RunProgress::start(),
-        )
+        Trainer::start_embedded(config, out_dir, learner, rollouts)
     }
 
     /// A run over given sides (the service's learner node passes a rollout

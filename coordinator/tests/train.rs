@@ -84,6 +84,27 @@ fn two_halves_equal_one_whole_run() {
     std::fs::remove_dir_all(&half_dir).ok();
 }
 
+/// A change that spoils a config.
+type Spoil = fn(&mut TrainConfig);
+
+#[test]
+fn bad_ppo_settings_are_refused_naming_the_field() {
+    let cases: [(&str, Spoil); 6] = [
+        ("ppo.epochs", |c| c.ppo.epochs = 0),
+        ("ppo.minibatches", |c| c.ppo.minibatches = 0),
+        ("ppo.lr", |c| c.ppo.lr = f64::NAN),
+        ("ppo.lr", |c| c.ppo.lr = -1.0),
+        ("ppo.clip", |c| c.ppo.clip = 0.0),
+        ("ppo.gamma", |c| c.ppo.gamma = 1.5),
+    ];
+    for (field, spoil) in cases {
+        let mut c = tiny(&["Walker-v0"], 1);
+        spoil(&mut c);
+        let e = Trainer::new(c, dir("bad-ppo")).unwrap_err().to_string();
+        assert!(e.contains(field), "{field}: {e}");
+    }
+}
+
 #[test]
 fn a_lagged_run_resumes_exactly_and_differs_from_a_synchronous_one() {
     let tasks = ["Walker-v0"];

@@ -46,4 +46,7 @@ pub enum LearnerError {
     /// A trajectory batch that does not fit.
     #[error("trajectory: {0}")]
     Trajectory(String),
+    /// A PPO setting out of range.
+    #[error("{0}")]
+    Config(String),
 }

@@ -97,6 +97,53 @@ impl Default for PpoConfig {
     }
 }
 
+impl PpoConfig {
+    /// Checks every setting: counts at least 1, rates, clips and
+    /// coefficients finite and in range; the error names the field and the
+    /// value. (0 epochs or minibatches would do no update while the version
+    /// still counts up; a NaN rate would poison the weights.)
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let bad = |field: &str, value: String, why: &str| {
+            Err(LearnerError::Config(format!(
+                "ppo.{field} = {value}: {why}"
+            )))
+        };
+        for (field, v) in [
+            ("epochs", self.epochs),
+            ("minibatches", self.minibatches),
+            ("chunk_rows", self.chunk_rows),
+        ] {
+            if v == 0 {
+                return bad(field, v.to_string(), "must be at least 1");
+            }
+        }
+        for (field, v) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return bad(field, v.to_string(), "must be in [0, 1]");
+            }
+        }
+        for (field, v) in [
+            ("lr", self.lr),
+            ("clip", self.clip),
+            ("adam_eps", self.adam_eps),
+            ("max_grad_norm", self.max_grad_norm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, v.to_string(), "must be a positive number");
+            }
+        }
+        for (field, v) in [
+            ("value_coef", self.value_coef),
+            ("entropy_coef", self.entropy_coef),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, v.to_string(), "must be a number ≥ 0");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Returns `R_t` of one trajectory batch (per environment column, backwards):
 /// `δ = (r + γ·V' ·mask − V)·timeout`, `gae = δ + γλ·mask·gae`, `R = gae + V`.
 pub fn compute_returns(t: &TrajectoryBatch, gamma: f64, lambda: f64) -> Vec<f32> {
@@ -138,6 +185,16 @@ pub struct LossStats {
     pub cell_clip_fraction: f64,
     /// Gradient norm before clipping.
     pub grad_norm: f64,
+    /// Live cells under a per-cell ratio, and how many of their ratios were
+    /// clipped: the counts behind `cell_clip_fraction`, summed (not
+    /// averaged) over chunks and minibatches, so rows without per-cell
+    /// steps (a chunk of control rows when only design is per cell) weigh
+    /// nothing instead of making the mean NaN.
+    #[serde(skip)]
+    pub cells_live: f64,
+    /// See `cells_live`.
+    #[serde(skip)]
+    pub cells_clipped: f64,
 }
 
 /// The per-row targets of one minibatch, in [`PolicyInput`] order.
@@ -288,6 +345,8 @@ pub fn ppo_loss(
             cells_clipped as f64 / cells_live as f64
         },
         grad_norm: 0.0,
+        cells_live: cells_live as f64,
+        cells_clipped: cells_clipped as f64,
     };
     Ok((loss, stats))
 }
@@ -470,7 +529,8 @@ impl Learner {
                     s.loss += w * ps.loss;
                     s.approx_kl += w * ps.approx_kl;
                     s.clip_fraction += w * ps.clip_fraction;
-                    s.cell_clip_fraction += w * ps.cell_clip_fraction;
+                    s.cells_live += ps.cells_live;
+                    s.cells_clipped += ps.cells_clipped;
                 }
                 s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 self.adam.update(&mut params, &grads, lr);
@@ -488,7 +548,8 @@ impl Learner {
                 m.loss += s.loss;
                 m.approx_kl += s.approx_kl;
                 m.clip_fraction += s.clip_fraction;
-                m.cell_clip_fraction += s.cell_clip_fraction;
+                m.cells_live += s.cells_live;
+                m.cells_clipped += s.cells_clipped;
                 m.grad_norm += s.grad_norm;
             }
         }
@@ -507,11 +568,15 @@ impl Learner {
             &mut m.loss,
             &mut m.approx_kl,
             &mut m.clip_fraction,
-            &mut m.cell_clip_fraction,
             &mut m.grad_norm,
         ] {
             *x /= k;
         }
+        m.cell_clip_fraction = if m.cells_live > 0.0 {
+            m.cells_clipped / m.cells_live
+        } else {
+            f64::NAN
+        };
         self.version += 1;
         Ok(stats)
     }

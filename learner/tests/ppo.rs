@@ -486,3 +486,61 @@ fn learner_state_round_trips_exactly() {
     assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn cell_clip_fraction_is_a_share_when_only_one_kind_of_step_is_per_cell() {
+    for (design_ratio, control_ratio) in [
+        (ActionRatio::PerCell, ActionRatio::Joint),
+        (ActionRatio::Joint, ActionRatio::PerCell),
+    ] {
+        let c = tiny(10, 4);
+        let mut learner = Learner::new(
+            Policy::new(c, 3, &Device::Cpu).unwrap(),
+            PpoConfig {
+                lr: 3e-3,
+                design_ratio,
+                control_ratio,
+                // Small chunks, so some hold no design row at all.
+                chunk_rows: 4,
+                ..PpoConfig::default()
+            },
+        );
+        let mut rng = StdRng::seed_from_u64(4);
+        let mut envs: Vec<ToyEnv> = (0..4)
+            .map(|i| ToyEnv {
+                rng: StdRng::seed_from_u64(i),
+                design: vec![],
+                signs: vec![1.0; 4],
+                t: 0,
+                ret: 0.0,
+            })
+            .collect();
+        for _ in 0..2 {
+            let t = collect(&learner, &mut envs, 32, &mut rng);
+            let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
+            let f = stats.mean.cell_clip_fraction;
+            assert!(
+                f.is_finite() && (0.0..=1.0).contains(&f),
+                "{design_ratio:?}/{control_ratio:?}: cell_clip_fraction {f}"
+            );
+        }
+    }
+    // With joint ratios only there are no per-cell ratios to count.
+    let mut learner = Learner::new(
+        Policy::new(tiny(10, 4), 3, &Device::Cpu).unwrap(),
+        PpoConfig::default(),
+    );
+    let mut rng = StdRng::seed_from_u64(5);
+    let mut envs: Vec<ToyEnv> = (0..4)
+        .map(|i| ToyEnv {
+            rng: StdRng::seed_from_u64(i),
+            design: vec![],
+            signs: vec![1.0; 4],
+            t: 0,
+            ret: 0.0,
+        })
+        .collect();
+    let t = collect(&learner, &mut envs, 32, &mut rng);
+    let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
+    assert!(stats.mean.cell_clip_fraction.is_nan());
+}
