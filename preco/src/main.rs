@@ -79,14 +79,17 @@ fn main() -> std::process::ExitCode {
 /// tasks, minibatch chunks), and single-threaded matrix products inside
 /// candle: its per-product threading costs more than it gains at these sizes
 /// (measured: PPO update 1,370 vs 1,910 samples·epochs/s, decisions D18).
-/// candle reads `RAYON_NUM_THREADS` for its products, so the pool is built
-/// first with the requested size and the variable then set to 1.
+/// candle reads `RAYON_NUM_THREADS` for its products, so the requested size
+/// is read first, the variable set to 1 while this is still the only thread,
+/// and the pool then built with the requested size given explicitly.
 fn configure_threads() {
     let threads = std::env::var("RAYON_NUM_THREADS")
         .ok()
         .and_then(|s| s.parse::<usize>().ok())
         .filter(|&n| n > 0)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    // Before any other thread exists (setting it later would race them).
+    std::env::set_var("RAYON_NUM_THREADS", "1");
     if rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global()
@@ -94,8 +97,6 @@ fn configure_threads() {
     {
         tracing::debug!("rayon pool already initialised");
     }
-    // Single-threaded here, before any other thread exists.
-    std::env::set_var("RAYON_NUM_THREADS", "1");
 }
 
 fn run(cli: Cli) -> Result<std::process::ExitCode> {

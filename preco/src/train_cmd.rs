@@ -235,6 +235,46 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     Ok(spec.to_config(base))
 }
 
+/// `--resume` continues the saved run as it was configured: only
+/// `--iterations` (a new total), `--out` and the run-time flags may be given.
+fn refuse_settings_on_resume(a: &TrainArgs) -> Result<()> {
+    let r = &a.run;
+    let set: Vec<&str> = [
+        ("--tasks", r.tasks != PRETRAIN_TASKS),
+        ("--preset", !matches!(r.preset, PresetArg::Small)),
+        ("--steps-per-task", r.steps_per_task.is_some()),
+        ("--envs-per-task", r.envs_per_task.is_some()),
+        ("--shards-per-task", r.shards_per_task.is_some()),
+        ("--seed", r.seed.is_some()),
+        ("--layers", r.layers.is_some()),
+        ("--d-model", r.d_model.is_some()),
+        ("--d-ff", r.d_ff.is_some()),
+        ("--variant", r.variant.is_some()),
+        ("--eval-interval", r.eval_interval.is_some()),
+        ("--checkpoint-interval", r.checkpoint_interval.is_some()),
+        ("--epochs", r.epochs.is_some()),
+        ("--minibatches", r.minibatches.is_some()),
+        ("--lr", r.lr.is_some()),
+        ("--lr-horizon", r.lr_horizon.is_some()),
+        ("--design-ratio", r.design_ratio.is_some()),
+        ("--control-ratio", r.control_ratio.is_some()),
+        ("--max-policy-lag", r.max_policy_lag.is_some()),
+        ("--robot", a.robot.is_some()),
+        ("--config", a.config.is_some()),
+    ]
+    .into_iter()
+    .filter_map(|(flag, given)| given.then_some(flag))
+    .collect();
+    if !set.is_empty() {
+        bail!(
+            "--resume continues the run saved in {} with its own settings; {} cannot change them (only --iterations can extend the run)",
+            a.out.display(),
+            set.join(", ")
+        );
+    }
+    Ok(())
+}
+
 fn fmt_score(x: f64) -> String {
     if x.is_finite() {
         format!("{x:.3}")
@@ -247,6 +287,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     let device = preco_policy::device(&a.device)?;
     let mut trainer = if a.resume {
+        refuse_settings_on_resume(&a)?;
         if !checkpoint.exists() {
             bail!("{}: no checkpoint to resume from", checkpoint.display());
         }

@@ -417,6 +417,34 @@ fn train_rejects_bad_input_and_resumes_a_run() {
     let o = preco(&args);
     assert_code(&o, 2, "a second run into the same folder");
     assert!(stderr(&o).contains("--resume"), "{}", stderr(&o));
+    // --resume keeps the saved settings: other settings are refused, by name.
+    let o = preco([
+        "train",
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+        "--seed",
+        "9",
+        "--lr",
+        "0.1",
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "resume with conflicting settings");
+    assert!(
+        stderr(&o).contains("--seed") && stderr(&o).contains("--lr"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco([
+        "train",
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+        "--iterations",
+        "2",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resume to extend the run");
     // --lr-horizon sets the decay horizon independently of --iterations:
     // iteration 1 of 2 runs at lr0·(1 − 1/10), not lr0·(1 − 1/2).
     let out_h = tmp.0.join("horizon");
