@@ -10,7 +10,7 @@
 use crate::worker::{TaskWorker, WorkerConfig, WorkerError};
 use preco_policy::store::TensorFile;
 use preco_policy::Policy;
-use preco_proto::chunks::{split, Reassembly};
+use preco_proto::chunks::{receive, split, ReceiveError};
 use preco_proto::conversions::{trajectory_to_wire, SlotAssignment, SlotId, WireError};
 use preco_proto::v1;
 use preco_proto::v1::cluster_client::ClusterClient;
@@ -238,20 +238,13 @@ async fn read_chunks(
     field: &'static str,
     limit: usize,
 ) -> Result<(u64, Vec<u8>), ActorError> {
-    let mut data: Option<Reassembly> = None;
-    let mut version = 0;
-    while let Some(chunk) = stream.message().await.map_err(rpc(field))? {
-        let r = match &mut data {
-            Some(r) => r,
-            None => {
-                version = chunk.version;
-                data.insert(Reassembly::new("total_size", chunk.total_size, limit)?)
-            }
-        };
-        r.push(chunk.offset, &chunk.data)?;
-    }
-    let data = data.ok_or_else(|| WireError::new(field, "empty stream"))?;
-    Ok((version, data.finish()?))
+    let (first, bytes) = receive(&mut stream, field, limit)
+        .await
+        .map_err(|e| match e {
+            ReceiveError::Rpc(status) => ActorError::Rpc { rpc: field, status },
+            ReceiveError::Wire(w) => ActorError::Wire(w),
+        })?;
+    Ok((first.version, bytes))
 }
 
 /// Largest weights file or worker state an actor accepts (1 GiB).

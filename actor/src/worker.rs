@@ -164,6 +164,22 @@ fn stats_row(obs: &CodesignObs) -> Option<Vec<f64>> {
     })
 }
 
+/// The first of `checks` (what, expected, got) that differs, as an error.
+fn check_shapes(
+    task: &'static str,
+    checks: &[(&'static str, usize, usize)],
+) -> Result<(), WorkerError> {
+    match checks.iter().find(|(_, expected, got)| expected != got) {
+        Some(&(what, expected, got)) => Err(WorkerError::Shape {
+            task,
+            what,
+            expected,
+            got,
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Rollouts of one task.
 #[derive(Clone, Debug)]
 pub struct TaskWorker {
@@ -287,23 +303,17 @@ impl TaskWorker {
         ret: RunningMeanStd,
     ) -> Result<(), WorkerError> {
         let task = self.config.task.name();
-        for (what, expected, got) in [
-            (
-                "observation statistics width",
-                self.obs_rms.len(),
-                obs.len(),
-            ),
-            ("return statistics width", 1, ret.len()),
-        ] {
-            if expected != got {
-                return Err(WorkerError::Shape {
-                    task,
-                    what,
-                    expected,
-                    got,
-                });
-            }
-        }
+        check_shapes(
+            task,
+            &[
+                (
+                    "observation statistics width",
+                    self.obs_rms.len(),
+                    obs.len(),
+                ),
+                ("return statistics width", 1, ret.len()),
+            ],
+        )?;
         self.obs_rms = obs;
         self.ret_rms = ret;
         Ok(())
@@ -342,26 +352,18 @@ impl TaskWorker {
     fn check_policy(&self, policy: &Policy) -> Result<(), WorkerError> {
         let pc = policy.config();
         let task = self.config.task.name();
-        let checks = [
-            ("cell count", pc.n_cells, self.config.n_cells()),
-            (
-                "token width",
-                pc.token_dim,
-                self.config.codesign.token_dim(),
-            ),
-            ("task-vector width", pc.other_dim, self.config.other_dim),
-        ];
-        for (what, expected, got) in checks {
-            if expected != got {
-                return Err(WorkerError::Shape {
-                    task,
-                    what,
-                    expected,
-                    got,
-                });
-            }
-        }
-        Ok(())
+        check_shapes(
+            task,
+            &[
+                ("cell count", pc.n_cells, self.config.n_cells()),
+                (
+                    "token width",
+                    pc.token_dim,
+                    self.config.codesign.token_dim(),
+                ),
+                ("task-vector width", pc.other_dim, self.config.other_dim),
+            ],
+        )
     }
 
     fn observation_batch(&self, policy: &Policy) -> Result<ObsBatch, WorkerError> {

@@ -698,6 +698,14 @@ impl CoordinatorCore {
                     Some((id, c.tasks.len(), c.shards_per_task.max(1)))
                 })
                 .collect();
+            // Slots held per live actor, kept up to date as slots are given.
+            let mut load: BTreeMap<String, usize> =
+                r.actors.keys().map(|a| (a.clone(), 0)).collect();
+            for a in r.slots.values() {
+                if let Some(n) = load.get_mut(a) {
+                    *n += 1;
+                }
+            }
             for (job_id, tasks, shards) in running {
                 for k in 0..tasks {
                     for s in 0..shards {
@@ -709,19 +717,15 @@ impl CoordinatorCore {
                         if r.slots.contains_key(&slot) {
                             continue;
                         }
-                        let mut load: BTreeMap<&String, usize> =
-                            r.actors.keys().map(|a| (a, 0)).collect();
-                        for a in r.slots.values() {
-                            if let Some(n) = load.get_mut(a) {
-                                *n += 1;
-                            }
-                        }
                         let best = load
                             .iter()
-                            .min_by_key(|(id, n)| (**n, (**id).clone()))
-                            .map(|(id, _)| (*id).clone());
+                            .min_by_key(|(id, n)| (**n, (*id).clone()))
+                            .map(|(id, _)| id.clone());
                         if let Some(actor) = best {
                             tracing::info!(job = %job_id, task = k, shard = s, actor = %actor, "slot assigned");
+                            if let Some(n) = load.get_mut(&actor) {
+                                *n += 1;
+                            }
                             r.slots.insert(slot, actor);
                         }
                     }

@@ -15,7 +15,7 @@ use candle_core::Device;
 use preco_learner::{Inbox, Learner, LearnerService};
 use preco_policy::store::TensorFile;
 use preco_policy::Policy;
-use preco_proto::chunks::{split, Reassembly};
+use preco_proto::chunks::split;
 use preco_proto::v1;
 use preco_proto::v1::cluster_client::ClusterClient;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
@@ -269,24 +269,9 @@ pub async fn download(
             TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {}", s.message()))
         })?
         .into_inner();
-    let mut data: Option<Reassembly> = None;
-    while let Some(chunk) = stream.message().await.map_err(|s| {
-        TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {}", s.message()))
-    })? {
-        let r = match &mut data {
-            Some(r) => r,
-            None => data.insert(
-                Reassembly::new("total_size", chunk.total_size, 1 << 30)
-                    .map_err(|e| TrainError::Rollouts(e.to_string()))?,
-            ),
-        };
-        r.push(chunk.offset, &chunk.data)
-            .map_err(|e| TrainError::Rollouts(e.to_string()))?;
-    }
-    let bytes = data
-        .ok_or_else(|| TrainError::Rollouts(format!("{job_id}/{name}: empty")))?
-        .finish()
-        .map_err(|e| TrainError::Rollouts(e.to_string()))?;
+    let (_, bytes) = preco_proto::chunks::receive(&mut stream, "FetchArtifact", 1 << 30)
+        .await
+        .map_err(|e| TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {e}")))?;
     preco_policy::store::write_atomic(path, &bytes)?;
     Ok(())
 }

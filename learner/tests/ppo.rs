@@ -374,6 +374,19 @@ fn collect(
     t
 }
 
+/// `n` toy environments seeded 0..n, every actuator's target sign +1.
+fn toy_envs(n: u64) -> Vec<ToyEnv> {
+    (0..n)
+        .map(|i| ToyEnv {
+            rng: StdRng::seed_from_u64(i),
+            design: vec![],
+            signs: vec![1.0; 4],
+            t: 0,
+            ret: 0.0,
+        })
+        .collect()
+}
+
 fn deterministic_return(learner: &Learner) -> f64 {
     let mut env = ToyEnv {
         rng: StdRng::seed_from_u64(99),
@@ -417,15 +430,7 @@ fn ppo_learns_a_small_codesign_problem() {
         },
     );
     let mut rng = StdRng::seed_from_u64(4);
-    let mut envs: Vec<ToyEnv> = (0..8)
-        .map(|i| ToyEnv {
-            rng: StdRng::seed_from_u64(i),
-            design: vec![],
-            signs: vec![1.0; 4],
-            t: 0,
-            ret: 0.0,
-        })
-        .collect();
+    let mut envs = toy_envs(8);
     let before = deterministic_return(&learner);
     let mut after = before;
     for _ in 0..150 {
@@ -452,15 +457,7 @@ fn learner_state_round_trips_exactly() {
         PpoConfig::default(),
     );
     let mut rng = StdRng::seed_from_u64(1);
-    let mut envs: Vec<ToyEnv> = (0..2)
-        .map(|i| ToyEnv {
-            rng: StdRng::seed_from_u64(i),
-            design: vec![],
-            signs: vec![1.0; 4],
-            t: 0,
-            ret: 0.0,
-        })
-        .collect();
+    let mut envs = toy_envs(2);
     let t = collect(&learner, &mut envs, 32, &mut rng);
     learner
         .update(std::slice::from_ref(&t), 1e-3, &mut rng)
@@ -506,15 +503,7 @@ fn cell_clip_fraction_is_a_share_when_only_one_kind_of_step_is_per_cell() {
             },
         );
         let mut rng = StdRng::seed_from_u64(4);
-        let mut envs: Vec<ToyEnv> = (0..4)
-            .map(|i| ToyEnv {
-                rng: StdRng::seed_from_u64(i),
-                design: vec![],
-                signs: vec![1.0; 4],
-                t: 0,
-                ret: 0.0,
-            })
-            .collect();
+        let mut envs = toy_envs(4);
         for _ in 0..2 {
             let t = collect(&learner, &mut envs, 32, &mut rng);
             let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
@@ -531,15 +520,7 @@ fn cell_clip_fraction_is_a_share_when_only_one_kind_of_step_is_per_cell() {
         PpoConfig::default(),
     );
     let mut rng = StdRng::seed_from_u64(5);
-    let mut envs: Vec<ToyEnv> = (0..4)
-        .map(|i| ToyEnv {
-            rng: StdRng::seed_from_u64(i),
-            design: vec![],
-            signs: vec![1.0; 4],
-            t: 0,
-            ret: 0.0,
-        })
-        .collect();
+    let mut envs = toy_envs(4);
     let t = collect(&learner, &mut envs, 32, &mut rng);
     let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
     assert!(stats.mean.cell_clip_fraction.is_nan());

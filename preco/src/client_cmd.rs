@@ -395,17 +395,10 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                         .await
                         .map_err(status)?
                         .into_inner();
-                    let mut bytes = Vec::new();
-                    while let Some(chunk) = stream.message().await.map_err(status)? {
-                        if chunk.offset != bytes.len() as u64 {
-                            bail!(
-                                "{n}: chunk at offset {}, expected {}",
-                                chunk.offset,
-                                bytes.len()
-                            );
-                        }
-                        bytes.extend_from_slice(&chunk.data);
-                    }
+                    let (_, bytes) =
+                        preco_proto::chunks::receive(&mut stream, "FetchArtifact", 1 << 30)
+                            .await
+                            .map_err(|e| anyhow::anyhow!("{n}: {e}"))?;
                     let path = out.join(&n);
                     preco_policy::store::write_atomic(&path, &bytes)?;
                     println!("{} ({} bytes)", path.display(), bytes.len());

@@ -82,6 +82,73 @@ impl Reassembly {
     }
 }
 
+/// A message that carries one chunk of a payload.
+pub trait Chunk {
+    /// Where the chunk starts in the payload.
+    fn offset(&self) -> u64;
+    /// The payload's announced size.
+    fn total_size(&self) -> u64;
+    /// The chunk's bytes.
+    fn data(&self) -> &[u8];
+}
+
+impl Chunk for crate::v1::DataChunk {
+    fn offset(&self) -> u64 {
+        self.offset
+    }
+    fn total_size(&self) -> u64 {
+        self.total_size
+    }
+    fn data(&self) -> &[u8] {
+        &self.data
+    }
+}
+
+impl Chunk for crate::v1::ArtifactChunk {
+    fn offset(&self) -> u64 {
+        self.offset
+    }
+    fn total_size(&self) -> u64 {
+        self.total_size
+    }
+    fn data(&self) -> &[u8] {
+        &self.data
+    }
+}
+
+/// Why a chunked payload could not be received.
+#[derive(Debug, thiserror::Error)]
+pub enum ReceiveError {
+    /// The stream failed.
+    #[error("{}", .0.message())]
+    Rpc(Box<tonic::Status>),
+    /// The chunks did not make the announced payload.
+    #[error(transparent)]
+    Wire(#[from] WireError),
+}
+
+/// Receives a whole chunked payload of at most `limit` bytes (`field` names
+/// the stream in errors); also returns the first chunk, for its other
+/// fields (a version).
+pub async fn receive<T: Chunk>(
+    stream: &mut tonic::Streaming<T>,
+    field: &'static str,
+    limit: usize,
+) -> Result<(T, Vec<u8>), ReceiveError> {
+    let rpc = |s: tonic::Status| ReceiveError::Rpc(Box::new(s));
+    let first = stream
+        .message()
+        .await
+        .map_err(rpc)?
+        .ok_or_else(|| WireError::new(field, "empty stream"))?;
+    let mut data = Reassembly::new("total_size", first.total_size(), limit)?;
+    data.push(first.offset(), first.data())?;
+    while let Some(chunk) = stream.message().await.map_err(rpc)? {
+        data.push(chunk.offset(), chunk.data())?;
+    }
+    Ok((first, data.finish()?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -42,6 +42,16 @@ fn expect_status<T: std::fmt::Debug>(r: Result<T, tonic::Status>, code: Code, fi
     }
 }
 
+/// Pushes one upload in a single chunk.
+async fn push(
+    learner: &mut LearnerClient<tonic::transport::Channel>,
+    (header, bytes): (v1::BatchHeader, Vec<u8>),
+) -> Result<tonic::Response<v1::PushBatchResponse>, tonic::Status> {
+    learner
+        .push_batch(tokio_stream::iter(chunks(header, bytes)))
+        .await
+}
+
 fn chunks(header: v1::BatchHeader, data: Vec<u8>) -> Vec<v1::BatchChunk> {
     vec![v1::BatchChunk {
         header: Some(header),
@@ -261,6 +271,11 @@ fn bad_messages_get_a_status_naming_the_field_and_the_services_keep_serving() {
             version,
             total_size: size as u64,
         };
+        // A whole upload of trajectory `t` under a header for `version`.
+        let batch = |version: u64, t: v1::Trajectory| {
+            let bytes = upload(t);
+            (header(version, bytes.len()), bytes)
+        };
 
         // No header.
         expect_status(
@@ -299,56 +314,32 @@ fn bad_messages_get_a_status_naming_the_field_and_the_services_keep_serving() {
         // A NaN reward.
         let mut nan = good.clone();
         nan.rewards[5] = f32::NAN;
-        let bytes = upload(nan);
         expect_status(
-            learner
-                .push_batch(tokio_stream::iter(chunks(
-                    header(work.version, bytes.len()),
-                    bytes,
-                )))
-                .await,
+            push(&mut learner, batch(work.version, nan)).await,
             Code::InvalidArgument,
             "batch.rewards[5]",
         );
         // A wrong length.
         let mut short = good.clone();
         short.values.pop();
-        let bytes = upload(short);
         expect_status(
-            learner
-                .push_batch(tokio_stream::iter(chunks(
-                    header(work.version, bytes.len()),
-                    bytes,
-                )))
-                .await,
+            push(&mut learner, batch(work.version, short)).await,
             Code::InvalidArgument,
             "batch.values",
         );
         // A version from the future.
         let mut future = good.clone();
         future.policy_version = work.version + 7;
-        let bytes = upload(future);
         expect_status(
-            learner
-                .push_batch(tokio_stream::iter(chunks(
-                    header(work.version + 7, bytes.len()),
-                    bytes,
-                )))
-                .await,
+            push(&mut learner, batch(work.version + 7, future)).await,
             Code::FailedPrecondition,
             "header.version",
         );
         // The right header, a batch collected with other weights.
         let mut other = good.clone();
         other.policy_version = work.version + 1;
-        let bytes = upload(other);
         expect_status(
-            learner
-                .push_batch(tokio_stream::iter(chunks(
-                    header(work.version, bytes.len()),
-                    bytes,
-                )))
-                .await,
+            push(&mut learner, batch(work.version, other)).await,
             Code::FailedPrecondition,
             "batch.policy_version",
         );

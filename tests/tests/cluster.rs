@@ -54,6 +54,16 @@ fn iteration(c: &Cluster, job: &str) -> u64 {
     c.job(job)["iteration"].as_u64().unwrap_or(0)
 }
 
+/// Fetches `job` and checks it against `preco train` with the same flags
+/// (weights bytes and metrics); the fetched folder.
+fn assert_same_as_preco_train(c: &Cluster, job: &str, flags: &[String]) -> std::path::PathBuf {
+    let fetched = c.fetch(job);
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let reference = embedded(&c.dir, "embedded", &args);
+    assert_same_run(&reference, &fetched);
+    fetched
+}
+
 fn assert_same_run(embedded_dir: &std::path::Path, fetched: &std::path::Path) {
     assert!(
         read(&embedded_dir.join("policy.safetensors")) == read(&fetched.join("policy.safetensors")),
@@ -72,10 +82,7 @@ fn a_cluster_job_gives_the_same_bytes_and_metrics_as_preco_train() {
     let flags = job_flags("3", "128");
     let job = submit(&c, "pretrain", &flags);
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    assert_same_as_preco_train(&c, &job, &flags);
     let shown = c.job(&job);
     assert_eq!(shown["state"], "succeeded");
     assert_eq!(shown["iteration"], 3);
@@ -110,10 +117,7 @@ fn a_lagged_cluster_job_gives_the_same_bytes_as_a_lagged_preco_train() {
     }
     c.start_learner();
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    let fetched = assert_same_as_preco_train(&c, &job, &flags);
     let metrics = std::fs::read_to_string(fetched.join("metrics.csv")).unwrap_or_default();
     let header: Vec<&str> = metrics
         .lines()
@@ -143,10 +147,7 @@ fn an_actor_killed_mid_job_loses_nothing() {
     });
     c.actors[0].kill();
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    assert_same_as_preco_train(&c, &job, &flags);
     let log = std::fs::read_to_string(&c.coordinator.log).unwrap_or_default();
     assert!(
         log.contains("actor lease expired"),
@@ -167,10 +168,7 @@ fn a_learner_killed_and_restarted_resumes_to_the_same_bytes() {
     }
     c.start_learner();
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    assert_same_as_preco_train(&c, &job, &flags);
     let learner_log = c
         .learner
         .as_ref()
@@ -197,10 +195,7 @@ fn a_coordinator_killed_and_restarted_keeps_the_job_and_completes_it() {
     c.coordinator = start_coordinator(&c.dir, &addr, c.lease_ms);
     assert_eq!(c.addr(), addr);
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    assert_same_as_preco_train(&c, &job, &flags);
 }
 
 #[test]
@@ -264,11 +259,9 @@ fn a_job_with_split_tasks_gives_the_same_bytes_as_preco_train_with_the_same_shar
     flags.extend(["--shards-per-task".to_string(), "2".to_string()]);
     let job = submit(&c, "pretrain", &flags);
     watch(&c, &job);
-    let fetched = c.fetch(&job);
-    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
-    let reference = embedded(&c.dir, "embedded", &args);
-    assert_same_run(&reference, &fetched);
+    let fetched = assert_same_as_preco_train(&c, &job, &flags);
     // Splitting changes the random streams, so it is a different run.
+    let args: Vec<&str> = flags.iter().map(String::as_str).collect();
     let unsplit = embedded(&c.dir, "unsplit", &args[..args.len() - 2]);
     assert!(read(&unsplit.join("policy.safetensors")) != read(&fetched.join("policy.safetensors")));
 }
