@@ -8,6 +8,7 @@
 //! iteration), so any actor computes the same bytes.
 
 use crate::worker::{TaskWorker, WorkerConfig, WorkerError};
+use preco_net::client::{AuthChannel, ClientSecurity};
 use preco_policy::store::TensorFile;
 use preco_policy::Policy;
 use preco_proto::chunks::{receive, split, ReceiveError};
@@ -20,7 +21,6 @@ use prost::Message;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
 use tracing::Instrument;
 
 /// Errors of the actor process.
@@ -69,8 +69,8 @@ pub struct ActorOptions {
     pub actor_id: String,
     /// Cores offered.
     pub cores: u32,
-    /// Transport security for every connection this actor opens.
-    pub tls: Option<tonic::transport::ClientTlsConfig>,
+    /// TLS and token for every connection this actor opens.
+    pub security: ClientSecurity,
 }
 
 /// Retry delays: 100 ms doubling to 5 s.
@@ -101,24 +101,11 @@ impl Backoff {
 }
 
 /// A lazily connecting channel to `address`.
-pub fn channel(
-    address: &str,
-    tls: Option<&tonic::transport::ClientTlsConfig>,
-) -> Result<Channel, ActorError> {
-    let bad = |message: String| ActorError::Address {
+pub fn channel(address: &str, security: &ClientSecurity) -> Result<AuthChannel, ActorError> {
+    preco_net::client::channel(address, security).map_err(|e| ActorError::Address {
         address: address.to_string(),
-        message,
-    };
-    let mut endpoint = Endpoint::from_shared(address.to_string())
-        .map_err(|e| bad(e.to_string()))?
-        .connect_timeout(Duration::from_secs(3))
-        .tcp_nodelay(true);
-    if let Some(tls) = tls {
-        endpoint = endpoint
-            .tls_config(tls.clone())
-            .map_err(|e| bad(e.to_string()))?;
-    }
-    Ok(endpoint.connect_lazy())
+        message: e.to_string(),
+    })
 }
 
 /// Runs the actor until `shutdown` resolves.
@@ -126,7 +113,7 @@ pub async fn run_actor(
     options: ActorOptions,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), ActorError> {
-    let channel = channel(&options.coordinator, options.tls.as_ref())?;
+    let channel = channel(&options.coordinator, &options.security)?;
     let mut cluster = ClusterClient::new(channel);
     let mut slots: BTreeMap<SlotId, (SlotAssignment, tokio::task::JoinHandle<()>)> =
         BTreeMap::new();
@@ -167,8 +154,8 @@ pub async fn run_actor(
                 for (slot, a) in wanted {
                     if let std::collections::btree_map::Entry::Vacant(e) = slots.entry(slot) {
                         tracing::info!(job = %a.slot.job_id, task = a.task.name(), shard = a.slot.shard, learner = %a.learner_address, "slot assigned");
-                        let tls = options.tls.clone();
-                        e.insert((a.clone(), tokio::spawn(run_slot(a, tls))));
+                        let security = options.security.clone();
+                        e.insert((a.clone(), tokio::spawn(run_slot(a, security))));
                     }
                 }
                 lease / 3
@@ -206,12 +193,12 @@ pub fn worker_config(a: &SlotAssignment) -> WorkerConfig {
 
 /// Runs one slot until its job is done, retrying with backoff through lost
 /// connections (a restarted learner answers again at its address).
-async fn run_slot(a: SlotAssignment, tls: Option<tonic::transport::ClientTlsConfig>) {
+async fn run_slot(a: SlotAssignment, security: ClientSecurity) {
     let mut backoff = Backoff::default();
     let mut local = SlotState::default();
     let span = tracing::info_span!("slot", job = %a.slot.job_id, task = a.task.name(), shard = a.slot.shard);
     loop {
-        match slot_loop(&a, tls.as_ref(), &mut local, &mut backoff)
+        match slot_loop(&a, &security, &mut local, &mut backoff)
             .instrument(span.clone())
             .await
         {
@@ -252,11 +239,11 @@ const PAYLOAD_LIMIT: usize = 1 << 30;
 
 async fn slot_loop(
     a: &SlotAssignment,
-    tls: Option<&tonic::transport::ClientTlsConfig>,
+    security: &ClientSecurity,
     local: &mut SlotState,
     backoff: &mut Backoff,
 ) -> Result<(), ActorError> {
-    let mut learner = LearnerClient::new(channel(&a.learner_address, tls)?);
+    let mut learner = LearnerClient::new(channel(&a.learner_address, security)?);
     let slot = a.slot.to_wire();
     let config = worker_config(a);
     loop {
@@ -286,7 +273,7 @@ async fn slot_loop(
 /// the weights if not held, collect, push.
 async fn collect_iteration(
     a: &SlotAssignment,
-    learner: &mut LearnerClient<Channel>,
+    learner: &mut LearnerClient<AuthChannel>,
     local: &mut SlotState,
     work: &v1::NextWorkResponse,
     config: &WorkerConfig,

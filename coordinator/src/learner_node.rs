@@ -13,6 +13,7 @@ use crate::train::{
 };
 use candle_core::Device;
 use preco_learner::{Inbox, Learner, LearnerService};
+use preco_net::client::AuthChannel;
 use preco_policy::store::TensorFile;
 use preco_policy::Policy;
 use preco_proto::chunks::split;
@@ -23,7 +24,6 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
-use tonic::transport::Channel;
 
 /// Where the learner process reaches the cluster and keeps its files.
 #[derive(Clone, Debug)]
@@ -78,7 +78,7 @@ impl RunningJob {
 /// Runs the learner's job loop until `shutdown` resolves.
 pub async fn run_learner_node(
     options: LearnerNodeOptions,
-    coordinator: Channel,
+    coordinator: AuthChannel,
     service: LearnerService,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<(), TrainError> {
@@ -164,7 +164,7 @@ pub async fn run_learner_node(
 }
 
 async fn finish(
-    cluster: &mut ClusterClient<Channel>,
+    cluster: &mut ClusterClient<AuthChannel>,
     options: &LearnerNodeOptions,
     job: &RunningJob,
     result: Result<(), TrainError>,
@@ -231,7 +231,7 @@ async fn finish(
 }
 
 async fn upload(
-    cluster: &mut ClusterClient<Channel>,
+    cluster: &mut ClusterClient<AuthChannel>,
     job_id: &str,
     name: &str,
     bytes: &[u8],
@@ -254,7 +254,7 @@ async fn upload(
 /// Downloads an artifact of a job (the source of a fine-tune or evaluate
 /// job) to `path`.
 pub async fn download(
-    jobs: &mut CoordinatorClient<Channel>,
+    jobs: &mut CoordinatorClient<AuthChannel>,
     job_id: &str,
     name: &str,
     path: &Path,
@@ -278,7 +278,7 @@ pub async fn download(
 
 async fn start_job(
     options: &LearnerNodeOptions,
-    jobs: &mut CoordinatorClient<Channel>,
+    jobs: &mut CoordinatorClient<AuthChannel>,
     service: &LearnerService,
     job: v1::LearnerJob,
     progress: tokio::sync::mpsc::Sender<v1::ProgressReport>,

@@ -29,16 +29,8 @@ impl From<CoordinatorError> for Status {
 /// Largest artifact a learner may upload (1 GiB).
 pub const MAX_ARTIFACT_BYTES: usize = 1 << 30;
 
-/// Who sent a request: the name a token layer put in its extensions, or
-/// empty.
-#[derive(Clone, Debug, Default)]
-pub struct Caller(pub String);
-
 fn caller<T>(r: &Request<T>) -> String {
-    r.extensions()
-        .get::<Caller>()
-        .map(|c| c.0.clone())
-        .unwrap_or_default()
+    preco_net::Caller::of(r)
 }
 
 /// Both coordinator services over one core.

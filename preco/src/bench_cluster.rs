@@ -288,7 +288,7 @@ pub fn bench_cluster(b: ClusterBench) -> Result<()> {
 
 /// Submits the bench job to the cluster and waits for it: (job id, seconds).
 async fn run_job(coordinator: &str, spec: &RunSpec) -> Result<(String, f64)> {
-    let mut client = connect(coordinator).await?;
+    let mut client = connect(coordinator, &Default::default()).await?;
     let t = Instant::now();
     let job = client
         .submit_job(v1::SubmitJobRequest {

@@ -1,18 +1,18 @@
 //! Clients of the job API: `preco submit` and `preco jobs`.
 
-use crate::serve::endpoint;
+use crate::serve::SecurityArgs;
 use crate::train_cmd::{run_spec, RunFlags};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::store::JobKind;
 use preco_coordinator::wire::{is_terminal, spec_to_wire};
+use preco_net::client::{AuthChannel, ClientSecurity};
 use preco_proto::v1;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
-use tonic::transport::Channel;
 
 /// Job kinds on the command line.
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -45,6 +45,8 @@ pub struct SubmitArgs {
     /// Print the whole job as JSON instead of its id.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 /// `preco jobs` commands.
@@ -103,6 +105,8 @@ pub struct At {
     /// The coordinator's address.
     #[arg(long, env = "PRECO_COORDINATOR", default_value = "127.0.0.1:50051")]
     coordinator: String,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -114,21 +118,21 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 
 /// A client of the coordinator at `addr`, retrying the connection with
 /// backoff for up to 10 s.
-pub async fn connect(addr: &str) -> Result<CoordinatorClient<Channel>> {
-    let endpoint = tonic::transport::Endpoint::from_shared(endpoint(addr))
-        .with_context(|| format!("--coordinator {addr}: not an address"))?
-        .connect_timeout(Duration::from_secs(2));
+pub async fn connect(
+    addr: &str,
+    security: &ClientSecurity,
+) -> Result<CoordinatorClient<AuthChannel>> {
     let mut delay = Duration::from_millis(100);
     let start = std::time::Instant::now();
     loop {
-        match endpoint.connect().await {
+        match preco_net::client::connect(addr, security).await {
             Ok(c) => return Ok(CoordinatorClient::new(c)),
             Err(e) if start.elapsed() < Duration::from_secs(10) => {
                 tracing::debug!(error = %e, "coordinator not reachable yet");
                 tokio::time::sleep(delay).await;
                 delay = (delay * 2).min(Duration::from_secs(2));
             }
-            Err(e) => bail!("--coordinator {addr}: cannot connect: {e}"),
+            Err(e) => bail!("--coordinator {e}"),
         }
     }
 }
@@ -196,7 +200,7 @@ pub fn submit(a: SubmitArgs) -> Result<ExitCode> {
     let spec = run_spec(&a.run, None)?;
     let wire = spec_to_wire(kind, &spec, a.from_job.as_deref());
     runtime()?.block_on(async move {
-        let mut client = connect(&a.coordinator).await?;
+        let mut client = connect(&a.coordinator, &a.security.client()?).await?;
         let job = client
             .submit_job(v1::SubmitJobRequest { spec: Some(wire) })
             .await
@@ -214,7 +218,7 @@ pub fn submit(a: SubmitArgs) -> Result<ExitCode> {
     })
 }
 
-async fn watch(client: &mut CoordinatorClient<Channel>, job_id: &str) -> Result<ExitCode> {
+async fn watch(client: &mut CoordinatorClient<AuthChannel>, job_id: &str) -> Result<ExitCode> {
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} it  {msg}")
@@ -310,7 +314,7 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
     runtime()?.block_on(async move {
         match c {
             JobsCommand::List { json, at } => {
-                let mut client = connect(&at.coordinator).await?;
+                let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 let jobs = client
                     .list_jobs(v1::ListJobsRequest {})
                     .await
@@ -336,7 +340,7 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                 }
             }
             JobsCommand::Show { job_id, json, at } => {
-                let mut client = connect(&at.coordinator).await?;
+                let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 let j = client
                     .get_job(v1::GetJobRequest { job_id })
                     .await
@@ -350,11 +354,11 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                 }
             }
             JobsCommand::Watch { job_id, at } => {
-                let mut client = connect(&at.coordinator).await?;
+                let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 return watch(&mut client, &job_id).await;
             }
             JobsCommand::Cancel { job_id, at } => {
-                let mut client = connect(&at.coordinator).await?;
+                let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 let j = client
                     .cancel_job(v1::CancelJobRequest { job_id })
                     .await
@@ -368,7 +372,7 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                 name,
                 at,
             } => {
-                let mut client = connect(&at.coordinator).await?;
+                let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 let names = match name {
                     Some(n) => vec![n],
                     None => {

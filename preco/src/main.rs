@@ -56,6 +56,8 @@ enum Command {
     Jobs(client_cmd::JobsCommand),
     /// Check a server's grpc.health.v1 status (exit 0 when SERVING).
     Healthcheck(node_cmd::HealthArgs),
+    /// Make a cluster's CA, node certificate and tokens (kept if present).
+    Pki(node_cmd::PkiArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -113,5 +115,6 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Submit(a) => client_cmd::submit(*a),
         Command::Jobs(c) => client_cmd::jobs(c),
         Command::Healthcheck(a) => node_cmd::healthcheck(a),
+        Command::Pki(a) => node_cmd::pki(a),
     }
 }

@@ -2,7 +2,10 @@
 //! `preco actor`, `preco cluster` (all of them on loopback as child
 //! processes) and `preco healthcheck`.
 
-use crate::serve::{bind, endpoint, metrics, shutdown_signal, standard_services};
+use crate::serve::{
+    bind, metrics, serve_health, shutdown_signal, standard_services, Guard, ListenArgs,
+    SecurityArgs,
+};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use preco_coordinator::core::{CoordinatorCore, CoordinatorOptions, JobLimits};
@@ -10,6 +13,8 @@ use preco_coordinator::learner_node::{run_learner_node, LearnerNodeOptions};
 use preco_coordinator::service::CoordinatorService;
 use preco_coordinator::store::JobStore;
 use preco_learner::LearnerService;
+use preco_net::client::url;
+use preco_net::layers::RateLayer;
 use preco_proto::v1::cluster_server::ClusterServer;
 use preco_proto::v1::coordinator_server::CoordinatorServer;
 use preco_proto::v1::learner_server::LearnerServer;
@@ -39,7 +44,39 @@ pub struct CoordinatorArgs {
     /// Prometheus metrics address (`/metrics`).
     #[arg(long, env = "PRECO_METRICS")]
     metrics: Option<String>,
+    #[command(flatten)]
+    limits: LimitArgs,
+    #[command(flatten)]
+    security: SecurityArgs,
+    #[command(flatten)]
+    listen_opts: ListenArgs,
 }
+
+/// What one job, and one caller, may ask of the coordinator.
+#[derive(Args, Debug)]
+pub struct LimitArgs {
+    /// Tasks per job.
+    #[arg(long, env = "PRECO_MAX_TASKS", default_value_t = JobLimits::default().max_tasks)]
+    max_tasks: usize,
+    /// Iterations per job.
+    #[arg(long, env = "PRECO_MAX_ITERATIONS", default_value_t = JobLimits::default().max_iterations)]
+    max_iterations: usize,
+    /// Environments per task of a job.
+    #[arg(long, env = "PRECO_MAX_ENVS_PER_TASK", default_value_t = JobLimits::default().max_envs_per_task)]
+    max_envs_per_task: usize,
+    /// Jobs queued or running at once per token.
+    #[arg(long, env = "PRECO_MAX_JOBS_PER_TOKEN", default_value_t = JobLimits::default().max_active_jobs_per_owner)]
+    max_jobs_per_token: usize,
+    /// SubmitJob calls per minute per token (0: no limit).
+    #[arg(long, env = "PRECO_SUBMITS_PER_MINUTE", default_value_t = 30)]
+    submits_per_minute: u32,
+}
+
+/// Largest decoded message per service: job API requests are small specs;
+/// cluster and learner messages carry 1 MiB chunks (`preco_proto::chunks`)
+/// with their envelope.
+const JOB_API_MAX_MESSAGE: usize = 256 << 10;
+const CLUSTER_MAX_MESSAGE: usize = 2 << 20;
 
 /// Waits for a server to finish its in-flight rpcs after the shutdown
 /// signal, at most 5 s (watch streams and idle client connections would
@@ -79,6 +116,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 
 pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
     runtime()?.block_on(async move {
+        let stop = shutdown_signal();
         metrics(a.metrics.as_deref())?;
         let store = JobStore::open(&a.store)?;
         let artifacts = a.artifacts.clone().unwrap_or_else(|| {
@@ -86,12 +124,20 @@ pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
                 .parent()
                 .map_or_else(|| PathBuf::from("artifacts"), |p| p.join("artifacts"))
         });
+        let limits = JobLimits {
+            max_tasks: a.limits.max_tasks,
+            max_iterations: a.limits.max_iterations,
+            max_envs_per_task: a.limits.max_envs_per_task,
+            max_active_jobs_per_owner: a.limits.max_jobs_per_token,
+            ..JobLimits::default()
+        };
+        let guard = Guard::new(&a.security, &a.listen_opts, &["/preco.v1.Cluster/"])?;
         let core = CoordinatorCore::new(
             store,
             CoordinatorOptions {
                 lease: Duration::from_millis(a.lease_ms.max(100)),
                 artifacts,
-                limits: JobLimits::default(),
+                limits,
             },
         );
         let tick = core.clone();
@@ -105,22 +151,38 @@ pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
         let service = CoordinatorService::new(core);
         let (_reporter, health, reflection) =
             standard_services(&["preco.v1.Coordinator", "preco.v1.Cluster"]).await?;
-        let (incoming, _) = bind(&a.listen, "coordinator").await?;
+        let (incoming, _) = bind(&a.listen, "coordinator", &guard).await?;
         let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+        let health_only = match &a.listen_opts.health_listen {
+            Some(addr) => Some(serve_health(addr, health.clone(), stop_rx.clone()).await?),
+            None => None,
+        };
+        let rate = RateLayer::new(
+            vec!["/preco.v1.Coordinator/SubmitJob".into()],
+            a.limits.submits_per_minute,
+        );
         let server = tokio::spawn(
-            tonic::transport::Server::builder()
-                .trace_fn(rpc_span)
+            guard
+                .server(rpc_span, rate)?
                 .add_service(health)
                 .add_service(reflection)
-                .add_service(CoordinatorServer::new(service.clone()))
-                .add_service(ClusterServer::new(service))
+                .add_service(
+                    CoordinatorServer::new(service.clone())
+                        .max_decoding_message_size(JOB_API_MAX_MESSAGE),
+                )
+                .add_service(
+                    ClusterServer::new(service).max_decoding_message_size(CLUSTER_MAX_MESSAGE),
+                )
                 .serve_with_incoming_shutdown(incoming, async move {
                     let _ = stop_rx.changed().await;
                 }),
         );
-        shutdown_signal().await;
+        stop.await;
         let _ = stop_tx.send(true);
         drain(server, "coordinator").await?;
+        if let Some(h) = health_only {
+            let _ = h.await;
+        }
         tracing::info!("coordinator stopped");
         Ok(ExitCode::SUCCESS)
     })
@@ -147,6 +209,10 @@ pub struct LearnerArgs {
     /// Prometheus metrics address (`/metrics`).
     #[arg(long, env = "PRECO_METRICS")]
     metrics: Option<String>,
+    #[command(flatten)]
+    security: SecurityArgs,
+    #[command(flatten)]
+    listen_opts: ListenArgs,
 }
 
 /// An id kept in `dir/name`, made once from the host name and process.
@@ -174,6 +240,7 @@ fn hostname() -> String {
 
 pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
     runtime()?.block_on(async move {
+        let stop = shutdown_signal();
         metrics(a.metrics.as_deref())?;
         std::fs::create_dir_all(&a.data)
             .with_context(|| format!("--data {}: cannot create", a.data.display()))?;
@@ -182,15 +249,26 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
             None => stable_id(&a.data, "learner")?,
         };
         let service = LearnerService::new();
+        let guard = Guard::new(&a.security, &a.listen_opts, &["/preco.v1.Learner/"])?;
+        let client = a.security.client()?;
         let (_reporter, health, reflection) = standard_services(&["preco.v1.Learner"]).await?;
-        let (incoming, local) = bind(&a.listen, "learner").await?;
-        let advertise = endpoint(&a.advertise.unwrap_or_else(|| local.to_string()));
-        let server = tonic::transport::Server::builder()
-            .trace_fn(rpc_span)
+        let (incoming, local) = bind(&a.listen, "learner", &guard).await?;
+        let advertise = url(
+            &a.advertise.unwrap_or_else(|| local.to_string()),
+            guard.tls(),
+        );
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let health_only = match &a.listen_opts.health_listen {
+            Some(addr) => Some(serve_health(addr, health.clone(), stop_rx.clone()).await?),
+            None => None,
+        };
+        let server = guard
+            .server(rpc_span, RateLayer::new(Vec::new(), 0))?
             .add_service(health)
             .add_service(reflection)
-            .add_service(LearnerServer::new(service.clone()));
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+            .add_service(
+                LearnerServer::new(service.clone()).max_decoding_message_size(CLUSTER_MAX_MESSAGE),
+            );
         let mut server_stop = stop_rx.clone();
         let server = tokio::spawn(async move {
             server
@@ -199,7 +277,7 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
                 })
                 .await
         });
-        let channel = preco_actor::service::channel(&endpoint(&a.coordinator), None)?;
+        let channel = preco_net::client::channel(&a.coordinator, &client)?;
         let options = LearnerNodeOptions {
             learner_id,
             advertise,
@@ -209,10 +287,13 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
         let node = tokio::spawn(run_learner_node(options, channel, service, async move {
             let _ = node_stop.changed().await;
         }));
-        shutdown_signal().await;
+        stop.await;
         let _ = stop_tx.send(true);
         node.await.context("learner loop")??;
         drain(server, "learner").await?;
+        if let Some(h) = health_only {
+            let _ = h.await;
+        }
         tracing::info!("learner stopped");
         Ok(ExitCode::SUCCESS)
     })
@@ -230,20 +311,39 @@ pub struct ActorArgs {
     /// Prometheus metrics address (`/metrics`).
     #[arg(long, env = "PRECO_METRICS")]
     metrics: Option<String>,
+    #[command(flatten)]
+    security: SecurityArgs,
+    /// Plaintext address serving only grpc.health.v1 (SERVING while the
+    /// actor runs), for container probes.
+    #[arg(long, env = "PRECO_HEALTH_LISTEN")]
+    health_listen: Option<String>,
 }
 
 pub fn actor(a: ActorArgs) -> Result<ExitCode> {
     runtime()?.block_on(async move {
+        let stop = shutdown_signal();
         metrics(a.metrics.as_deref())?;
         let options = preco_actor::service::ActorOptions {
-            coordinator: endpoint(&a.coordinator),
+            coordinator: a.coordinator.clone(),
             actor_id: a
                 .actor_id
                 .unwrap_or_else(|| format!("actor-{}-{}", hostname(), std::process::id())),
             cores: rayon::current_num_threads() as u32,
-            tls: None,
+            security: a.security.client()?,
         };
-        preco_actor::service::run_actor(options, shutdown_signal()).await?;
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let health_only = match &a.health_listen {
+            Some(addr) => {
+                let (_reporter, health, _) = standard_services(&["preco.v1.Actor"]).await?;
+                Some(serve_health(addr, health, stop_rx).await?)
+            }
+            None => None,
+        };
+        preco_actor::service::run_actor(options, stop).await?;
+        let _ = stop_tx.send(true);
+        if let Some(h) = health_only {
+            let _ = h.await;
+        }
         Ok(ExitCode::SUCCESS)
     })
 }
@@ -259,17 +359,19 @@ pub struct HealthArgs {
     /// Seconds to wait for an answer.
     #[arg(long, default_value_t = 3)]
     timeout: u64,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 pub fn healthcheck(a: HealthArgs) -> Result<ExitCode> {
     runtime()?.block_on(async move {
-        let channel = tonic::transport::Endpoint::from_shared(endpoint(&a.addr))
-            .with_context(|| format!("{}: not an address", a.addr))?
-            .connect_timeout(Duration::from_secs(a.timeout))
-            .timeout(Duration::from_secs(a.timeout))
-            .connect()
-            .await
-            .with_context(|| format!("{}: cannot connect", a.addr))?;
+        let security = a.security.client()?;
+        let channel = tokio::time::timeout(
+            Duration::from_secs(a.timeout),
+            preco_net::client::connect(&a.addr, &security),
+        )
+        .await
+        .map_err(|_| anyhow::anyhow!("{}: no answer in {} s", a.addr, a.timeout))??;
         let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
         let r = client
             .check(tonic_health::pb::HealthCheckRequest {
@@ -291,6 +393,30 @@ pub fn healthcheck(a: HealthArgs) -> Result<ExitCode> {
             ExitCode::from(1)
         })
     })
+}
+
+/// `preco pki` options.
+#[derive(Args, Debug)]
+pub struct PkiArgs {
+    /// Folder for ca.crt, ca.key, tls.crt, tls.key, token, user-token and
+    /// tokens.
+    #[arg(long)]
+    out: PathBuf,
+    /// Host names and addresses the node certificate covers.
+    #[arg(long, value_delimiter = ',', default_value = "localhost,127.0.0.1")]
+    hosts: Vec<String>,
+}
+
+pub fn pki(a: PkiArgs) -> Result<ExitCode> {
+    match preco_net::pki::ensure(&a.out, &a.hosts)? {
+        preco_net::pki::Outcome::Kept => println!("{}: PKI already there, kept", a.out.display()),
+        preco_net::pki::Outcome::Made => println!(
+            "{}: made a CA, a node certificate for {} and tokens",
+            a.out.display(),
+            a.hosts.join(", ")
+        ),
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `preco cluster` options.
@@ -377,7 +503,7 @@ pub fn cluster(a: ClusterArgs) -> Result<ExitCode> {
         a.actors,
         a.dir.join("logs").display()
     );
-    runtime()?.block_on(shutdown_signal());
+    runtime()?.block_on(async { shutdown_signal().await });
     for c in &children {
         terminate(c.id());
     }

@@ -184,20 +184,46 @@ pub struct Cluster {
     pub actors: Vec<Proc>,
     /// Lease in milliseconds.
     pub lease_ms: u64,
+    /// Extra flags of each role and of clients.
+    pub flags: NodeFlags,
+}
+
+/// Extra flags per role (TLS and token settings, limits).
+#[derive(Clone, Debug, Default)]
+pub struct NodeFlags {
+    /// The coordinator's.
+    pub coordinator: Vec<String>,
+    /// The learner's.
+    pub learner: Vec<String>,
+    /// Each actor's.
+    pub actor: Vec<String>,
+    /// Every client command's (`preco submit`, `preco jobs`).
+    pub client: Vec<String>,
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
 }
 
 impl Cluster {
     /// Starts the cluster (lease 1 s, so lost members move fast).
     pub fn start(name: &str, actors: usize) -> Cluster {
+        Cluster::start_with(name, actors, NodeFlags::default())
+    }
+
+    /// Starts the cluster with extra flags per role.
+    pub fn start_with(name: &str, actors: usize, flags: NodeFlags) -> Cluster {
         let dir = scratch(name);
         let lease_ms = 1000;
-        let coordinator = start_coordinator(&dir, "127.0.0.1:0", lease_ms);
+        let coordinator =
+            start_coordinator_with(&dir, "127.0.0.1:0", lease_ms, &strs(&flags.coordinator));
         let mut c = Cluster {
             learner: None,
             actors: Vec::new(),
             coordinator,
             dir,
             lease_ms,
+            flags,
         };
         c.start_learner();
         for i in 0..actors {
@@ -215,34 +241,29 @@ impl Cluster {
     pub fn start_learner(&mut self) {
         let data = self.dir.join("learner");
         let addr = self.addr();
-        self.learner = Some(Proc::start(
-            &self.dir,
+        let data = data.display().to_string();
+        let mut args = vec![
             "learner",
-            &[
-                "learner",
-                "--coordinator",
-                &addr,
-                "--listen",
-                "127.0.0.1:0",
-                "--data",
-                &data.display().to_string(),
-                "--learner-id",
-                "learner-0",
-            ],
-            true,
-        ));
+            "--coordinator",
+            &addr,
+            "--listen",
+            "127.0.0.1:0",
+            "--data",
+            &data,
+            "--learner-id",
+            "learner-0",
+        ];
+        args.extend(strs(&self.flags.learner));
+        self.learner = Some(Proc::start(&self.dir, "learner", &args, true));
     }
 
     /// Starts actor `i`.
     pub fn start_actor(&mut self, i: usize) {
         let addr = self.addr();
         let id = format!("actor-{i}");
-        self.actors.push(Proc::start(
-            &self.dir,
-            &id,
-            &["actor", "--coordinator", &addr, "--actor-id", &id],
-            false,
-        ));
+        let mut args = vec!["actor", "--coordinator", &addr, "--actor-id", &id];
+        args.extend(strs(&self.flags.actor));
+        self.actors.push(Proc::start(&self.dir, &id, &args, false));
     }
 
     /// Runs a `preco` client command against the coordinator.
@@ -250,6 +271,7 @@ impl Cluster {
         let mut all: Vec<&str> = args.to_vec();
         let addr = self.addr();
         all.extend(["--coordinator", &addr]);
+        all.extend(strs(&self.flags.client));
         run(&all, Duration::from_secs(240))
     }
 
@@ -272,20 +294,24 @@ impl Cluster {
 
 /// Starts a coordinator on `listen` with its store in `dir/store`.
 pub fn start_coordinator(dir: &Path, listen: &str, lease_ms: u64) -> Proc {
-    Proc::start(
-        dir,
+    start_coordinator_with(dir, listen, lease_ms, &[])
+}
+
+/// [`start_coordinator`] with extra flags.
+pub fn start_coordinator_with(dir: &Path, listen: &str, lease_ms: u64, extra: &[&str]) -> Proc {
+    let store = dir.join("store/jobs.redb").display().to_string();
+    let lease = lease_ms.to_string();
+    let mut args = vec![
         "coordinator",
-        &[
-            "coordinator",
-            "--listen",
-            listen,
-            "--store",
-            &dir.join("store/jobs.redb").display().to_string(),
-            "--lease-ms",
-            &lease_ms.to_string(),
-        ],
-        true,
-    )
+        "--listen",
+        listen,
+        "--store",
+        &store,
+        "--lease-ms",
+        &lease,
+    ];
+    args.extend_from_slice(extra);
+    Proc::start(dir, "coordinator", &args, true)
 }
 
 /// Runs `preco train` with `args` into `dir/name` and returns the folder.
