@@ -55,7 +55,7 @@ services:
       - "127.0.0.1:${PRECO_PORT:-50051}:50051"
       - "127.0.0.1:${PRECO_METRICS_PORT:-9091}:9091"
     healthcheck:
-      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "127.0.0.1:50061"]
+      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "--plaintext", "127.0.0.1:50061"]
       interval: 2s
       timeout: 5s
       retries: 30
@@ -81,7 +81,7 @@ services:
     ports:
       - "127.0.0.1:${PRECO_LEARNER_METRICS_PORT:-9092}:9092"
     healthcheck:
-      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "127.0.0.1:50062"]
+      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "--plaintext", "127.0.0.1:50062"]
       interval: 2s
       timeout: 5s
       retries: 30
@@ -100,7 +100,7 @@ services:
     expose:
       - "9093"
     healthcheck:
-      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "127.0.0.1:50063"]
+      test: ["CMD", "/usr/local/bin/preco", "healthcheck", "--plaintext", "127.0.0.1:50063"]
       interval: 2s
       timeout: 5s
       retries: 30

@@ -17,7 +17,7 @@ fail() { echo "${PRECO_PROJECT_TAG:-compose}: FAILED: $*" >&2; exit 1; }
 
 teardown() {
     local code=$?
-    [[ -n "$deadline" ]] && kill "$deadline" 2>/dev/null
+    [[ -n "$deadline" ]] && { pkill -P "$deadline" 2>/dev/null; kill "$deadline" 2>/dev/null; }
     [[ -n "$watcher" ]] && kill "$watcher" 2>/dev/null
     if [[ $code -ne 0 ]]; then
         echo "--- logs (last 40 lines per service)"

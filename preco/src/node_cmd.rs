@@ -359,13 +359,22 @@ pub struct HealthArgs {
     /// Seconds to wait for an answer.
     #[arg(long, default_value_t = 3)]
     timeout: u64,
+    /// Plaintext, whatever TLS settings the environment holds (for the
+    /// health-only listener, `--health-listen`, from inside a node's
+    /// container).
+    #[arg(long)]
+    plaintext: bool,
     #[command(flatten)]
     security: SecurityArgs,
 }
 
 pub fn healthcheck(a: HealthArgs) -> Result<ExitCode> {
     runtime()?.block_on(async move {
-        let security = a.security.client()?;
+        let security = if a.plaintext {
+            preco_net::client::ClientSecurity::default()
+        } else {
+            a.security.client()?
+        };
         let channel = tokio::time::timeout(
             Duration::from_secs(a.timeout),
             preco_net::client::connect(&a.addr, &security),
@@ -373,13 +382,16 @@ pub fn healthcheck(a: HealthArgs) -> Result<ExitCode> {
         .await
         .map_err(|_| anyhow::anyhow!("{}: no answer in {} s", a.addr, a.timeout))??;
         let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
-        let r = client
-            .check(tonic_health::pb::HealthCheckRequest {
+        let r = tokio::time::timeout(
+            Duration::from_secs(a.timeout),
+            client.check(tonic_health::pb::HealthCheckRequest {
                 service: a.service.clone(),
-            })
-            .await
-            .with_context(|| format!("{}: health check failed", a.addr))?
-            .into_inner();
+            }),
+        )
+        .await
+        .map_err(|_| anyhow::anyhow!("{}: no answer in {} s", a.addr, a.timeout))?
+        .with_context(|| format!("{}: health check failed", a.addr))?
+        .into_inner();
         let serving =
             r.status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
         println!(
