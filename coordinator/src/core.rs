@@ -261,6 +261,12 @@ impl CoordinatorCore {
         }
         let config = config.resolved().map_err(|e| match e {
             TrainError::Task(e) => invalid("spec.tasks", e.to_string()),
+            // The network settings a spec can give are named as its fields.
+            TrainError::Policy(preco_policy::PolicyError::InvalidConfig(e))
+                if matches!(e.field, "layers" | "d_model" | "d_ff") =>
+            {
+                invalid(&format!("spec.{}", e.field), e.to_string())
+            }
             other => invalid("spec", other.to_string()),
         })?;
         if let Some(src) = &source {

@@ -196,7 +196,7 @@ impl TrainConfig {
             .max()
             .unwrap_or(0)
             .max(self.policy.other_dim);
-        self.policy.validate()?;
+        self.policy.validate().map_err(PolicyError::from)?;
         self.ppo.validate()?;
         if let Some(rows) = &self.fixed_robot {
             let body = preco_sim::Body::from_codes(rows)
@@ -401,6 +401,10 @@ pub fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usize), Tra
     }
     let config: TrainConfig = serde_json::from_str(f.meta("train/config", path)?)
         .map_err(|e| err(format!("metadata `train/config`: {e}")))?;
+    config
+        .policy
+        .validate()
+        .map_err(|e| err(format!("metadata `train/config`: policy.{e}")))?;
     let iteration = f
         .meta("train/iteration", path)?
         .parse()

@@ -81,13 +81,12 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             ));
         }
     }
+    // Network sizes (layers, d_model, d_ff) are checked with the rest of the
+    // network configuration when the job is submitted (`PolicyConfig::validate`).
     for (field, v) in [
         ("spec.steps_per_task", s.steps_per_task),
         ("spec.envs_per_task", s.envs_per_task),
         ("spec.shards_per_task", s.shards_per_task),
-        ("spec.layers", s.layers),
-        ("spec.d_model", s.d_model),
-        ("spec.d_ff", s.d_ff),
         ("spec.epochs", s.epochs),
         ("spec.minibatches", s.minibatches),
     ] {

@@ -77,35 +77,56 @@ impl PolicyConfig {
         }
     }
 
-    /// Checks the sizes are usable.
-    pub fn validate(&self) -> Result<(), crate::PolicyError> {
-        let bad = |field: &str, value: String| {
-            Err(crate::PolicyError::Config {
-                field: field.into(),
-                value,
-            })
+    /// Checks the sizes are usable; every path that builds a network
+    /// ([`crate::Policy::new`], weights and checkpoint files, training
+    /// configs and job specs) goes through here, so a 0 width, head or layer
+    /// count is this error (field and value named) instead of a panic in the
+    /// weight initialisation.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let at_least = |field: &'static str, value: usize, min: usize| {
+            if value < min {
+                Err(ConfigError {
+                    field,
+                    value: value.to_string(),
+                    requirement: format!("must be ≥ {min}"),
+                })
+            } else {
+                Ok(())
+            }
         };
-        if self.n_cells == 0 {
-            return bad("n_cells", self.n_cells.to_string());
+        at_least("n_cells", self.n_cells, 1)?;
+        at_least("token_dim", self.token_dim, MODULAR_DIM)?;
+        at_least("layers", self.layers, 1)?;
+        at_least("heads", self.heads, 1)?;
+        at_least("d_model", self.d_model, 1)?;
+        if !self.d_model.is_multiple_of(self.heads) {
+            return Err(ConfigError {
+                field: "d_model",
+                value: self.d_model.to_string(),
+                requirement: format!("must be a multiple of heads = {}", self.heads),
+            });
         }
-        if self.token_dim < MODULAR_DIM {
-            return bad("token_dim", self.token_dim.to_string());
-        }
-        if self.layers == 0 {
-            return bad("layers", self.layers.to_string());
-        }
-        if self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
-            return bad(
-                "heads",
-                format!("{} (d_model {})", self.heads, self.d_model),
-            );
-        }
-        if self.d_ff == 0 || self.decoder_hidden == 0 {
-            return bad("d_ff", self.d_ff.to_string());
-        }
+        at_least("d_ff", self.d_ff, 1)?;
+        at_least("decoder_hidden", self.decoder_hidden, 1)?;
         if !(self.action_std.is_finite() && self.action_std > 0.0) {
-            return bad("action_std", self.action_std.to_string());
+            return Err(ConfigError {
+                field: "action_std",
+                value: self.action_std.to_string(),
+                requirement: "must be a positive number".into(),
+            });
         }
         Ok(())
     }
+}
+
+/// An unusable [`PolicyConfig`] value: `d_model: 0 (must be ≥ 1)`.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {value} ({requirement})")]
+pub struct ConfigError {
+    /// The [`PolicyConfig`] field.
+    pub field: &'static str,
+    /// Its value.
+    pub value: String,
+    /// What it must be.
+    pub requirement: String,
 }

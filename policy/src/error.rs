@@ -8,7 +8,10 @@ pub enum PolicyError {
     /// A tensor operation failed (a shape bug or an allocation failure).
     #[error("tensor operation: {0}")]
     Tensor(#[from] candle_core::Error),
-    /// An unusable configuration value.
+    /// An unusable network configuration ([`crate::PolicyConfig::validate`]).
+    #[error("policy config: {0}")]
+    InvalidConfig(#[from] crate::config::ConfigError),
+    /// An unusable value of another setting (device, serialisation).
     #[error("policy config: field `{field}` has unusable value {value}")]
     Config {
         /// Config field.

@@ -52,7 +52,7 @@ pub mod trajectory;
 pub mod weights;
 
 pub use actions::{ActMode, Acted, Evaluation};
-pub use config::{PolicyConfig, Variant};
+pub use config::{ConfigError, PolicyConfig, Variant};
 pub use error::PolicyError;
 pub use input::{ObsBatch, ObsRow, PolicyInput};
 pub use model::{Policy, PolicyOutput};

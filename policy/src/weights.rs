@@ -97,7 +97,7 @@ pub fn config_from_file(f: &TensorFile, path: &Path) -> Result<PolicyConfig, Pol
         })?;
     config.validate().map_err(|e| PolicyError::File {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        message: format!("metadata `config`: {e}"),
     })?;
     Ok(config)
 }

@@ -272,3 +272,66 @@ fn weights_round_trip_and_wrong_shapes_are_named() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn zero_sizes_and_widths_not_divisible_by_the_heads_are_errors_naming_the_field() {
+    type Spoil = fn(&mut PolicyConfig);
+    let cases: [(&str, &str, Spoil); 8] = [
+        ("layers", "layers: 0 (must be ≥ 1)", |c| c.layers = 0),
+        ("heads", "heads: 0 (must be ≥ 1)", |c| c.heads = 0),
+        ("d_model", "d_model: 0 (must be ≥ 1)", |c| c.d_model = 0),
+        (
+            "d_model",
+            "d_model: 15 (must be a multiple of heads = 2)",
+            |c| c.d_model = 15,
+        ),
+        ("d_ff", "d_ff: 0 (must be ≥ 1)", |c| c.d_ff = 0),
+        ("decoder_hidden", "decoder_hidden: 0 (must be ≥ 1)", |c| {
+            c.decoder_hidden = 0
+        }),
+        ("n_cells", "n_cells: 0 (must be ≥ 1)", |c| c.n_cells = 0),
+        ("action_std", "action_std: NaN", |c| c.action_std = f32::NAN),
+    ];
+    for variant in [Variant::Shared, Variant::Separate] {
+        for (field, message, spoil) in cases {
+            let mut c = tiny(variant);
+            spoil(&mut c);
+            assert_eq!(c.validate().unwrap_err().field, field);
+            match Policy::new(c, 0, &Device::Cpu) {
+                Err(preco_policy::PolicyError::InvalidConfig(e)) => {
+                    assert_eq!(e.field, field);
+                    assert!(e.to_string().starts_with(message), "{field}: {e}");
+                }
+                other => panic!("{field}: expected a config error, got {other:?}"),
+            }
+        }
+    }
+}
+
+#[test]
+fn a_weights_file_with_zero_sizes_in_its_metadata_is_an_error_naming_the_file_and_field() {
+    let dir = std::env::temp_dir().join(format!("preco-policy-zero-{}", std::process::id()));
+    let good = dir.join("policy.safetensors");
+    let c = tiny(Variant::Shared);
+    Policy::new(c.clone(), 1, &Device::Cpu)
+        .unwrap()
+        .save(&good, serde_json::Value::Null)
+        .unwrap();
+    for (field, value) in [("layers", 0), ("d_model", 0), ("d_ff", 0), ("heads", 0)] {
+        let mut f = preco_policy::TensorFile::load(&good).unwrap();
+        let mut config: serde_json::Value = serde_json::from_str(&f.metadata["config"]).unwrap();
+        config[field] = value.into();
+        f.metadata.insert("config".into(), config.to_string());
+        let crafted = dir.join(format!("crafted-{field}.safetensors"));
+        f.save(&crafted).unwrap();
+        let e = Policy::load(&crafted, &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&format!("crafted-{field}.safetensors"))
+                && e.contains(&format!("{field}: 0 (must be ≥ 1)")),
+            "{e}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -5,11 +5,11 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::{
-    Preset, RunSpec, StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE,
+    Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer, CHECKPOINT_FILE,
 };
 use preco_envs::TaskId;
 use preco_learner::ActionRatio;
-use preco_policy::Variant;
+use preco_policy::{PolicyError, Variant};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -232,7 +232,24 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
         }
         None => None,
     };
-    Ok(spec.to_config(base))
+    let config = spec.to_config(base);
+    // The network settings are checked (as the run will check them) here so
+    // that the error names where a bad value came from: the flag, or the
+    // config file.
+    if let Err(TrainError::Policy(PolicyError::InvalidConfig(e))) = config.clone().resolved() {
+        let flag = match e.field {
+            "layers" => a.run.layers.map(|v| ("--layers", v)),
+            "d_model" => a.run.d_model.map(|v| ("--d-model", v)),
+            "d_ff" => a.run.d_ff.map(|v| ("--d-ff", v)),
+            _ => None,
+        };
+        match (flag, &a.config) {
+            (Some((flag, v)), _) => bail!("{flag} {v}: {e}"),
+            (None, Some(path)) => bail!("{}: policy.{e}", path.display()),
+            (None, None) => bail!("policy config: {e}"),
+        }
+    }
+    Ok(config)
 }
 
 /// `--resume` continues the saved run as it was configured: only

@@ -582,3 +582,64 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
     assert_eq!(v["results"][0]["body"], serde_json::json!(body), "{v}");
     assert_eq!(v["results"][0]["design_success"], true);
 }
+
+#[test]
+fn train_with_a_zero_network_size_is_an_error_naming_the_flag_or_the_file() {
+    let tmp = TempDir::new("train-zero");
+    let out = tmp.path("run");
+    for (flag, field) in [
+        ("--d-model", "d_model"),
+        ("--layers", "layers"),
+        ("--d-ff", "d_ff"),
+    ] {
+        let o = preco([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            flag,
+            "0",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert_code(&o, 2, flag);
+        let e = stderr(&o);
+        assert!(
+            e.contains(&format!("{flag} 0: {field}: 0 (must be ≥ 1)")) && !e.contains("panicked"),
+            "{e}"
+        );
+    }
+    // A config file with 0 layers is named, with the field.
+    let config = tmp.path("config.json");
+    let mut c: Value = serde_json::from_str(
+        r#"{"tasks":["Walker-v0"],"iterations":1,"steps_per_task":64,"envs_per_task":2,
+            "seed":0,"width":5,"height":5,"eval_interval":1,"checkpoint_interval":1,
+            "lr_horizon":null}"#,
+    )
+    .unwrap();
+    c["policy"] = serde_json::json!({
+        "variant": "shared", "n_cells": 25, "token_dim": 54, "other_dim": 0, "layers": 0,
+        "heads": 1, "d_model": 16, "d_ff": 32, "decoder_hidden": 16, "action_std": 0.2,
+        "critic_output_relu": false
+    });
+    c["ppo"] = serde_json::json!({
+        "gamma": 0.99, "gae_lambda": 0.95, "clip": 0.1, "value_coef": 0.5,
+        "entropy_coef": 0.01, "lr": 2.5e-4, "adam_eps": 1e-5, "max_grad_norm": 0.5,
+        "epochs": 1, "minibatches": 2
+    });
+    write_json(&config, &c);
+    let o = preco([
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "config file with 0 layers");
+    let e = stderr(&o);
+    assert!(
+        e.contains("config.json") && e.contains("policy.layers: 0 (must be ≥ 1)"),
+        "{e}"
+    );
+}
