@@ -89,7 +89,8 @@ pub struct TrainConfig {
     pub eval_interval: usize,
     /// Iterations between checkpoints (one is always written at the end).
     pub checkpoint_interval: usize,
-    /// Learning-rate decay horizon in iterations (default: `iterations`).
+    /// Learning-rate decay horizon in iterations; `None`: `iterations`,
+    /// which a resumed run extends (decisions D15, D27).
     pub lr_horizon: Option<usize>,
     /// Policy lag: 0 (the default) is synchronous, every iteration collected
     /// with the newest weights; 1 collects iteration j with the weights of
@@ -235,6 +236,18 @@ impl TrainConfig {
         self
     }
 
+    /// The learning-rate decay horizon in iterations: `lr_horizon` if it
+    /// was set, otherwise the run's `iterations` (which `--resume
+    /// --iterations N` extends; decisions D15, D27).
+    pub fn lr_decay_horizon(&self) -> usize {
+        self.lr_horizon.unwrap_or(self.iterations)
+    }
+
+    /// The learning rate of iteration `j`: `lr0·max(0, 1 − j/H)`.
+    pub fn lr_at(&self, j: usize) -> f64 {
+        linear_lr(self.ppo.lr, j, self.lr_decay_horizon())
+    }
+
     /// Steps each environment takes per iteration.
     pub fn horizon(&self) -> usize {
         self.steps_per_task / self.envs_per_task.max(1)
@@ -315,6 +328,17 @@ fn one() -> usize {
     1
 }
 
+/// A learning rate in short scientific notation: `2.5e-4`, `3e-4`.
+pub fn fmt_lr(x: f64) -> String {
+    let s = format!("{x:.4e}");
+    match s.split_once('e') {
+        Some((m, e)) if m.contains('.') => {
+            format!("{}e{e}", m.trim_end_matches('0').trim_end_matches('.'))
+        }
+        _ => s,
+    }
+}
+
 impl IterationReport {
     /// An iteration's metrics row, by column name (what `metrics.csv`
     /// holds and the service reports).
@@ -372,6 +396,9 @@ pub struct Trainer {
     metrics: Option<MetricsSink>,
     /// The iteration the run (re)started at.
     resumed_at: usize,
+    /// The planned iterations saved in the checkpoint a resumed run started
+    /// from (for the learning-rate schedule's log line).
+    planned_before: Option<usize>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -445,17 +472,16 @@ impl RunProgress {
     }
 }
 
-/// A checkpoint's config made ready to continue: the learning-rate horizon
-/// pinned to the first run's, and `iterations`, if given, as the new total.
+/// A checkpoint's config made ready to continue, with `iterations`, if
+/// given, as the new total. An explicit learning-rate horizon is kept; a
+/// defaulted one (`lr_horizon: None`) stays defaulted, so it follows the new
+/// total and extending a run extends the decay (decisions D27).
 pub fn resume_config(
     f: &TensorFile,
     path: &Path,
     iterations: Option<usize>,
 ) -> Result<TrainConfig, TrainError> {
     let (mut config, _) = read_run(f, path)?;
-    if config.lr_horizon.is_none() {
-        config.lr_horizon = Some(config.iterations);
-    }
     if let Some(n) = iterations {
         config.iterations = n;
     }
@@ -593,11 +619,13 @@ impl Trainer {
             started: Instant::now(),
             metrics: None,
             resumed_at: progress.iteration,
+            planned_before: None,
         })
     }
 
     /// Continues the run saved in `checkpoint`; `iterations`, if given,
-    /// replaces the planned total (the learning-rate horizon stays as saved).
+    /// replaces the planned total (and the learning-rate horizon with it,
+    /// unless the run set one explicitly; decisions D27).
     pub fn resume(
         checkpoint: &Path,
         out_dir: PathBuf,
@@ -634,13 +662,16 @@ impl Trainer {
             rollouts = rollouts.lagged(acting);
         }
         let progress = RunProgress::read(&f, checkpoint)?;
-        Trainer::from_sides(
+        let (saved, _) = read_run(&f, checkpoint)?;
+        let mut trainer = Trainer::from_sides(
             config,
             out_dir,
             Box::new(rollouts),
             Box::new(learner),
             progress,
-        )
+        )?;
+        trainer.planned_before = Some(saved.iterations);
+        Ok(trainer)
     }
 
     /// The resolved configuration.
@@ -663,14 +694,52 @@ impl Trainer {
         &self.out_dir
     }
 
+    /// The learning-rate schedule in words, as the run logs it at its
+    /// start: `linear 2.5e-4 → 0 over 5 iterations (horizon extended from 2
+    /// by --iterations on resume); resuming at iteration 2 with lr 1.5e-4`.
+    pub fn lr_schedule(&self) -> String {
+        let c = &self.config;
+        let h = c.lr_decay_horizon();
+        let mut s = if h == 0 {
+            format!("constant {} (--lr-horizon 0)", fmt_lr(c.ppo.lr))
+        } else {
+            let why = match (c.lr_horizon, self.planned_before) {
+                (Some(_), _) => "--lr-horizon".to_string(),
+                (None, Some(before)) if before < c.iterations => {
+                    format!("horizon extended from {before} by --iterations on resume")
+                }
+                (None, Some(before)) if before > c.iterations => {
+                    format!("horizon shortened from {before} by --iterations on resume")
+                }
+                (None, _) => "the run's --iterations".to_string(),
+            };
+            format!(
+                "linear {} → 0 over {h} iterations ({why})",
+                fmt_lr(c.ppo.lr)
+            )
+        };
+        if self.iteration > 0 {
+            s += &format!(
+                "; resuming at iteration {} with lr {}",
+                self.iteration,
+                fmt_lr(c.lr_at(self.iteration))
+            );
+        }
+        let (first_zero, last) = (h.max(self.iteration), c.iterations.saturating_sub(1));
+        if h > 0 && first_zero < c.iterations {
+            s += &if first_zero == last {
+                format!("; iteration {last} runs at lr 0")
+            } else {
+                format!("; iterations {first_zero}–{last} run at lr 0")
+            };
+        }
+        s
+    }
+
     /// Rollouts of every task, then one PPO update.
     pub fn step(&mut self) -> Result<IterationReport, TrainError> {
         let j = self.iteration;
-        let lr = linear_lr(
-            self.config.ppo.lr,
-            j,
-            self.config.lr_horizon.unwrap_or(self.config.iterations),
-        );
+        let lr = self.config.lr_at(j);
         let t0 = Instant::now();
         let version = self.updates.version();
         let batches: Vec<TrajectoryBatch> =
@@ -732,6 +801,12 @@ impl Trainer {
             path: self.out_dir.clone(),
             source,
         })?;
+        let h = self.config.lr_decay_horizon();
+        if h > 0 && h.max(self.iteration) < self.config.iterations {
+            tracing::warn!("lr schedule: {}", self.lr_schedule());
+        } else {
+            tracing::info!("lr schedule: {}", self.lr_schedule());
+        }
         while self.iteration < self.config.iterations {
             let mut report = self.step()?;
             let j = report.iteration;

@@ -5,7 +5,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::{
-    Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer, CHECKPOINT_FILE,
+    fmt_lr, Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer,
+    CHECKPOINT_FILE,
 };
 use preco_envs::TaskId;
 use preco_learner::ActionRatio;
@@ -108,9 +109,11 @@ pub struct RunFlags {
     #[arg(long)]
     lr: Option<f64>,
     /// Iterations over which the learning rate decays linearly to 0
-    /// (default: `--iterations`). Give the planned length of a longer run
-    /// to reproduce its first iterations, e.g. 2000 for the first 1M steps
-    /// of the paper's from-scratch run.
+    /// (default: `--iterations`, also the new one of `--resume
+    /// --iterations N`; an explicit horizon is kept on resume; decisions
+    /// D27). Give the planned length of a longer run to reproduce its first
+    /// iterations, e.g. 2000 for the first 1M steps of the paper's
+    /// from-scratch run.
     #[arg(long)]
     lr_horizon: Option<usize>,
     /// PPO ratio of design steps: `joint` (the reference, default) or
@@ -355,10 +358,11 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         }
         bar.set_position(r.iteration as u64 + 1);
         bar.set_message(format!(
-            "steps {}  eval {}  train {}  {:.0} steps/s",
+            "steps {}  eval {}  train {}  lr {}  {:.0} steps/s",
             r.timesteps,
             fmt_score(last_eval),
             fmt_score(r.train_score),
+            fmt_lr(r.update.lr),
             (c.steps_per_task * c.tasks.len()) as f64
                 / (r.rollout_seconds + r.update_seconds).max(1e-9)
         ));

@@ -643,3 +643,163 @@ fn train_with_a_zero_network_size_is_an_error_naming_the_flag_or_the_file() {
         "{e}"
     );
 }
+
+/// `preco` with info-level logs (the run's log lines on stderr).
+fn preco_logged<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    Command::new(env!("CARGO_BIN_EXE_preco"))
+        .args(args)
+        .env("RUST_LOG", "info")
+        .output()
+        .expect("run the preco binary")
+}
+
+/// The values of column `name` of a metrics CSV, as written.
+fn csv_column(path: &Path, name: &str) -> Vec<String> {
+    let csv = std::fs::read_to_string(path).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|&h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {csv}"));
+    lines
+        .map(|l| l.split(',').nth(col).unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedule() {
+    let tmp = TempDir::new("extend");
+    let run = |out: &Path, iterations: &str| {
+        preco_logged([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            "--iterations",
+            iterations,
+            "--steps-per-task",
+            "64",
+            "--envs-per-task",
+            "2",
+            "--layers",
+            "1",
+            "--d-model",
+            "16",
+            "--d-ff",
+            "32",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    // The issue's case: 2 iterations, then --resume --iterations 5.
+    let extended = tmp.path("extended");
+    let o = run(&extended, "2");
+    assert_code(&o, 0, "2 iterations");
+    assert!(
+        stderr(&o)
+            .contains("lr schedule: linear 2.5e-4 → 0 over 2 iterations (the run's --iterations)"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco_logged([
+        "train",
+        "--out",
+        extended.to_str().unwrap(),
+        "--resume",
+        "--iterations",
+        "5",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resume to 5 iterations");
+    assert!(
+        stderr(&o).contains(
+            "lr schedule: linear 2.5e-4 → 0 over 5 iterations (horizon extended from 2 by \
+             --iterations on resume); resuming at iteration 2 with lr 1.5e-4"
+        ),
+        "{}",
+        stderr(&o)
+    );
+    let metrics = extended.join("metrics.csv");
+    let lr = csv_column(&metrics, "lr");
+    let loss = csv_column(&metrics, "policy_loss");
+    let kl = csv_column(&metrics, "approx_kl");
+    assert_eq!(lr.len(), 5, "{lr:?}");
+    for j in 2..5 {
+        let (lr, loss, kl): (f64, f64, f64) = (
+            lr[j].parse().unwrap(),
+            loss[j].parse().unwrap(),
+            kl[j].parse().unwrap(),
+        );
+        assert!(lr > 0.0, "iteration {j}: lr {lr}");
+        assert!(
+            loss != 0.0 && loss.is_finite(),
+            "iteration {j}: policy loss {loss}"
+        );
+        assert!(
+            kl != 0.0,
+            "iteration {j}: the update did not move the policy"
+        );
+    }
+    // The added iterations run at exactly the learning rates of a run
+    // planned with 5 iterations from the start; the first two kept theirs.
+    let one_go = tmp.path("one-go");
+    assert_code(&run(&one_go, "5"), 0, "5 iterations in one go");
+    let planned = csv_column(&one_go.join("metrics.csv"), "lr");
+    assert_eq!(lr[2..], planned[2..], "{lr:?} vs {planned:?}");
+    let first: Vec<f64> = lr[..2].iter().map(|v| v.parse().unwrap()).collect();
+    assert_eq!(first, [2.5e-4, 1.25e-4]);
+    // An explicit --lr-horizon is kept on resume, and the iterations past
+    // it are announced as running at lr 0.
+    let explicit = tmp.path("explicit");
+    let mut args: Vec<String> = [
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--iterations",
+        "1",
+        "--steps-per-task",
+        "64",
+        "--envs-per-task",
+        "2",
+        "--layers",
+        "1",
+        "--d-model",
+        "16",
+        "--d-ff",
+        "32",
+        "--quiet",
+        "--lr-horizon",
+        "2",
+        "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.push(explicit.to_str().unwrap().into());
+    assert_code(&preco(&args), 0, "1 iteration with --lr-horizon 2");
+    let o = preco_logged([
+        "train",
+        "--out",
+        explicit.to_str().unwrap(),
+        "--resume",
+        "--iterations",
+        "3",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resume to 3 iterations");
+    assert!(
+        stderr(&o).contains(
+            "lr schedule: linear 2.5e-4 → 0 over 2 iterations (--lr-horizon); resuming at \
+             iteration 1 with lr 1.25e-4; iteration 2 runs at lr 0"
+        ),
+        "{}",
+        stderr(&o)
+    );
+    let lr = csv_column(&explicit.join("metrics.csv"), "lr");
+    assert_eq!(lr[2].parse::<f64>().unwrap(), 0.0, "{lr:?}");
+}
