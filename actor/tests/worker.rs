@@ -86,13 +86,59 @@ fn a_restored_worker_continues_exactly() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A deterministic evaluation of weights initialised from `weights_seed`,
+/// with the observation statistics of rollouts sampled from `rollout_seed`
+/// (a fixed body, so that every episode runs its control steps instead of
+/// ending at an invalid design).
+fn evaluation_after(weights_seed: u64, rollout_seed: u64) -> preco_actor::EvalResult {
+    let c = PolicyConfig {
+        layers: 1,
+        d_model: 16,
+        d_ff: 32,
+        decoder_hidden: 16,
+        ..PolicyConfig::paper(25, 2)
+    };
+    let policy = Policy::new(c, weights_seed, &Device::Cpu).unwrap();
+    let mut config = WorkerConfig::new(TaskId::Walker, 2, 2);
+    let body = [
+        vec![0, 0, 0, 0, 0],
+        vec![0, 0, 0, 0, 0],
+        vec![3, 3, 3, 3, 3],
+        vec![3, 1, 1, 1, 3],
+        vec![3, 0, 0, 0, 3],
+    ];
+    config.fixed_body = Some(preco_sim::Body::from_codes(&body).unwrap());
+    let mut w = TaskWorker::new(config.clone()).unwrap();
+    let mut rng = StdRng::seed_from_u64(rollout_seed);
+    w.collect(&policy, 0, 40, &mut rng).unwrap();
+    config.n_envs = 1;
+    let first = evaluate(&policy, &config, w.obs_stats()).unwrap();
+    let again = evaluate(&policy, &config, w.obs_stats()).unwrap();
+    assert_eq!(
+        first, again,
+        "two evaluations of the same weights and statistics"
+    );
+    first
+}
+
 #[test]
-fn evaluation_is_deterministic() {
-    let policy = small_policy(2);
-    let config = WorkerConfig::new(TaskId::Walker, 1, 2);
-    let w = TaskWorker::new(config.clone()).unwrap();
-    let a = evaluate(&policy, &config, w.obs_stats()).unwrap();
-    let b = evaluate(&policy, &config, w.obs_stats()).unwrap();
-    assert_eq!(a, b);
-    assert!(a.steps >= 1);
+fn evaluation_repeats_for_equal_seeds_and_differs_for_different_ones() {
+    // Everything rebuilt from the seeds: the same episode, bit for bit.
+    let a = evaluation_after(1, 1);
+    assert_eq!(a, evaluation_after(1, 1));
+    assert!(a.steps > 1 && a.design_success, "{a:?}");
+    // Other weights, or statistics from other sampled rollouts, act
+    // differently: the evaluation depends on both seeds.
+    let other_weights = evaluation_after(2, 1);
+    let other_rollouts = evaluation_after(1, 2);
+    assert!(
+        other_weights.total_return != a.total_return,
+        "weights seeds 1 and 2 give the same return {}",
+        a.total_return
+    );
+    assert!(
+        other_rollouts.total_return != a.total_return,
+        "rollout seeds 1 and 2 give the same return {}",
+        a.total_return
+    );
 }
