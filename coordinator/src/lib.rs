@@ -28,6 +28,6 @@ pub use eval::{StatsSource, TrainedPolicy};
 pub use sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 pub use spec::{Preset, RunSpec};
 pub use train::{
-    finetune_config, finetune_stats, fmt_lr, read_run, resume_config, IterationReport, RunProgress,
-    TrainConfig, TrainError, Trainer, CHECKPOINT_FILE,
+    finetune_config, finetune_stats, fmt_lr, read_run, resume_config, timing_path, IterationReport,
+    RunProgress, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE,
 };

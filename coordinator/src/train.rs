@@ -439,6 +439,36 @@ pub fn read_run(f: &TensorFile, path: &Path) -> Result<(TrainConfig, usize), Tra
     Ok((config, iteration))
 }
 
+/// The file beside a checkpoint that holds the run's wall-clock seconds up
+/// to it (`checkpoint.timing.json`). Timings are not run state: kept out of
+/// the checkpoint, two runs that did the same work write the same
+/// checkpoint bytes (decisions D24).
+pub fn timing_path(checkpoint: &Path) -> PathBuf {
+    checkpoint.with_extension("timing.json")
+}
+
+/// The wall-clock seconds a timing file records for `iteration`, or 0 (the
+/// resumed segments then count from 0) if it is missing, unreadable or of
+/// another iteration (a crash between the checkpoint and its timing file).
+fn read_timing(path: &Path, iteration: usize) -> f64 {
+    let timing = std::fs::read(path)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok());
+    let recorded = timing.as_ref().and_then(|t| {
+        let at = t.get("iteration")?.as_u64()?;
+        let s = t.get("wall_seconds")?.as_f64()?;
+        (at == iteration as u64 && s.is_finite() && s >= 0.0).then_some(s)
+    });
+    if recorded.is_none() {
+        tracing::info!(
+            path = %path.display(),
+            iteration,
+            "no wall-clock time recorded for this checkpoint; wall_seconds counts from 0"
+        );
+    }
+    recorded.unwrap_or(0.0)
+}
+
 /// Where a resumed run continues: the loop's own counters in a checkpoint.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RunProgress {
@@ -460,14 +490,22 @@ impl RunProgress {
         }
     }
 
-    /// The counters saved in a checkpoint.
+    /// The counters saved in the checkpoint `f` read from `path`, and the
+    /// wall-clock seconds in its timing file ([`timing_path`]; 0 without
+    /// one, or with one of another iteration).
     pub fn read(f: &TensorFile, path: &Path) -> Result<RunProgress, TrainError> {
         let (_, iteration) = read_run(f, path)?;
         let scalar = |name: &str| -> Result<f64, TrainError> { Ok(f.f64(name, &[1], path)?[0]) };
+        // Checkpoints written before the timing file held the time themselves.
+        let wall_seconds = if f.arrays.contains_key("train/wall_seconds") {
+            scalar("train/wall_seconds")?
+        } else {
+            read_timing(&timing_path(path), iteration)
+        };
         Ok(RunProgress {
             iteration,
             best_eval: scalar("train/best_eval")?,
-            wall_seconds: scalar("train/wall_seconds")?,
+            wall_seconds,
         })
     }
 }
@@ -922,7 +960,8 @@ impl Trainer {
     }
 
     /// Writes everything needed to continue exactly (weights, optimiser,
-    /// statistics, environment logs, counters, config) atomically.
+    /// statistics, environment logs, counters, config) atomically, then the
+    /// wall-clock time beside it ([`timing_path`]).
     pub fn save_checkpoint(&self, path: &Path) -> Result<(), TrainError> {
         let mut f = TensorFile::default();
         self.updates.snapshot(&mut f)?;
@@ -939,9 +978,10 @@ impl Trainer {
             vec![1],
             ArrayData::F64(vec![self.best_eval]),
         );
-        let wall = self.wall_before + self.started.elapsed().as_secs_f64();
-        f.insert("train/wall_seconds", vec![1], ArrayData::F64(vec![wall]));
         f.save(path)?;
+        let wall = self.wall_before + self.started.elapsed().as_secs_f64();
+        let timing = serde_json::json!({ "iteration": self.iteration, "wall_seconds": wall });
+        preco_policy::store::write_atomic(&timing_path(path), timing.to_string().as_bytes())?;
         tracing::debug!(path = %path.display(), iteration = self.iteration, "checkpoint written");
         Ok(())
     }

@@ -1,10 +1,10 @@
 //! Training runs: resuming equals an uninterrupted run, bit for bit; a short
 //! run lowers the loss and writes its outputs; bad configs are rejected.
 
-use preco_coordinator::{TrainConfig, Trainer, CHECKPOINT_FILE};
+use preco_coordinator::{timing_path, TrainConfig, Trainer, CHECKPOINT_FILE};
 use preco_policy::store::TensorFile;
 use preco_policy::PolicyConfig;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn tiny(tasks: &[&str], iterations: usize) -> TrainConfig {
     let mut c = TrainConfig::small(tasks.iter().map(|s| s.to_string()).collect());
@@ -31,25 +31,101 @@ fn dir(name: &str) -> PathBuf {
     d
 }
 
+/// Asserts that `files` have the same bytes in both run folders; a
+/// difference names the checkpoint arrays or metadata that differ.
+fn assert_same_bytes(a: &Path, b: &Path, files: &[&str]) {
+    for file in files {
+        let (x, y) = (std::fs::read(a.join(file)), std::fs::read(b.join(file)));
+        let (x, y) = (
+            x.unwrap_or_else(|e| panic!("{}: {e}", a.join(file).display())),
+            y.unwrap_or_else(|e| panic!("{}: {e}", b.join(file).display())),
+        );
+        if x == y {
+            continue;
+        }
+        let mut differ = Vec::new();
+        if let (Ok(fa), Ok(fb)) = (
+            TensorFile::load(&a.join(file)),
+            TensorFile::load(&b.join(file)),
+        ) {
+            for (k, v) in &fa.metadata {
+                if fb.metadata.get(k) != Some(v) {
+                    differ.push(format!("metadata {k}"));
+                }
+            }
+            for (k, v) in &fa.arrays {
+                if fb.arrays.get(k) != Some(v) {
+                    differ.push(format!("array {k}"));
+                }
+            }
+            differ.extend(
+                fb.arrays
+                    .keys()
+                    .chain(fb.metadata.keys())
+                    .filter(|k| !fa.arrays.contains_key(*k) && !fa.metadata.contains_key(*k))
+                    .map(|k| format!("only in {}: {k}", b.display())),
+            );
+        }
+        panic!(
+            "{file} differs between {} and {}: {differ:?}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+/// A metrics file without its timing columns (`*_seconds`, steps/s).
+fn metrics_without_timings(dir: &Path) -> Vec<Vec<String>> {
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let rows: Vec<Vec<String>> = csv
+        .lines()
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    let keep: Vec<bool> = rows[0]
+        .iter()
+        .map(|h| !(h.ends_with("seconds") || h.ends_with("per_second")))
+        .collect();
+    rows.iter()
+        .map(|r| {
+            r.iter()
+                .zip(&keep)
+                .filter(|(_, &k)| k)
+                .map(|(v, _)| v.clone())
+                .collect()
+        })
+        .collect()
+}
+
 #[test]
 fn two_halves_equal_one_whole_run() {
     let tasks = ["Walker-v0", "UpStepper-v0"];
+    // Evaluations every iteration: a run also evaluates at its planned end,
+    // so the first half, planned to stop at 2, evaluates iteration 1 where
+    // the whole run would not with a longer interval, and its best
+    // evaluation (in the checkpoint) and best design could differ.
+    let planned = |iterations| {
+        let mut c = tiny(&tasks, iterations);
+        c.lr_horizon = Some(4);
+        c.eval_interval = 1;
+        c
+    };
     let whole_dir = dir("whole");
-    let mut whole_config = tiny(&tasks, 4);
-    whole_config.lr_horizon = Some(4);
-    let mut whole = Trainer::new(whole_config, whole_dir.clone()).unwrap();
+    let mut whole = Trainer::new(planned(4), whole_dir.clone()).unwrap();
     whole.run(|_| {}).unwrap();
 
     let half_dir = dir("half");
     // The first half plans the same 4 iterations (same learning-rate decay)
     // but stops after 2, as a crash would.
-    let mut half_config = tiny(&tasks, 2);
-    half_config.lr_horizon = Some(4);
-    let mut first = Trainer::new(half_config, half_dir.clone()).unwrap();
+    let mut first = Trainer::new(planned(2), half_dir.clone()).unwrap();
     first.run(|_| {}).unwrap();
     drop(first);
-    let mut second =
-        Trainer::resume(&half_dir.join(CHECKPOINT_FILE), half_dir.clone(), Some(4)).unwrap();
+    let checkpoint = half_dir.join(CHECKPOINT_FILE);
+    let timing: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(timing_path(&checkpoint)).unwrap()).unwrap();
+    assert_eq!(timing["iteration"], 2);
+    let first_wall = timing["wall_seconds"].as_f64().unwrap();
+    assert!(first_wall > 0.0, "{timing}");
+    let mut second = Trainer::resume(&checkpoint, half_dir.clone(), Some(4)).unwrap();
     assert_eq!(second.iteration(), 2);
     second.run(|_| {}).unwrap();
 
@@ -58,28 +134,43 @@ fn two_halves_equal_one_whole_run() {
         whole.policy().values().unwrap() == second.policy().values().unwrap(),
         "weights differ"
     );
-    // The final weights files are the same bytes, and the checkpoints hold
-    // the same arrays (optimiser, statistics, episode logs) and metadata,
-    // wall-clock time aside, and the best evaluation: the first half ran the
-    // evaluation every run makes at its planned end, the whole run did not.
-    let bytes = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).unwrap();
-    assert!(bytes(&whole_dir, "policy.safetensors") == bytes(&half_dir, "policy.safetensors"));
-    let load = |d: &std::path::Path| {
-        let mut f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
-        f.arrays.remove("train/wall_seconds");
-        f.arrays.remove("train/best_eval");
-        f
+    // The two runs wrote the same files, byte for byte: the final weights
+    // and model card, the checkpoint (weights, optimiser, statistics,
+    // episode logs, counters, config) and the best design; the metrics
+    // are the same but for the timings.
+    assert_same_bytes(
+        &whole_dir,
+        &half_dir,
+        &[
+            "policy.safetensors",
+            "policy.json",
+            CHECKPOINT_FILE,
+            "best_design.json",
+        ],
+    );
+    assert_eq!(
+        metrics_without_timings(&whole_dir),
+        metrics_without_timings(&half_dir)
+    );
+    let f = TensorFile::load(&whole_dir.join(CHECKPOINT_FILE)).unwrap();
+    assert_eq!(f.meta("learner/version", &whole_dir).unwrap(), "4");
+    // The wall clock went on from the first half's.
+    let csv = metrics_without_timings(&half_dir);
+    assert_eq!(csv.len(), 5);
+    let wall: Vec<f64> = {
+        let text = std::fs::read_to_string(half_dir.join("metrics.csv")).unwrap();
+        let mut lines = text.lines();
+        let col = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .position(|h| h == "wall_seconds")
+            .unwrap();
+        lines
+            .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+            .collect()
     };
-    let (ca, cb) = (load(&whole_dir), load(&half_dir));
-    assert_eq!(ca.metadata, cb.metadata);
-    assert_eq!(ca.arrays.len(), cb.arrays.len());
-    for (name, x) in &ca.arrays {
-        assert!(
-            cb.arrays.get(name) == Some(x),
-            "checkpoint array {name} differs"
-        );
-    }
-    assert_eq!(ca.meta("learner/version", &whole_dir).unwrap(), "4");
+    assert!(wall[2] > first_wall, "{wall:?}, first half {first_wall}");
     std::fs::remove_dir_all(&whole_dir).ok();
     std::fs::remove_dir_all(&half_dir).ok();
 }
@@ -111,6 +202,8 @@ fn a_lagged_run_resumes_exactly_and_differs_from_a_synchronous_one() {
     let mut config = tiny(&tasks, 4);
     config.lr_horizon = Some(4);
     config.max_policy_lag = 1;
+    // Both runs evaluate the same iterations (see two_halves_equal_one_whole_run).
+    config.eval_interval = 1;
     let whole_dir = dir("lag-whole");
     let mut whole = Trainer::new(config.clone(), whole_dir.clone()).unwrap();
     whole.run(|_| {}).unwrap();
@@ -125,6 +218,11 @@ fn a_lagged_run_resumes_exactly_and_differs_from_a_synchronous_one() {
         Trainer::resume(&half_dir.join(CHECKPOINT_FILE), half_dir.clone(), Some(4)).unwrap();
     second.run(|_| {}).unwrap();
     assert!(whole.policy().values().unwrap() == second.policy().values().unwrap());
+    assert_same_bytes(
+        &whole_dir,
+        &half_dir,
+        &["policy.safetensors", CHECKPOINT_FILE],
+    );
     let sync_dir = dir("lag-sync");
     let mut sync = config;
     sync.max_policy_lag = 0;
