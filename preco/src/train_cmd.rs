@@ -5,11 +5,12 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::{
-    Preset, RunSpec, StatsSource, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE,
+    fmt_lr, Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer,
+    CHECKPOINT_FILE,
 };
 use preco_envs::TaskId;
 use preco_learner::ActionRatio;
-use preco_policy::Variant;
+use preco_policy::{PolicyError, Variant};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -108,9 +109,11 @@ pub struct RunFlags {
     #[arg(long)]
     lr: Option<f64>,
     /// Iterations over which the learning rate decays linearly to 0
-    /// (default: `--iterations`). Give the planned length of a longer run
-    /// to reproduce its first iterations, e.g. 2000 for the first 1M steps
-    /// of the paper's from-scratch run.
+    /// (default: `--iterations`, also the new one of `--resume
+    /// --iterations N`; an explicit horizon is kept on resume; decisions
+    /// D27). Give the planned length of a longer run to reproduce its first
+    /// iterations, e.g. 2000 for the first 1M steps of the paper's
+    /// from-scratch run.
     #[arg(long)]
     lr_horizon: Option<usize>,
     /// PPO ratio of design steps: `joint` (the reference, default) or
@@ -232,7 +235,24 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
         }
         None => None,
     };
-    Ok(spec.to_config(base))
+    let config = spec.to_config(base);
+    // The network settings are checked (as the run will check them) here so
+    // that the error names where a bad value came from: the flag, or the
+    // config file.
+    if let Err(TrainError::Policy(PolicyError::InvalidConfig(e))) = config.clone().resolved() {
+        let flag = match e.field {
+            "layers" => a.run.layers.map(|v| ("--layers", v)),
+            "d_model" => a.run.d_model.map(|v| ("--d-model", v)),
+            "d_ff" => a.run.d_ff.map(|v| ("--d-ff", v)),
+            _ => None,
+        };
+        match (flag, &a.config) {
+            (Some((flag, v)), _) => bail!("{flag} {v}: {e}"),
+            (None, Some(path)) => bail!("{}: policy.{e}", path.display()),
+            (None, None) => bail!("policy config: {e}"),
+        }
+    }
+    Ok(config)
 }
 
 /// `--resume` continues the saved run as it was configured: only
@@ -338,10 +358,11 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         }
         bar.set_position(r.iteration as u64 + 1);
         bar.set_message(format!(
-            "steps {}  eval {}  train {}  {:.0} steps/s",
+            "steps {}  eval {}  train {}  lr {}  {:.0} steps/s",
             r.timesteps,
             fmt_score(last_eval),
             fmt_score(r.train_score),
+            fmt_lr(r.update.lr),
             (c.steps_per_task * c.tasks.len()) as f64
                 / (r.rollout_seconds + r.update_seconds).max(1e-9)
         ));
