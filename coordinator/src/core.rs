@@ -531,7 +531,7 @@ impl CoordinatorCore {
     ) -> Result<(), CoordinatorError> {
         let mut job = self.job(job_id)?;
         let path = self.artifact_path(job_id, name)?;
-        preco_policy::store::write_atomic(&path, bytes).map_err(|e| CoordinatorError::Io {
+        preco_fsio::write_atomic_creating_dirs(&path, bytes).map_err(|e| CoordinatorError::Io {
             path: path.clone(),
             message: e.to_string(),
         })?;

@@ -272,7 +272,7 @@ pub async fn download(
     let (_, bytes) = preco_proto::chunks::receive(&mut stream, "FetchArtifact", 1 << 30)
         .await
         .map_err(|e| TrainError::Rollouts(format!("FetchArtifact {job_id}/{name}: {e}")))?;
-    preco_policy::store::write_atomic(path, &bytes)?;
+    preco_fsio::write_atomic_creating_dirs(path, &bytes)?;
     Ok(())
 }
 
@@ -451,7 +451,7 @@ fn train_job(
         }
     };
     let text = serde_json::to_vec_pretty(&config).map_err(|e| TrainError::Config(e.to_string()))?;
-    preco_policy::store::write_atomic(&out.join("train_config.json"), &text)?;
+    preco_fsio::write_atomic_creating_dirs(&out.join("train_config.json"), &text)?;
     let (slots, _) = plan(&config)?;
     let inbox = Inbox::new(
         job_id.to_string(),
@@ -506,7 +506,7 @@ fn evaluate_job(
     let mean = wire.iter().map(|t| t.total_return).sum::<f64>() / wire.len().max(1) as f64;
     let json = serde_json::json!({ "iteration": source.iteration, "results": results });
     let text = serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
-    preco_policy::store::write_atomic(&out.join("evaluation.json"), &text)?;
+    preco_fsio::write_atomic_creating_dirs(&out.join("evaluation.json"), &text)?;
     let _ = progress.try_send(v1::ProgressReport {
         job_id: job_id.to_string(),
         learner_id: learner_id.to_string(),

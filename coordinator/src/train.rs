@@ -44,6 +44,9 @@ pub enum TrainError {
     /// Design pictures.
     #[error(transparent)]
     Render(#[from] preco_render::RenderError),
+    /// Writing a file (configs, results, designs).
+    #[error(transparent)]
+    Write(#[from] preco_fsio::WriteError),
     /// The rollout side failed outside a worker (a lost connection, a bad
     /// message, a cancelled job).
     #[error("rollouts: {0}")]
@@ -831,7 +834,7 @@ impl Trainer {
         let path = self.out_dir.join("best_design.json");
         let text =
             serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
-        preco_policy::store::write_atomic(&path, &text)?;
+        preco_fsio::write_atomic_creating_dirs(&path, &text)?;
         if first.design.voxel_count() > 0 {
             preco_render::write_design_png(
                 &first.design,

@@ -42,4 +42,7 @@ pub enum PolicyError {
         /// What is wrong (names the tensor or field).
         message: String,
     },
+    /// Writing a file failed.
+    #[error(transparent)]
+    Write(#[from] preco_fsio::WriteError),
 }

@@ -8,7 +8,7 @@
 use crate::PolicyError;
 use safetensors::tensor::{Dtype, TensorView};
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The values of one stored array.
 #[derive(Clone, Debug, PartialEq)]
@@ -165,7 +165,7 @@ impl TensorFile {
             path: path.to_path_buf(),
             message,
         })?;
-        write_atomic(path, &bytes)
+        Ok(preco_fsio::write_atomic_creating_dirs(path, &bytes)?)
     }
 
     /// Reads a file written by [`TensorFile::save`].
@@ -294,30 +294,6 @@ fn file_err(path: &Path, message: String) -> PolicyError {
         path: path.to_path_buf(),
         message,
     }
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
-    use std::io::Write;
-    let io = |source| PolicyError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "file".into());
-    let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io)
 }
 
 #[cfg(test)]

@@ -67,7 +67,10 @@ impl Policy {
             field: "model card".into(),
             value: e.to_string(),
         })?;
-        crate::store::write_atomic(&card_path(path), &json)
+        Ok(preco_fsio::write_atomic_creating_dirs(
+            &card_path(path),
+            &json,
+        )?)
     }
 
     /// Loads a policy saved by [`Policy::save`] (or the weights part of a

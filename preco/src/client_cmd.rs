@@ -400,7 +400,7 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                             .await
                             .map_err(|e| anyhow::anyhow!("{n}: {e}"))?;
                     let path = out.join(&n);
-                    preco_policy::store::write_atomic(&path, &bytes)?;
+                    preco_fsio::write_atomic_creating_dirs(&path, &bytes)?;
                     println!("{} ({} bytes)", path.display(), bytes.len());
                 }
             }

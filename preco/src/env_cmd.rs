@@ -1,6 +1,6 @@
 //! `preco env …`: run EvoGym tasks and replay EvoGym `env` reference cases.
 
-use crate::sim_cmd::{read_json, write_atomic};
+use crate::sim_cmd::read_json;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use preco_envs::replay::replay_env;
@@ -75,7 +75,7 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
         EnvCommand::Replay { case, out } => {
             let value = read_json(&case)?;
             let result = replay_env(&value, &case.display().to_string())?;
-            write_atomic(&out, &serde_json::to_string(&result)?)?;
+            preco_fsio::write_atomic(&out, serde_json::to_string(&result)?.as_bytes())?;
             tracing::info!(case = %case.display(), out = %out.display(), "replayed");
             Ok(ExitCode::SUCCESS)
         }

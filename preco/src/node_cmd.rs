@@ -159,7 +159,7 @@ fn stable_id(dir: &std::path::Path, prefix: &str) -> Result<String> {
         }
     }
     let id = format!("{prefix}-{}-{}", hostname(), std::process::id());
-    preco_policy::store::write_atomic(&path, id.as_bytes())?;
+    preco_fsio::write_atomic_creating_dirs(&path, id.as_bytes())?;
     Ok(id)
 }
 

@@ -38,24 +38,6 @@ pub fn read_json(path: &Path) -> Result<Value> {
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
 }
 
-/// Writes `text` to `path` atomically (temporary file in the same folder, then rename).
-pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path.file_name().context("output path has no file name")?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
-}
-
 pub fn run(cmd: SimCommand) -> Result<ExitCode> {
     match cmd {
         SimCommand::Replay { case, out, world } => {
@@ -67,7 +49,7 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
             };
             let started = std::time::Instant::now();
             let result = replay(&value, &source, &world)?;
-            write_atomic(&out, &serde_json::to_string(&result)?)?;
+            preco_fsio::write_atomic(&out, serde_json::to_string(&result)?.as_bytes())?;
             tracing::info!(case = %source, out = %out.display(), seconds = started.elapsed().as_secs_f64(), "replayed");
             Ok(ExitCode::SUCCESS)
         }

@@ -26,8 +26,7 @@
 #![warn(missing_docs)]
 
 use preco_sim::{Body, Material};
-use std::fs::{self, File};
-use std::io::{self, Write};
+use std::io;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
@@ -189,7 +188,8 @@ pub fn design_png(body: &Body, cell_px: u32) -> Result<Vec<u8>, RenderError> {
 
 /// Writes the picture of `body` as a PNG file at `path`, atomically: the bytes
 /// go to a temporary file in the same directory, which is synced and then
-/// renamed onto `path`, so readers see either the old file or the whole new one.
+/// renamed onto `path` ([`preco_fsio::write_atomic`]), so readers see either
+/// the old file or the whole new one.
 ///
 /// ```no_run
 /// use preco_sim::Body;
@@ -204,45 +204,17 @@ pub fn write_design_png(
 ) -> Result<(), RenderError> {
     let path = path.as_ref();
     let bytes = design_png(body, cell_px)?;
-    let io_err = |action: &str, p: &Path| {
-        let (action, p) = (action.to_string(), p.to_path_buf());
-        move |source| RenderError::Io {
-            action,
-            path: p,
-            source,
-        }
-    };
-    let file_name = path.file_name().ok_or_else(|| RenderError::Io {
-        action: "write".to_string(),
-        path: path.to_path_buf(),
-        source: io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"),
-    })?;
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(file_name);
-    tmp_name.push(format!(".{}.tmp", std::process::id()));
-    let tmp = dir.join(tmp_name);
-
-    let result = (|| {
-        let mut file = File::create(&tmp).map_err(io_err("create", &tmp))?;
-        file.write_all(&bytes).map_err(io_err("write", &tmp))?;
-        file.sync_all().map_err(io_err("sync", &tmp))?;
-        drop(file);
-        fs::rename(&tmp, path).map_err(io_err(&format!("rename to {}", path.display()), &tmp))
-    })();
-    if result.is_err() {
-        // Best effort: do not leave the temporary file behind.
-        let _ = fs::remove_file(&tmp);
-    }
-    result
+    preco_fsio::write_atomic(path, &bytes).map_err(|e| RenderError::Io {
+        action: e.action.to_string(),
+        path: e.path,
+        source: e.source,
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs;
     use std::io::Cursor;
 
     fn decode(bytes: &[u8]) -> (u32, u32, png::ColorType, Vec<u8>) {

@@ -72,9 +72,13 @@ impl MetricsSink {
                 }
             }
             if kept.len() != text.len() {
-                let tmp = path.with_extension("csv.tmp");
-                fs::write(&tmp, kept.as_bytes()).map_err(io_error("write", &tmp))?;
-                fs::rename(&tmp, &path).map_err(io_error("rename", &path))?;
+                preco_fsio::write_atomic(&path, kept.as_bytes()).map_err(|e| {
+                    TelemetryError::Io {
+                        action: e.action,
+                        path: e.path,
+                        source: e.source,
+                    }
+                })?;
             }
         }
         MetricsSink::new(dir, columns)
