@@ -199,6 +199,7 @@ pub fn worker_config(a: &SlotAssignment) -> WorkerConfig {
         shards: a.shards,
         codesign: a.codesign,
         fixed_body: a.fixed_body.clone(),
+        fixed_connections: a.fixed_connections.clone(),
         gamma: a.gamma,
         ..WorkerConfig::new(a.task, a.n_envs, a.other_dim)
     }

@@ -60,6 +60,8 @@ pub struct WorkerConfig {
     pub codesign: CodesignConfig,
     /// Fixed robot (control-only mode) instead of designing one.
     pub fixed_body: Option<Body>,
+    /// The fixed robot's connections (`None`: full connectivity).
+    pub fixed_connections: Option<Vec<(usize, usize)>>,
     /// Discount of the return used for reward normalisation.
     pub gamma: f64,
     /// Clip of normalised observations.
@@ -79,6 +81,7 @@ impl WorkerConfig {
             other_dim,
             codesign: CodesignConfig::default(),
             fixed_body: None,
+            fixed_connections: None,
             gamma: 0.99,
             clip_obs: 10.0,
             clip_reward: 10.0,
@@ -88,11 +91,16 @@ impl WorkerConfig {
     fn make_env(&self) -> Result<CodesignEnv, WorkerError> {
         match &self.fixed_body {
             None => Ok(CodesignEnv::new(self.task, self.codesign)),
-            Some(body) => CodesignEnv::control_only(self.task, self.codesign, body.clone())
-                .map_err(|source| WorkerError::Env {
-                    task: self.task.name(),
-                    source,
-                }),
+            Some(body) => CodesignEnv::control_only_connected(
+                self.task,
+                self.codesign,
+                body.clone(),
+                self.fixed_connections.clone(),
+            )
+            .map_err(|source| WorkerError::Env {
+                task: self.task.name(),
+                source,
+            }),
         }
     }
 

@@ -758,6 +758,7 @@ fn assignment(c: &TrainConfig, slot: &SlotId, learner: &str) -> Option<SlotAssig
         gamma: w.gamma,
         other_dim: w.other_dim,
         fixed_body: w.fixed_body.clone(),
+        fixed_connections: w.fixed_connections.clone(),
         policy: c.policy.clone(),
         learner_address: learner.to_string(),
     })

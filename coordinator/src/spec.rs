@@ -86,6 +86,10 @@ pub struct RunSpec {
     pub max_policy_lag: Option<usize>,
     /// Control only: a fixed body (rows of material codes, top first).
     pub fixed_robot: Option<Vec<Vec<i64>>>,
+    /// Its connections (flat top-row-first index pairs; `None`: full
+    /// connectivity).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fixed_connections: Option<Vec<(usize, usize)>>,
 }
 
 impl RunSpec {
@@ -130,6 +134,7 @@ impl RunSpec {
             c.height = rows.len();
             c.width = rows.first().map_or(0, Vec::len);
             c.fixed_robot = Some(rows.clone());
+            c.fixed_connections = self.fixed_connections.clone();
         }
         c
     }

@@ -104,6 +104,10 @@ pub struct TrainConfig {
     /// instead of designing one (ModularEvoGym's fixed-robot mode).
     #[serde(default)]
     pub fixed_robot: Option<Vec<Vec<i64>>>,
+    /// The fixed body's connections (flat top-row-first index pairs);
+    /// `None`, the default, for full connectivity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fixed_connections: Option<Vec<(usize, usize)>>,
 }
 
 impl TrainConfig {
@@ -126,6 +130,7 @@ impl TrainConfig {
             lr_horizon: None,
             max_policy_lag: 0,
             fixed_robot: None,
+            fixed_connections: None,
         }
     }
 
@@ -219,6 +224,17 @@ impl TrainConfig {
                         .into(),
                 );
             }
+            if let Some(pairs) = &self.fixed_connections {
+                let signed: Vec<(i64, i64)> =
+                    pairs.iter().map(|&(a, b)| (a as i64, b as i64)).collect();
+                body.validate_connections(&signed)
+                    .map_err(|e| TrainError::Config(format!("fixed_connections: {e}")))?;
+                if !body.is_connected_through(pairs) {
+                    return bad("fixed_connections do not hold fixed_robot together".into());
+                }
+            }
+        } else if self.fixed_connections.is_some() {
+            return bad("fixed_connections without a fixed_robot".into());
         }
         Ok((self, ids))
     }
@@ -235,6 +251,7 @@ impl TrainConfig {
         self.width = source.width;
         self.height = source.height;
         self.fixed_robot = source.fixed_robot.clone();
+        self.fixed_connections = source.fixed_connections.clone();
         self
     }
 
@@ -276,6 +293,7 @@ impl TrainConfig {
             .fixed_robot
             .as_ref()
             .and_then(|rows| preco_sim::Body::from_codes(rows).ok());
+        w.fixed_connections = self.fixed_connections.clone();
         w
     }
 }
@@ -822,9 +840,11 @@ impl Trainer {
         let Some(first) = results.first() else {
             return Ok(());
         };
+        // A robot file (`preco train --robot` reads it back): a fixed
+        // robot keeps its connections, a designed one is fully connected.
         let json = serde_json::json!({
             "body": first.design.to_codes(),
-            "connections": null,
+            "connections": self.config.fixed_connections,
             "iteration": iteration,
             "eval": results.iter().map(|r| serde_json::json!({
                 "task": r.task, "return": r.total_return, "steps": r.steps,

@@ -121,6 +121,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
+            fixed_connections: None,
         },
     })
 }

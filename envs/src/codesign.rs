@@ -154,6 +154,8 @@ pub struct CodesignEnv {
     env: Option<TaskEnv>,
     /// Control-only mode: this fixed body, no design steps.
     fixed_body: Option<Body>,
+    /// Its connections (`None`: full connectivity).
+    fixed_connections: Option<Vec<(usize, usize)>>,
 }
 
 impl CodesignEnv {
@@ -164,6 +166,18 @@ impl CodesignEnv {
         task: TaskId,
         config: CodesignConfig,
         body: Body,
+    ) -> Result<CodesignEnv, EnvError> {
+        CodesignEnv::control_only_connected(task, config, body, None)
+    }
+
+    /// [`CodesignEnv::control_only`] with the body's voxels joined by
+    /// `connections` (flat top-row-first index pairs, `None` for full
+    /// connectivity), which must hold it together.
+    pub fn control_only_connected(
+        task: TaskId,
+        config: CodesignConfig,
+        body: Body,
+        connections: Option<Vec<(usize, usize)>>,
     ) -> Result<CodesignEnv, EnvError> {
         if (body.width(), body.height()) != (config.width, config.height) {
             return Err(EnvError::RobotDoesNotFit {
@@ -185,6 +199,7 @@ impl CodesignEnv {
             steps: 0,
             env: None,
             fixed_body: Some(body),
+            fixed_connections: connections,
         };
         e.reset_checked()?;
         Ok(e)
@@ -201,6 +216,7 @@ impl CodesignEnv {
             steps: 0,
             env: None,
             fixed_body: None,
+            fixed_connections: None,
         };
         e.reset();
         e
@@ -237,7 +253,8 @@ impl CodesignEnv {
                 }
                 None => {
                     self.env = Some(
-                        TaskEnv::new(self.task, body.clone(), None)?.with_rules(TaskRules::Modular),
+                        TaskEnv::new(self.task, body.clone(), self.fixed_connections.clone())?
+                            .with_rules(TaskRules::Modular),
                     )
                 }
             }
@@ -607,6 +624,38 @@ mod tests {
             CodesignEnv::control_only(TaskId::Walker, small, passive),
             Err(EnvError::InvalidDesign)
         ));
+    }
+
+    #[test]
+    fn control_only_mode_uses_the_robots_connections() {
+        let body = Body::from_codes(&[vec![3, 3, 3], vec![3, 1, 3], vec![3, 0, 3]]).unwrap();
+        let small = CodesignConfig {
+            width: 3,
+            height: 3,
+            ..CodesignConfig::default()
+        };
+        let full = body.full_connectivity();
+        // Cut the top row's first link: still one piece, a different robot.
+        let cut: Vec<(usize, usize)> = full.iter().copied().filter(|&p| p != (0, 1)).collect();
+        let run = |connections: Option<Vec<(usize, usize)>>| {
+            let mut env = CodesignEnv::control_only_connected(
+                TaskId::Walker,
+                small,
+                body.clone(),
+                connections,
+            )
+            .unwrap();
+            env.reset();
+            (0..20)
+                .map(|t| env.step(&[0.6 + 0.05 * f64::from(t % 20); 9]).unwrap().obs)
+                .last()
+                .unwrap()
+        };
+        assert_eq!(run(None), run(Some(full)), "explicit full connectivity");
+        assert_ne!(run(None), run(Some(cut)), "a cut link changes the robot");
+        let e = CodesignEnv::control_only_connected(TaskId::Walker, small, body, Some(vec![]))
+            .unwrap_err();
+        assert!(matches!(e, EnvError::World(_)), "{e}");
     }
 
     #[test]

@@ -6,7 +6,7 @@ use clap::Subcommand;
 use preco_envs::replay::replay_env;
 use preco_envs::{TaskEnv, TaskId};
 use preco_sim::bench::sine_action;
-use preco_sim::Body;
+use preco_sim::Robot;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -37,39 +37,6 @@ pub enum EnvCommand {
     },
 }
 
-/// A robot file: a body and its connections (`None` = full connectivity).
-struct RobotFile {
-    body: Body,
-    connections: Option<Vec<(usize, usize)>>,
-}
-
-/// Reads a robot file: a body (rows of material codes, top row first) and
-/// optional connections.
-fn read_robot(path: &Path) -> Result<RobotFile> {
-    let v = read_json(path)?;
-    let name = path.display();
-    let rows: Vec<Vec<i64>> = serde_json::from_value(
-        v.get("body")
-            .cloned()
-            .with_context(|| format!("{name}: missing field body"))?,
-    )
-    .with_context(|| format!("{name}: field body must be a list of rows of material codes"))?;
-    let body = Body::from_codes(&rows).with_context(|| format!("{name}: field body"))?;
-    let connections = match v.get("connections") {
-        None | Some(serde_json::Value::Null) => None,
-        Some(c) => {
-            let pairs: Vec<(i64, i64)> = serde_json::from_value(c.clone()).with_context(|| {
-                format!("{name}: field connections must be a list of [a, b] pairs")
-            })?;
-            Some(
-                body.validate_connections(&pairs)
-                    .with_context(|| format!("{name}: field connections"))?,
-            )
-        }
-    };
-    Ok(RobotFile { body, connections })
-}
-
 pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
     match cmd {
         EnvCommand::Replay { case, out } => {
@@ -85,7 +52,7 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
             actions,
         } => {
             let task = TaskId::from_name(&task)?;
-            let r = read_robot(&robot)?;
+            let r = Robot::read(&robot)?;
             let mut env = TaskEnv::new(task, r.body, r.connections).with_context(|| {
                 format!("{}: robot does not fit {}", robot.display(), task.name())
             })?;

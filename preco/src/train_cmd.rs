@@ -10,6 +10,7 @@ use preco_coordinator::{
 use preco_envs::TaskId;
 use preco_learner::ActionRatio;
 use preco_policy::Variant;
+use preco_sim::Robot;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -140,7 +141,8 @@ pub struct TrainArgs {
     #[arg(long)]
     resume: bool,
     /// Control only: train a controller for this fixed robot file
-    /// (`{"body": [[...]]}`) instead of co-designing.
+    /// (`{"body": [[...]], "connections": null | [[a, b], ...]}`) instead of
+    /// co-designing.
     #[arg(long)]
     robot: Option<PathBuf>,
     /// A JSON training config (as saved in checkpoints) instead of a preset.
@@ -156,26 +158,10 @@ pub struct TrainArgs {
 
 /// The run the flags describe, as the service's job specs describe runs.
 pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
-    let fixed_robot = match robot {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("{}: cannot read", path.display()))?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not JSON", path.display()))?;
-            let rows: Vec<Vec<i64>> = serde_json::from_value(
-                v.get("body")
-                    .cloned()
-                    .with_context(|| format!("{}: missing field body", path.display()))?,
-            )
-            .with_context(|| {
-                format!(
-                    "{}: field body must be rows of material codes",
-                    path.display()
-                )
-            })?;
-            Some(rows)
-        }
-        None => None,
+    let robot = robot.map(|path| Robot::read(path)).transpose()?;
+    let (fixed_robot, fixed_connections) = match robot {
+        Some(r) => (Some(r.body.to_codes()), r.connections),
+        None => (None, None),
     };
     Ok(RunSpec {
         tasks: split_tasks(&a.tasks),
@@ -205,6 +191,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         control_ratio: a.control_ratio.map(ActionRatio::from),
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
+        fixed_connections,
     })
 }
 
@@ -416,4 +403,89 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        train: TrainArgs,
+    }
+
+    /// The config `preco train --tasks Walker-v0 --robot FILE` builds, FILE
+    /// holding `robot`.
+    fn config_with_robot(name: &str, robot: &str) -> Result<TrainConfig> {
+        let dir = std::env::temp_dir().join(format!("preco-train-cmd-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(name);
+        std::fs::write(&path, robot).unwrap();
+        let cmd = Cmd::parse_from([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            "--robot",
+            path.to_str().unwrap(),
+        ]);
+        let config = build_config(&cmd.train);
+        std::fs::remove_file(&path).unwrap();
+        config
+    }
+
+    #[test]
+    fn a_robot_file_is_trained_with_its_connections() {
+        // Full connectivity of this body but for the link (0, 1).
+        let robot = r#"{"body": [[3, 3, 3], [3, 1, 3], [3, 0, 3]],
+            "connections": [[1, 2], [0, 3], [1, 4], [2, 5], [3, 4], [4, 5], [3, 6], [5, 8]]}"#;
+        let pairs = vec![
+            (1, 2),
+            (0, 3),
+            (1, 4),
+            (2, 5),
+            (3, 4),
+            (4, 5),
+            (3, 6),
+            (5, 8),
+        ];
+        let c = config_with_robot("connected.json", robot).unwrap();
+        assert_eq!(
+            c.fixed_robot,
+            Some(vec![vec![3, 3, 3], vec![3, 1, 3], vec![3, 0, 3]])
+        );
+        assert_eq!(c.fixed_connections, Some(pairs.clone()));
+        let mut cut = c.clone();
+        let c = c.resolved().unwrap();
+        let w = c.worker_config(TaskId::Walker);
+        assert_eq!(w.fixed_connections, Some(pairs));
+        // A config whose connections do not hold the body together is refused.
+        cut.fixed_connections = Some(vec![(0, 1)]);
+        let e = cut.resolved().unwrap_err().to_string();
+        assert!(e.contains("fixed_connections"), "{e}");
+        // Without connections: full connectivity, as before.
+        let c = config_with_robot("plain.json", r#"{"body": [[3, 3], [3, 1]]}"#).unwrap();
+        assert_eq!(c.fixed_connections, None);
+    }
+
+    #[test]
+    fn a_malformed_robot_file_names_the_file_and_the_field() {
+        for (name, robot, field) in [
+            (
+                "not_adjacent.json",
+                r#"{"body": [[3, 3], [3, 1]], "connections": [[0, 3]]}"#,
+                "field connections:",
+            ),
+            (
+                "not_pairs.json",
+                r#"{"body": [[3, 3], [3, 1]], "connections": [[0, 1, 2]]}"#,
+                "field connections[0]:",
+            ),
+            ("bad_body.json", r#"{"body": [[3, 7]]}"#, "field body:"),
+        ] {
+            let e = format!("{:#}", config_with_robot(name, robot).unwrap_err());
+            assert!(e.contains(name) && e.contains(field), "{name}: {e}");
+        }
+    }
 }

@@ -367,6 +367,8 @@ pub struct SlotAssignment {
     pub other_dim: usize,
     /// Control only: the fixed body.
     pub fixed_body: Option<Body>,
+    /// Its connections (`None`: full connectivity).
+    pub fixed_connections: Option<Vec<(usize, usize)>>,
     /// The network.
     pub policy: PolicyConfig,
     /// The learner's address.
@@ -406,6 +408,12 @@ impl SlotAssignment {
             fixed_body,
             policy_config_json: serde_json::to_string(&self.policy).unwrap_or_default(),
             learner_address: self.learner_address.clone(),
+            fixed_connections: self
+                .fixed_connections
+                .iter()
+                .flatten()
+                .flat_map(|&(a, b)| [a as u32, b as u32])
+                .collect(),
         }
     }
 }
@@ -452,6 +460,32 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
                 .collect();
             Some(Body::from_codes(&rows).map_err(|e| WireError::new("fixed_body", e.to_string()))?)
         };
+        let fixed_connections = match (&fixed_body, a.fixed_connections.is_empty()) {
+            (_, true) => None,
+            (None, false) => {
+                return Err(WireError::new(
+                    "fixed_connections",
+                    "connections without a fixed body",
+                ))
+            }
+            (Some(body), false) => {
+                if !a.fixed_connections.len().is_multiple_of(2) {
+                    return Err(WireError::new(
+                        "fixed_connections",
+                        format!("{} indices are no list of pairs", a.fixed_connections.len()),
+                    ));
+                }
+                let pairs: Vec<(i64, i64)> = a
+                    .fixed_connections
+                    .chunks(2)
+                    .map(|p| (i64::from(p[0]), i64::from(p[1])))
+                    .collect();
+                Some(
+                    body.validate_connections(&pairs)
+                        .map_err(|e| WireError::new("fixed_connections", e.to_string()))?,
+                )
+            }
+        };
         let policy: PolicyConfig = serde_json::from_str(&a.policy_config_json)
             .map_err(|e| WireError::new("policy_config_json", e.to_string()))?;
         policy
@@ -491,6 +525,7 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
             gamma: a.gamma,
             other_dim,
             fixed_body,
+            fixed_connections,
             policy,
             learner_address: a.learner_address,
         })

@@ -7,6 +7,7 @@
 //! measures fidelity and the same code serves cases nobody has seen yet.
 
 use crate::body::Body;
+use crate::robot_file::{Robot, RobotFileError};
 use crate::simulator::{Simulator, StepOutcome};
 use crate::world::{World, WorldError};
 use serde_json::{json, Map, Value};
@@ -125,70 +126,11 @@ pub struct CaseRobot {
 /// The robot of a case: body, connections and placement.
 pub fn case_robot(case: &Value, source: &str) -> Result<CaseRobot, ReplayError> {
     let f = Fields { v: case, source };
-    let rows = f.get("robot.body")?;
-    let rows = rows
-        .as_array()
-        .ok_or_else(|| f.err("robot.body", "expected a list of rows"))?
-        .iter()
-        .enumerate()
-        .map(|(r, row)| {
-            row.as_array()
-                .ok_or_else(|| {
-                    f.err(
-                        &format!("robot.body[{r}]"),
-                        "expected a list of material codes",
-                    )
-                })?
-                .iter()
-                .enumerate()
-                .map(|(c, v)| {
-                    // Bodies are written as ints or floats (numpy); accept integral floats.
-                    v.as_i64()
-                        .or_else(|| {
-                            v.as_f64()
-                                .filter(|x| x.fract() == 0.0 && x.abs() < 1e9)
-                                .map(|x| x as i64)
-                        })
-                        .ok_or_else(|| {
-                            f.err(
-                                &format!("robot.body[{r}][{c}]"),
-                                format!("expected a material code, found {v}"),
-                            )
-                        })
-                })
-                .collect::<Result<Vec<i64>, _>>()
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let body = Body::from_codes(&rows).map_err(|e| f.err("robot.body", e.to_string()))?;
-    let connections = match f.get("robot.connections")? {
-        Value::Null => None,
-        Value::Array(pairs) => {
-            let mut signed = Vec::with_capacity(pairs.len());
-            for (i, p) in pairs.iter().enumerate() {
-                let pair = p
-                    .as_array()
-                    .filter(|a| a.len() == 2)
-                    .and_then(|a| Some((a[0].as_i64()?, a[1].as_i64()?)))
-                    .ok_or_else(|| {
-                        f.err(
-                            &format!("robot.connections[{i}]"),
-                            format!("expected a pair of grid indices, found {p}"),
-                        )
-                    })?;
-                signed.push(pair);
-            }
-            Some(
-                body.validate_connections(&signed)
-                    .map_err(|e| f.err("robot.connections", e.to_string()))?,
-            )
-        }
-        other => {
-            return Err(f.err(
-                "robot.connections",
-                format!("expected null or a list of pairs, found {other}"),
-            ))
-        }
-    };
+    let Robot { body, connections } = Robot::from_json_at(f.get("robot")?, source, "robot.")
+        .map_err(|e| match e {
+            RobotFileError::Field { field, message, .. } => f.err(&field, message),
+            other => f.err("robot", other.to_string()),
+        })?;
     let x = f.uint("robot.placement_voxels.x")?;
     let y = f.uint("robot.placement_voxels.y")?;
     Ok(CaseRobot {
