@@ -1,14 +1,14 @@
 //! One task's rollout worker and the deterministic evaluation.
 
 use preco_envs::{
-    CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId, CONTROL_TOKEN_DIM,
+    BatchEnv, CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId,
+    CONTROL_TOKEN_DIM,
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyError, RunningMeanStd};
 use preco_sim::Body;
 use rand::Rng;
-use rayon::prelude::*;
 use std::collections::VecDeque;
 use std::path::Path;
 
@@ -192,7 +192,7 @@ fn check_shapes(
 #[derive(Clone, Debug)]
 pub struct TaskWorker {
     config: WorkerConfig,
-    envs: Vec<CodesignEnv>,
+    envs: BatchEnv,
     current: Vec<CodesignObs>,
     obs_rms: RunningMeanStd,
     ret_rms: RunningMeanStd,
@@ -224,10 +224,12 @@ impl TaskWorker {
                 got: k,
             });
         }
-        let envs = (0..config.n_envs)
-            .map(|_| config.make_env())
-            .collect::<Result<Vec<_>, _>>()?;
-        let current: Vec<CodesignObs> = envs.iter().map(CodesignEnv::observation).collect();
+        let envs = BatchEnv::new(
+            (0..config.n_envs)
+                .map(|_| config.make_env())
+                .collect::<Result<Vec<_>, _>>()?,
+        );
+        let current: Vec<CodesignObs> = envs.envs().iter().map(CodesignEnv::observation).collect();
         let e = config.n_envs;
         let len = config.stats_len();
         let mut w = TaskWorker {
@@ -425,19 +427,14 @@ impl TaskWorker {
                 .iter()
                 .map(|a| a.iter().map(|&x| f64::from(x)).collect())
                 .collect();
+            // A finished environment comes back reset, its step's
+            // observation the new episode's first.
             let results = self
                 .envs
-                .par_iter_mut()
-                .zip(actions.par_iter())
-                .map(|(env, a)| {
-                    let s = env.step(a)?;
-                    let reset = (s.terminated || s.truncated).then(|| env.reset());
-                    Ok((s, reset))
-                })
-                .collect::<Result<Vec<_>, EnvError>>()
+                .step(&actions)
                 .map_err(|source| WorkerError::Env { task, source })?;
             let mut raw_rewards = Vec::with_capacity(e);
-            for (i, (s, reset)) in results.into_iter().enumerate() {
+            for (i, s) in results.into_iter().enumerate() {
                 let done = s.terminated || s.truncated;
                 self.discounted[i] = self.discounted[i] * self.config.gamma + s.reward;
                 self.episode_return[i] += s.reward;
@@ -450,28 +447,24 @@ impl TaskWorker {
                 } else {
                     1.0
                 });
-                match reset {
-                    Some(obs) => {
-                        t.episodes.push(EpisodeStats {
+                if done {
+                    t.episodes.push(EpisodeStats {
                             total_return: self.episode_return[i],
                             length: self.episode_len[i],
                             design_success: s.design_success,
                         });
-                        self.recent.push_back(self.episode_return[i]);
-                        if self.recent.len() > RECENT_EPISODES {
-                            self.recent.pop_front();
-                        }
-                        self.episodes += 1;
-                        self.episode_return[i] = 0.0;
-                        self.episode_len[i] = 0;
-                        self.episode_actions[i].clear();
-                        self.current[i] = obs;
+                    self.recent.push_back(self.episode_return[i]);
+                    if self.recent.len() > RECENT_EPISODES {
+                        self.recent.pop_front();
                     }
-                    None => {
-                        self.episode_actions[i].push(actions[i].clone());
-                        self.current[i] = s.obs;
-                    }
+                    self.episodes += 1;
+                    self.episode_return[i] = 0.0;
+                    self.episode_len[i] = 0;
+                    self.episode_actions[i].clear();
+                } else {
+                    self.episode_actions[i].push(actions[i].clone());
                 }
+                self.current[i] = s.obs;
             }
             self.steps += e as u64;
             self.update_obs_stats();
@@ -563,9 +556,11 @@ impl TaskWorker {
         let p = config.prefix();
         let e = config.n_envs;
         let n = config.n_cells();
-        let envs = (0..e)
-            .map(|_| config.make_env())
-            .collect::<Result<Vec<_>, _>>()?;
+        let envs = BatchEnv::new(
+            (0..e)
+                .map(|_| config.make_env())
+                .collect::<Result<Vec<_>, _>>()?,
+        );
         let stats = read_stats(&config, f, path)?;
         let recent_len = f
             .array(&format!("{p}/recent"), path)?
@@ -603,7 +598,7 @@ impl TaskWorker {
             let len = f.array(&name, path)?.shape.first().copied().unwrap_or(0);
             let flat = f.f64(&name, &[len, n], path)?;
             let log: Vec<Vec<f64>> = flat.chunks(n.max(1)).map(<[f64]>::to_vec).collect();
-            let env = &mut w.envs[i];
+            let env = &mut w.envs.envs_mut()[i];
             for (step, a) in log.iter().enumerate() {
                 let s = env
                     .step(a)

@@ -7,7 +7,8 @@ use rayon::prelude::*;
 /// Many [`CodesignEnv`]s stepped together (in parallel across cores). A
 /// finished environment is reset at once and its reset observation returned
 /// as the step's observation, as vectorised RL environments do; the step's
-/// reward and flags are those of the finished episode.
+/// reward and flags are those of the finished episode. The rollout worker
+/// (`preco-actor`) steps its environments through it.
 #[derive(Clone, Debug)]
 pub struct BatchEnv {
     envs: Vec<CodesignEnv>,
@@ -32,6 +33,11 @@ impl BatchEnv {
     /// The environments.
     pub fn envs(&self) -> &[CodesignEnv] {
         &self.envs
+    }
+
+    /// The environments, to step one on its own (replaying a logged episode).
+    pub fn envs_mut(&mut self) -> &mut [CodesignEnv] {
+        &mut self.envs
     }
 
     /// Resets every environment.
