@@ -1,8 +1,7 @@
 //! One task's rollout worker and the deterministic evaluation.
 
 use preco_envs::{
-    BatchEnv, CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId,
-    CONTROL_TOKEN_DIM,
+    BatchEnv, CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId, CONTROL_TOKEN_DIM,
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
@@ -449,10 +448,10 @@ impl TaskWorker {
                 });
                 if done {
                     t.episodes.push(EpisodeStats {
-                            total_return: self.episode_return[i],
-                            length: self.episode_len[i],
-                            design_success: s.design_success,
-                        });
+                        total_return: self.episode_return[i],
+                        length: self.episode_len[i],
+                        design_success: s.design_success,
+                    });
                     self.recent.push_back(self.episode_return[i]);
                     if self.recent.len() > RECENT_EPISODES {
                         self.recent.pop_front();

@@ -299,7 +299,7 @@ impl TrainConfig {
 }
 
 /// What one iteration did.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct IterationReport {
     /// Iteration index (0-based).
     pub iteration: usize,
@@ -337,40 +337,65 @@ fn one() -> usize {
 }
 
 impl IterationReport {
-    /// An iteration's metrics row, by column name (what `metrics.csv`
-    /// holds and the service reports).
-    pub fn metrics(&self) -> Vec<(String, f64)> {
+    /// Every scalar metric of the iteration in `metrics.csv` column order,
+    /// `None` where it has no value (`eval_score` off evaluation
+    /// iterations): the one list of metric names, behind both the CSV
+    /// header and every row.
+    fn scalar_metrics(&self) -> [(&'static str, Option<f64>); 21] {
         let r = self;
         let u = &r.update;
         let steps = r.iteration_steps as f64;
-        let mut values: Vec<(String, f64)> = vec![
-            ("timesteps".into(), r.timesteps as f64),
-            ("episodes".into(), r.episodes as f64),
-            ("train_score".into(), r.train_score),
-            ("policy_loss".into(), u.mean.policy_loss),
-            ("value_loss".into(), u.mean.value_loss),
-            ("entropy".into(), u.mean.entropy),
-            ("approx_kl".into(), u.mean.approx_kl),
-            ("clip_fraction".into(), u.mean.clip_fraction),
-            ("cell_clip_fraction".into(), u.mean.cell_clip_fraction),
-            ("grad_norm".into(), u.mean.grad_norm),
-            ("loss_first_minibatch".into(), u.first_loss),
-            ("loss_first_minibatch_after".into(), u.first_loss_after),
-            ("lr".into(), u.lr),
-            ("design_success_rate".into(), r.design_success_rate),
-            ("design_entropy".into(), u.design_entropy),
-            ("rollout_seconds".into(), r.rollout_seconds),
-            ("update_seconds".into(), r.update_seconds),
+        [
+            ("timesteps", Some(r.timesteps as f64)),
+            ("episodes", Some(r.episodes as f64)),
+            ("train_score", Some(r.train_score)),
+            ("eval_score", r.eval_score),
+            ("policy_loss", Some(u.mean.policy_loss)),
+            ("value_loss", Some(u.mean.value_loss)),
+            ("entropy", Some(u.mean.entropy)),
+            ("approx_kl", Some(u.mean.approx_kl)),
+            ("clip_fraction", Some(u.mean.clip_fraction)),
+            ("cell_clip_fraction", Some(u.mean.cell_clip_fraction)),
+            ("grad_norm", Some(u.mean.grad_norm)),
+            ("loss_first_minibatch", Some(u.first_loss)),
+            ("loss_first_minibatch_after", Some(u.first_loss_after)),
+            ("lr", Some(u.lr)),
+            ("design_success_rate", Some(r.design_success_rate)),
+            ("design_entropy", Some(u.design_entropy)),
+            ("rollout_seconds", Some(r.rollout_seconds)),
+            ("update_seconds", Some(r.update_seconds)),
             (
-                "env_steps_per_second".into(),
-                steps / r.rollout_seconds.max(1e-9),
+                "env_steps_per_second",
+                Some(steps / r.rollout_seconds.max(1e-9)),
             ),
-            ("wall_seconds".into(), r.wall_seconds),
-            ("policy_lag".into(), r.policy_lag as f64),
-        ];
-        if let Some(s) = r.eval_score {
-            values.push(("eval_score".into(), s));
-            for (task, ret) in &r.eval {
+            ("wall_seconds", Some(r.wall_seconds)),
+            ("policy_lag", Some(r.policy_lag as f64)),
+        ]
+    }
+
+    /// The metric columns of a run on `tasks`: the scalar metrics, then
+    /// `eval/<task>` for each task.
+    pub fn metric_columns(tasks: &[TaskId]) -> Vec<String> {
+        let mut c: Vec<String> = IterationReport::default()
+            .scalar_metrics()
+            .iter()
+            .map(|(name, _)| name.to_string())
+            .collect();
+        c.extend(tasks.iter().map(|t| format!("eval/{}", t.name())));
+        c
+    }
+
+    /// An iteration's metrics row, by column name (what `metrics.csv`
+    /// holds and the service reports): the metrics it has values for, in
+    /// column order.
+    pub fn metrics(&self) -> Vec<(String, f64)> {
+        let mut values: Vec<(String, f64)> = self
+            .scalar_metrics()
+            .into_iter()
+            .filter_map(|(name, value)| Some((name.to_string(), value?)))
+            .collect();
+        if self.eval_score.is_some() {
+            for (task, ret) in &self.eval {
                 values.push((format!("eval/{task}"), *ret));
             }
         }
@@ -786,40 +811,9 @@ impl Trainer {
         Ok(())
     }
 
-    fn metric_columns(&self) -> Vec<String> {
-        let mut c: Vec<String> = [
-            "timesteps",
-            "episodes",
-            "train_score",
-            "eval_score",
-            "policy_loss",
-            "value_loss",
-            "entropy",
-            "approx_kl",
-            "clip_fraction",
-            "cell_clip_fraction",
-            "grad_norm",
-            "loss_first_minibatch",
-            "loss_first_minibatch_after",
-            "lr",
-            "design_success_rate",
-            "design_entropy",
-            "rollout_seconds",
-            "update_seconds",
-            "env_steps_per_second",
-            "wall_seconds",
-            "policy_lag",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        c.extend(self.tasks.iter().map(|t| format!("eval/{}", t.name())));
-        c
-    }
-
     fn record(&mut self, r: &IterationReport) -> Result<(), TrainError> {
         if self.metrics.is_none() {
-            let cols = self.metric_columns();
+            let cols = IterationReport::metric_columns(&self.tasks);
             let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
             // A resumed run drops the rows written after its checkpoint.
             self.metrics = Some(MetricsSink::resume_at(

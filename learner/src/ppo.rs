@@ -197,6 +197,42 @@ pub struct LossStats {
     pub cells_clipped: f64,
 }
 
+impl LossStats {
+    /// Adds `w` × `other`'s averaged terms (every loss term, `approx_kl`,
+    /// `clip_fraction`, `grad_norm`) to these, and `other`'s cell counts as
+    /// they are: how chunks make a minibatch (`w` the chunk's share of its
+    /// rows) and minibatches an update (`w` = 1) before [`LossStats::mean_of`].
+    pub fn add_weighted(&mut self, other: &LossStats, w: f64) {
+        self.for_each_averaged(other, |sum, x| *sum += w * x);
+        self.cells_live += other.cells_live;
+        self.cells_clipped += other.cells_clipped;
+    }
+
+    /// Divides the averaged terms summed over `n` minibatches by `n`, and
+    /// sets `cell_clip_fraction` from the summed counts (NaN without live
+    /// cells).
+    pub fn mean_of(&mut self, n: f64) {
+        let copy = *self;
+        self.for_each_averaged(&copy, |sum, _| *sum /= n);
+        self.cell_clip_fraction = if self.cells_live > 0.0 {
+            self.cells_clipped / self.cells_live
+        } else {
+            f64::NAN
+        };
+    }
+
+    /// `f(self.term, other.term)` for each averaged term: the one list of them.
+    fn for_each_averaged(&mut self, other: &LossStats, mut f: impl FnMut(&mut f64, f64)) {
+        f(&mut self.policy_loss, other.policy_loss);
+        f(&mut self.value_loss, other.value_loss);
+        f(&mut self.entropy, other.entropy);
+        f(&mut self.loss, other.loss);
+        f(&mut self.approx_kl, other.approx_kl);
+        f(&mut self.clip_fraction, other.clip_fraction);
+        f(&mut self.grad_norm, other.grad_norm);
+    }
+}
+
 /// The per-row targets of one minibatch, in [`PolicyInput`] order.
 #[derive(Clone, Debug)]
 pub struct Targets {
@@ -523,14 +559,8 @@ impl Learner {
                             }
                         }
                     }
-                    s.policy_loss += w * ps.policy_loss;
-                    s.value_loss += w * ps.value_loss;
-                    s.entropy += w * ps.entropy;
-                    s.loss += w * ps.loss;
-                    s.approx_kl += w * ps.approx_kl;
-                    s.clip_fraction += w * ps.clip_fraction;
-                    s.cells_live += ps.cells_live;
-                    s.cells_clipped += ps.cells_clipped;
+                    // A chunk's grad_norm is 0: the norm is the summed gradients'.
+                    s.add_weighted(&ps, w);
                 }
                 s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 self.adam.update(&mut params, &grads, lr);
@@ -541,16 +571,7 @@ impl Learner {
                 }
                 stats.last_loss = s.loss;
                 stats.gradient_steps += 1;
-                let m = &mut stats.mean;
-                m.policy_loss += s.policy_loss;
-                m.value_loss += s.value_loss;
-                m.entropy += s.entropy;
-                m.loss += s.loss;
-                m.approx_kl += s.approx_kl;
-                m.clip_fraction += s.clip_fraction;
-                m.cells_live += s.cells_live;
-                m.cells_clipped += s.cells_clipped;
-                m.grad_norm += s.grad_norm;
+                stats.mean.add_weighted(&s, 1.0);
             }
         }
         if let Some(sel) = first {
@@ -559,24 +580,7 @@ impl Learner {
             )?;
             stats.first_loss_after = ppo_loss(&self.policy, &cfg, &input, &targets)?.1.loss;
         }
-        let k = stats.gradient_steps.max(1) as f64;
-        let m = &mut stats.mean;
-        for x in [
-            &mut m.policy_loss,
-            &mut m.value_loss,
-            &mut m.entropy,
-            &mut m.loss,
-            &mut m.approx_kl,
-            &mut m.clip_fraction,
-            &mut m.grad_norm,
-        ] {
-            *x /= k;
-        }
-        m.cell_clip_fraction = if m.cells_live > 0.0 {
-            m.cells_clipped / m.cells_live
-        } else {
-            f64::NAN
-        };
+        stats.mean.mean_of(stats.gradient_steps.max(1) as f64);
         self.version += 1;
         Ok(stats)
     }
