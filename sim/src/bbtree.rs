@@ -4,10 +4,10 @@
 //! shape, but the order in which contact forces are summed does; the tree is
 //! therefore built exactly as EvoGym builds it, hash-set orders included.
 
-use crate::model::{
+use crate::stdset::StdIntSet;
+use crate::voxel::{
     Voxel, BL, BOT, BOT_LEFT, BOT_RIGHT, BR, LEFT, RIGHT, TL, TOP, TOP_LEFT, TOP_RIGHT, TR,
 };
-use crate::stdset::StdIntSet;
 
 /// Axis-aligned box (closed).
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -8,6 +8,13 @@
 //! The faithful mode (the default) follows EvoGym's order of floating-point
 //! operations so that trajectories match EvoGym bit for bit.
 //!
+//! The modules are layered, each using only those before it: `material`,
+//! `body`, `world` (with world files and terrains) → `voxel` (a voxel's
+//! corner, side and neighbour slots) → `bbtree` (contact trees over voxels)
+//! → `model` (construction) → `state` and `physics` (the substep pipeline,
+//! one file per stage, in the order [`physics`] lists) → `query` →
+//! `simulator`.
+//!
 //! ```
 //! use preco_sim::{Body, Simulator, World};
 //! let mut world = World::builtin("Walker-v0").unwrap();
@@ -36,13 +43,15 @@ pub mod simulator;
 pub mod state;
 mod stdset;
 mod terrain;
+mod voxel;
 pub mod world;
 mod world_file;
 
 pub use body::{Body, BodyError};
 pub use material::Material;
-pub use model::{Model, ObjectModel, Voxel, VOXEL_SIZE};
+pub use model::{Model, ObjectModel, VOXEL_SIZE};
 pub use robot_file::{Robot, RobotFileError};
 pub use simulator::{SimError, Simulator, SnapshotView, StepOutcome};
 pub use terrain::builtin_robot_placement;
+pub use voxel::Voxel;
 pub use world::{World, WorldError, WorldObject};

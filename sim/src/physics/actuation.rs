@@ -1,8 +1,9 @@
 //! Actuation: goals from actions, and the per-substep rest-length relaxation.
 
 use super::forces::ForceScratch;
-use crate::model::{Model, E_BOT, E_LEFT, E_RIGHT, E_TOP};
+use crate::model::Model;
 use crate::state::SpringState;
+use crate::voxel::{E_BOT, E_LEFT, E_RIGHT, E_TOP};
 use crate::Material;
 use std::ops::Range;
 

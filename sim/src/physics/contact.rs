@@ -4,8 +4,9 @@
 //! self-overlaps for the instability test.
 
 use crate::bbtree::{Aabb, Node};
-use crate::model::{Model, ObjectModel, Voxel, BL, BR, E_BOT, E_LEFT, E_RIGHT, E_TOP, TL, TR};
+use crate::model::{Model, ObjectModel};
 use crate::state::PointState;
+use crate::voxel::{Voxel, BL, BR, E_BOT, E_LEFT, E_RIGHT, E_TOP, TL, TR};
 
 /// Object–object penalty stiffness (EvoGym `3e5 * 7`).
 const OBJECT_PENALTY: f64 = 300000.0 * 7.0;
