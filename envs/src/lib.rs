@@ -20,7 +20,6 @@
 
 pub mod batch;
 pub mod codesign;
-pub mod replay;
 pub mod robot;
 pub mod task;
 

@@ -3,8 +3,8 @@
 use crate::sim_cmd::read_json;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use preco_envs::replay::replay_env;
 use preco_envs::{TaskEnv, TaskId};
+use preco_replay::env::replay_env;
 use preco_sim::bench::sine_action;
 use preco_sim::Robot;
 use std::path::{Path, PathBuf};

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
-use preco_sim::replay::{compare, replay, WorldSource};
+use preco_replay::sim::{compare, replay, WorldSource};
 use preco_sim::World;
 use serde_json::Value;
 use std::path::{Path, PathBuf};

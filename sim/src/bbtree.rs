@@ -60,9 +60,10 @@ impl Aabb {
     }
 }
 
-/// A node: a leaf holds a voxel, an inner node two children.
+/// A node of an object's bounding-box tree ([`crate::ObjectModel::tree_nodes`]):
+/// a leaf holds a voxel, an inner node two children.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Node {
+pub enum Node {
     /// Leaf over the voxel with this index in the object's voxel list.
     Leaf(usize),
     /// Inner node over two earlier nodes.

@@ -37,7 +37,6 @@ pub mod material;
 pub mod model;
 pub mod physics;
 pub mod query;
-pub mod replay;
 mod robot_file;
 pub mod simulator;
 pub mod state;
@@ -47,6 +46,7 @@ mod voxel;
 pub mod world;
 mod world_file;
 
+pub use bbtree::Node as TreeNode;
 pub use body::{Body, BodyError};
 pub use material::Material;
 pub use model::{Model, ObjectModel, VOXEL_SIZE};

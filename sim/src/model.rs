@@ -49,6 +49,18 @@ pub struct ObjectModel {
 }
 
 impl ObjectModel {
+    /// The bounding-box tree over the surface voxels: nodes in creation
+    /// order (children before parents, root last), leaves naming indices
+    /// into `voxels`.
+    pub fn tree_nodes(&self) -> &[crate::TreeNode] {
+        &self.tree.nodes
+    }
+
+    /// Index of the tree's root node.
+    pub fn tree_root(&self) -> usize {
+        self.tree.root()
+    }
+
     /// Grid indices of the actuators, in action order.
     pub fn actuator_grid_indices(&self) -> Vec<usize> {
         self.actuators

@@ -1,10 +1,10 @@
 //! Fidelity against EvoGym's golden data (`../shared/reference/evogym`):
 //! every construction and physics case is replayed and compared field by field
-//! with the tolerances of `preco_sim::replay::tolerance` (construction exact;
+//! with the tolerances of `preco_replay::sim::tolerance` (construction exact;
 //! trajectories within 1e-9, see there for why), and the SHA-256 of the full
 //! precision robot trajectory must match: the replay is bit-exact.
 
-use preco_sim::replay::{compare, replay, WorldSource};
+use preco_replay::sim::{compare, replay, WorldSource};
 use serde_json::Value;
 use std::path::PathBuf;
 

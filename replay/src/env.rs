@@ -1,8 +1,8 @@
 //! Replaying EvoGym `env` reference cases (whole task episodes) on our tasks,
 //! writing the same schema (`shared/reference/evogym/README.md`, kind `env`).
 
-use crate::task::{EnvError, TaskEnv, TaskId};
-use preco_sim::replay::{case_actions, case_header, case_robot, round10, ReplayError};
+use crate::sim::{case_actions, case_header, case_robot, round10, ReplayError};
+use preco_envs::{EnvError, TaskEnv, TaskId};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use thiserror::Error;

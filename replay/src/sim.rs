@@ -6,10 +6,8 @@
 //! this simulator can produce, so `compare(reference, replay(reference))`
 //! measures fidelity and the same code serves cases nobody has seen yet.
 
-use crate::body::Body;
-use crate::robot_file::{Robot, RobotFileError};
-use crate::simulator::{Simulator, StepOutcome};
-use crate::world::{World, WorldError};
+use preco_sim::{Body, Robot, RobotFileError, SimError, Simulator, StepOutcome, TreeNode};
+use preco_sim::{World, WorldError};
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use thiserror::Error;
@@ -32,7 +30,7 @@ pub enum ReplayError {
     World(#[from] WorldError),
     /// A simulator call failed.
     #[error("{0}")]
-    Sim(#[from] crate::SimError),
+    Sim(#[from] SimError),
 }
 
 /// Kind of a reference case.
@@ -44,7 +42,7 @@ pub enum CaseKind {
     Passive,
     /// Open-loop sine actions.
     Active,
-    /// A whole task episode (replayed by `preco-envs`, compared here).
+    /// A whole task episode (replayed by [`crate::env`], compared here).
     Env,
 }
 
@@ -232,9 +230,9 @@ pub fn case_header(case: &Value) -> Map<String, Value> {
     }
     out.insert(
         "substeps_per_step".into(),
-        json!(crate::physics::SUBSTEPS_PER_STEP),
+        json!(preco_sim::physics::SUBSTEPS_PER_STEP),
     );
-    out.insert("substep_dt".into(), json!(crate::physics::DT));
+    out.insert("substep_dt".into(), json!(preco_sim::physics::DT));
     out
 }
 
@@ -384,12 +382,11 @@ fn construction_fields(
             })
             .collect();
         let nodes: Vec<Value> = o
-            .tree
-            .nodes
+            .tree_nodes()
             .iter()
             .map(|n| match *n {
-                crate::bbtree::Node::Leaf(v) => json!([1, o.voxels[v].grid_index, -1, -1]),
-                crate::bbtree::Node::Inner(a, b) => json!([0, -1, a, b]),
+                TreeNode::Leaf(v) => json!([1, o.voxels[v].grid_index, -1, -1]),
+                TreeNode::Inner(a, b) => json!([0, -1, a, b]),
             })
             .collect();
         objects.push(json!({
@@ -403,7 +400,7 @@ fn construction_fields(
             "voxels": voxels,
             "surface_voxel_order": o.surface.iter().map(|&v| o.voxels[v].grid_index).collect::<Vec<_>>(),
             "bbtree_nodes": nodes,
-            "bbtree_root": o.tree.root(),
+            "bbtree_root": o.tree_root(),
         }));
     }
     out.insert("objects".into(), Value::Array(objects));
@@ -571,7 +568,7 @@ pub fn compare(
     };
     let mut out = Vec::new();
     // Orientation wraps at 2 · 3.1415926, EvoGym's π.
-    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * crate::query::EVOGYM_PI);
+    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * preco_sim::query::EVOGYM_PI);
     let per_step = [
         "robot_com",
         "robot_com_vel",
