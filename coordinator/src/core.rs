@@ -537,7 +537,7 @@ impl CoordinatorCore {
     ) -> Result<(), CoordinatorError> {
         let mut job = self.job(job_id)?;
         let path = self.artifact_path(job_id, name)?;
-        preco_policy::store::write_atomic(&path, bytes).map_err(|e| CoordinatorError::Io {
+        preco_fsio::write_atomic_creating_dirs(&path, bytes).map_err(|e| CoordinatorError::Io {
             path: path.clone(),
             message: e.to_string(),
         })?;
@@ -764,6 +764,7 @@ fn assignment(c: &TrainConfig, slot: &SlotId, learner: &str) -> Option<SlotAssig
         gamma: w.gamma,
         other_dim: w.other_dim,
         fixed_body: w.fixed_body.clone(),
+        fixed_connections: w.fixed_connections.clone(),
         policy: c.policy.clone(),
         learner_address: learner.to_string(),
     })

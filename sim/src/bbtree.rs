@@ -4,10 +4,10 @@
 //! shape, but the order in which contact forces are summed does; the tree is
 //! therefore built exactly as EvoGym builds it, hash-set orders included.
 
-use crate::model::{
+use crate::stdset::StdIntSet;
+use crate::voxel::{
     Voxel, BL, BOT, BOT_LEFT, BOT_RIGHT, BR, LEFT, RIGHT, TL, TOP, TOP_LEFT, TOP_RIGHT, TR,
 };
-use crate::stdset::StdIntSet;
 
 /// Axis-aligned box (closed).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -60,9 +60,10 @@ impl Aabb {
     }
 }
 
-/// A node: a leaf holds a voxel, an inner node two children.
+/// A node of an object's bounding-box tree ([`crate::ObjectModel::tree_nodes`]):
+/// a leaf holds a voxel, an inner node two children.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Node {
+pub enum Node {
     /// Leaf over the voxel with this index in the object's voxel list.
     Leaf(usize),
     /// Inner node over two earlier nodes.

@@ -6,9 +6,8 @@
 //! this simulator can produce, so `compare(reference, replay(reference))`
 //! measures fidelity and the same code serves cases nobody has seen yet.
 
-use crate::body::Body;
-use crate::simulator::{Simulator, StepOutcome};
-use crate::world::{World, WorldError};
+use preco_sim::{Body, Robot, RobotFileError, SimError, Simulator, StepOutcome, TreeNode};
+use preco_sim::{World, WorldError};
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use thiserror::Error;
@@ -31,7 +30,7 @@ pub enum ReplayError {
     World(#[from] WorldError),
     /// A simulator call failed.
     #[error("{0}")]
-    Sim(#[from] crate::SimError),
+    Sim(#[from] SimError),
 }
 
 /// Kind of a reference case.
@@ -43,7 +42,7 @@ pub enum CaseKind {
     Passive,
     /// Open-loop sine actions.
     Active,
-    /// A whole task episode (replayed by `preco-envs`, compared here).
+    /// A whole task episode (replayed by [`crate::env`], compared here).
     Env,
 }
 
@@ -125,70 +124,11 @@ pub struct CaseRobot {
 /// The robot of a case: body, connections and placement.
 pub fn case_robot(case: &Value, source: &str) -> Result<CaseRobot, ReplayError> {
     let f = Fields { v: case, source };
-    let rows = f.get("robot.body")?;
-    let rows = rows
-        .as_array()
-        .ok_or_else(|| f.err("robot.body", "expected a list of rows"))?
-        .iter()
-        .enumerate()
-        .map(|(r, row)| {
-            row.as_array()
-                .ok_or_else(|| {
-                    f.err(
-                        &format!("robot.body[{r}]"),
-                        "expected a list of material codes",
-                    )
-                })?
-                .iter()
-                .enumerate()
-                .map(|(c, v)| {
-                    // Bodies are written as ints or floats (numpy); accept integral floats.
-                    v.as_i64()
-                        .or_else(|| {
-                            v.as_f64()
-                                .filter(|x| x.fract() == 0.0 && x.abs() < 1e9)
-                                .map(|x| x as i64)
-                        })
-                        .ok_or_else(|| {
-                            f.err(
-                                &format!("robot.body[{r}][{c}]"),
-                                format!("expected a material code, found {v}"),
-                            )
-                        })
-                })
-                .collect::<Result<Vec<i64>, _>>()
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let body = Body::from_codes(&rows).map_err(|e| f.err("robot.body", e.to_string()))?;
-    let connections = match f.get("robot.connections")? {
-        Value::Null => None,
-        Value::Array(pairs) => {
-            let mut signed = Vec::with_capacity(pairs.len());
-            for (i, p) in pairs.iter().enumerate() {
-                let pair = p
-                    .as_array()
-                    .filter(|a| a.len() == 2)
-                    .and_then(|a| Some((a[0].as_i64()?, a[1].as_i64()?)))
-                    .ok_or_else(|| {
-                        f.err(
-                            &format!("robot.connections[{i}]"),
-                            format!("expected a pair of grid indices, found {p}"),
-                        )
-                    })?;
-                signed.push(pair);
-            }
-            Some(
-                body.validate_connections(&signed)
-                    .map_err(|e| f.err("robot.connections", e.to_string()))?,
-            )
-        }
-        other => {
-            return Err(f.err(
-                "robot.connections",
-                format!("expected null or a list of pairs, found {other}"),
-            ))
-        }
-    };
+    let Robot { body, connections } = Robot::from_json_at(f.get("robot")?, source, "robot.")
+        .map_err(|e| match e {
+            RobotFileError::Field { field, message, .. } => f.err(&field, message),
+            other => f.err("robot", other.to_string()),
+        })?;
     let x = f.uint("robot.placement_voxels.x")?;
     let y = f.uint("robot.placement_voxels.y")?;
     Ok(CaseRobot {
@@ -290,9 +230,9 @@ pub fn case_header(case: &Value) -> Map<String, Value> {
     }
     out.insert(
         "substeps_per_step".into(),
-        json!(crate::physics::SUBSTEPS_PER_STEP),
+        json!(preco_sim::physics::SUBSTEPS_PER_STEP),
     );
-    out.insert("substep_dt".into(), json!(crate::physics::DT));
+    out.insert("substep_dt".into(), json!(preco_sim::physics::DT));
     out
 }
 
@@ -442,12 +382,11 @@ fn construction_fields(
             })
             .collect();
         let nodes: Vec<Value> = o
-            .tree
-            .nodes
+            .tree_nodes()
             .iter()
             .map(|n| match *n {
-                crate::bbtree::Node::Leaf(v) => json!([1, o.voxels[v].grid_index, -1, -1]),
-                crate::bbtree::Node::Inner(a, b) => json!([0, -1, a, b]),
+                TreeNode::Leaf(v) => json!([1, o.voxels[v].grid_index, -1, -1]),
+                TreeNode::Inner(a, b) => json!([0, -1, a, b]),
             })
             .collect();
         objects.push(json!({
@@ -461,7 +400,7 @@ fn construction_fields(
             "voxels": voxels,
             "surface_voxel_order": o.surface.iter().map(|&v| o.voxels[v].grid_index).collect::<Vec<_>>(),
             "bbtree_nodes": nodes,
-            "bbtree_root": o.tree.root(),
+            "bbtree_root": o.tree_root(),
         }));
     }
     out.insert("objects".into(), Value::Array(objects));
@@ -629,7 +568,7 @@ pub fn compare(
     };
     let mut out = Vec::new();
     // Orientation wraps at 2 · 3.1415926, EvoGym's π.
-    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * crate::query::EVOGYM_PI);
+    let wrap_of = |k: &str| (k == "robot_orientation").then_some(2.0 * preco_sim::query::EVOGYM_PI);
     let per_step = [
         "robot_com",
         "robot_com_vel",
