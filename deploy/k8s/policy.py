@@ -17,8 +17,8 @@ PORTS = {  # component: (health, metrics)
 }
 
 
-def check_pod(obj, errors):
-    where = f"{obj['kind']}/{obj['metadata']['name']}"
+def check_pod(name, obj, errors):
+    where = f"{name}: {obj['kind']}/{obj['metadata']['name']}"
     template = obj["spec"]["template"]
     component = template["metadata"].get("labels", {}).get("app.kubernetes.io/component")
     if component not in PORTS:
@@ -105,7 +105,7 @@ def main(argv):
             if labels.get("app.kubernetes.io/name") != "preco":
                 errors.append(f"{name}: {o['kind']}/{o['metadata']['name']} lacks app.kubernetes.io/name=preco")
             if o["kind"] in WORKLOADS:
-                components.add(check_pod(o, errors))
+                components.add(check_pod(name, o, errors))
         if components != set(PORTS):
             errors.append(f"{name}: workloads {sorted(map(str, components))}, want {sorted(PORTS)}")
         kinds = {o["kind"] for o in objs}
