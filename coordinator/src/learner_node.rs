@@ -34,6 +34,8 @@ pub struct LearnerNodeOptions {
     pub advertise: String,
     /// Data folder: `jobs/<job_id>/` per job.
     pub data: PathBuf,
+    /// Where its jobs' networks run (CPU, or a CUDA device).
+    pub device: Device,
 }
 
 /// Files a finished training job uploads.
@@ -311,6 +313,7 @@ async fn start_job(
             shutdown.clone(),
         );
         let job_id = job_id.clone();
+        let device = options.device.clone();
         std::thread::Builder::new()
             .name(format!("job-{job_id}"))
             .spawn(move || {
@@ -334,7 +337,9 @@ async fn start_job(
                     v1::JobKind::Evaluate => {
                         evaluate_job(&job_out, &config, &job_id, &learner_id, &progress)
                     }
-                    _ => train_job(&job_out, config, kind, &job_id, &service, stop, report),
+                    _ => train_job(
+                        &job_out, config, kind, &job_id, &service, &device, stop, report,
+                    ),
                 }
             })
             .map_err(|source| TrainError::Io {
@@ -402,21 +407,22 @@ fn progress_report(job_id: &str, learner_id: &str, r: &IterationReport) -> v1::P
 
 /// A pretrain or fine-tune job: fresh, fine-tuned from the source, or
 /// resumed from this learner's checkpoint of it.
+#[allow(clippy::too_many_arguments)] // the job, its place, its device and its two callbacks
 fn train_job(
     out: &Path,
     config: TrainConfig,
     kind: v1::JobKind,
     job_id: &str,
     service: &LearnerService,
+    device: &Device,
     stop: crate::remote::StopCheck,
     report: impl FnMut(&IterationReport),
 ) -> Result<(), TrainError> {
     let checkpoint = out.join(CHECKPOINT_FILE);
-    let device = Device::Cpu;
     let (config, learner, states, progress, acting) = if checkpoint.exists() {
         let f = TensorFile::load(&checkpoint)?;
         let config = resume_config(&f, &checkpoint, None)?;
-        let learner = Learner::read(&f, &checkpoint, &device)?;
+        let learner = Learner::read(&f, &checkpoint, device)?;
         let (_, configs) = plan(&config)?;
         let states = initial_states(&configs, InitialStates::Checkpoint(&f, &checkpoint))?;
         let progress = RunProgress::read(&f, &checkpoint)?;
@@ -434,7 +440,7 @@ fn train_job(
         if kind == v1::JobKind::Finetune {
             let source = TrainedPolicy::load(&out.join(SOURCE_FILE))?;
             let config = finetune_config(config, &source)?;
-            let policy = Policy::new(config.policy.clone(), config.seed, &device)?;
+            let policy = Policy::new(config.policy.clone(), config.seed, device)?;
             policy.set_values(&source.policy.values()?)?;
             let stats = finetune_stats(&config, &source)?;
             let (_, configs) = plan(&config)?;
@@ -443,7 +449,7 @@ fn train_job(
             (config, learner, states, RunProgress::start(), None)
         } else {
             let config = config.resolved()?;
-            let policy = Policy::new(config.policy.clone(), config.seed, &device)?;
+            let policy = Policy::new(config.policy.clone(), config.seed, device)?;
             let (_, configs) = plan(&config)?;
             let states = initial_states(&configs, InitialStates::Fresh)?;
             let learner = Learner::new(policy, config.ppo.clone());

@@ -998,7 +998,7 @@ impl Trainer {
         f.save(path)?;
         let wall = self.wall_before + self.started.elapsed().as_secs_f64();
         let timing = serde_json::json!({ "iteration": self.iteration, "wall_seconds": wall });
-        preco_policy::store::write_atomic(&timing_path(path), timing.to_string().as_bytes())?;
+        preco_fsio::write_atomic_creating_dirs(&timing_path(path), timing.to_string().as_bytes())?;
         tracing::debug!(path = %path.display(), iteration = self.iteration, "checkpoint written");
         Ok(())
     }

@@ -206,6 +206,10 @@ pub struct LearnerArgs {
     /// This learner's id (default: kept in the data folder, made once).
     #[arg(long, env = "PRECO_LEARNER_ID")]
     learner_id: Option<String>,
+    /// Where the network runs: cpu, or cuda / cuda:N (built with
+    /// `--features cuda`).
+    #[arg(long, env = "PRECO_DEVICE", default_value = "cpu")]
+    device: String,
     /// Prometheus metrics address (`/metrics`).
     #[arg(long, env = "PRECO_METRICS")]
     metrics: Option<String>,
@@ -282,6 +286,7 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
             learner_id,
             advertise,
             data: a.data.clone(),
+            device: preco_policy::device(&a.device)?,
         };
         let mut node_stop = stop_rx;
         let node = tokio::spawn(run_learner_node(options, channel, service, async move {
