@@ -1,8 +1,8 @@
 //! The tower layers every preco server wears, outermost first:
 //! [`AuthLayer`] (who is calling) and [`RateLayer`] (how often they may
-//! call the rpcs that start work). Both answer a refusal as a gRPC status
-//! without reaching the service, and count it in
-//! `preco_rejected_messages_total{reason}`.
+//! call the rpcs that start work). Both are a [`GateLayer`] over a
+//! [`Check`]: a refusal is answered as a gRPC status without reaching the
+//! service, and counted in `preco_rejected_messages_total{reason}`.
 
 use crate::token::TokenSet;
 use crate::Caller;
@@ -40,38 +40,101 @@ pub struct AuthPolicy {
 /// SERVING or NOT_SERVING (orchestrators' probes carry no token).
 const OPEN_PATHS: [&str; 1] = ["/grpc.health.v1.Health/"];
 
+/// A request check: admits the request (and may note things on it, such
+/// as the [`Caller`]) or refuses it with a status and a metric reason.
+pub trait Check: Send + Sync + 'static {
+    /// Admits or refuses `request`.
+    fn check<B>(&self, request: &mut http::Request<B>) -> Result<(), (Status, &'static str)>;
+}
+
+/// A layer that runs a [`Check`] before the service.
+#[derive(Debug)]
+pub struct GateLayer<C> {
+    check: Arc<C>,
+}
+
+impl<C> Clone for GateLayer<C> {
+    fn clone(&self) -> Self {
+        GateLayer {
+            check: self.check.clone(),
+        }
+    }
+}
+
+impl<C: Check> GateLayer<C> {
+    /// A layer running `check`.
+    pub fn new(check: C) -> GateLayer<C> {
+        GateLayer {
+            check: Arc::new(check),
+        }
+    }
+}
+
+impl<S, C> Layer<S> for GateLayer<C> {
+    type Service = Gate<S, C>;
+    fn layer(&self, inner: S) -> Gate<S, C> {
+        Gate {
+            inner,
+            check: self.check.clone(),
+        }
+    }
+}
+
+/// The service a [`GateLayer`] makes.
+#[derive(Debug)]
+pub struct Gate<S, C> {
+    inner: S,
+    check: Arc<C>,
+}
+
+impl<S: Clone, C> Clone for Gate<S, C> {
+    fn clone(&self) -> Self {
+        Gate {
+            inner: self.inner.clone(),
+            check: self.check.clone(),
+        }
+    }
+}
+
+impl<S, C, B, R> Service<http::Request<B>> for Gate<S, C>
+where
+    S: Service<http::Request<B>, Response = http::Response<R>> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    S::Error: Send + 'static,
+    C: Check,
+    B: Send + 'static,
+    R: Default + Send + 'static,
+{
+    type Response = http::Response<R>;
+    type Error = S::Error;
+    type Future = BoxFuture<Self::Response, Self::Error>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, mut request: http::Request<B>) -> Self::Future {
+        match self.check.check(&mut request) {
+            Ok(()) => {
+                // The clone-and-swap keeps the service polled ready in use.
+                let clone = self.inner.clone();
+                let mut inner = std::mem::replace(&mut self.inner, clone);
+                Box::pin(inner.call(request))
+            }
+            Err((status, reason)) => {
+                tracing::warn!(path = %request.uri().path(), reason, "request refused");
+                Box::pin(std::future::ready(Ok(reject(status, reason))))
+            }
+        }
+    }
+}
+
 /// Checks the bearer token (and, on the cluster services, the client
 /// certificate) of every request, and records the [`Caller`].
-#[derive(Clone, Debug)]
-pub struct AuthLayer {
-    policy: Arc<AuthPolicy>,
-}
+pub type AuthLayer = GateLayer<AuthPolicy>;
 
-impl AuthLayer {
-    /// A layer enforcing `policy`.
-    pub fn new(policy: AuthPolicy) -> AuthLayer {
-        AuthLayer {
-            policy: Arc::new(policy),
-        }
-    }
-}
-
-impl<S> Layer<S> for AuthLayer {
-    type Service = Auth<S>;
-    fn layer(&self, inner: S) -> Auth<S> {
-        Auth {
-            inner,
-            policy: self.policy.clone(),
-        }
-    }
-}
-
-/// The service [`AuthLayer`] makes.
-#[derive(Clone, Debug)]
-pub struct Auth<S> {
-    inner: S,
-    policy: Arc<AuthPolicy>,
-}
+/// Limits some rpcs' calls per caller ([`RateLimit`]).
+pub type RateLayer = GateLayer<RateLimit>;
 
 impl AuthPolicy {
     /// The caller `request` proves to be, or why not.
@@ -124,68 +187,34 @@ impl AuthPolicy {
     }
 }
 
-impl<S, B, R> Service<http::Request<B>> for Auth<S>
-where
-    S: Service<http::Request<B>, Response = http::Response<R>> + Clone + Send + 'static,
-    S::Future: Send + 'static,
-    S::Error: Send + 'static,
-    B: Send + 'static,
-    R: Default + Send + 'static,
-{
-    type Response = http::Response<R>;
-    type Error = S::Error;
-    type Future = BoxFuture<Self::Response, Self::Error>;
-
-    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        self.inner.poll_ready(cx)
-    }
-
-    fn call(&mut self, mut request: http::Request<B>) -> Self::Future {
-        match self.policy.admit(&request) {
-            Ok(caller) => {
-                request.extensions_mut().insert(caller);
-                // The clone-and-swap keeps the service polled ready in use.
-                let clone = self.inner.clone();
-                let mut inner = std::mem::replace(&mut self.inner, clone);
-                Box::pin(inner.call(request))
-            }
-            Err((status, reason)) => {
-                tracing::warn!(path = %request.uri().path(), reason, "request refused");
-                Box::pin(std::future::ready(Ok(reject(status, reason))))
-            }
-        }
+impl Check for AuthPolicy {
+    fn check<B>(&self, request: &mut http::Request<B>) -> Result<(), (Status, &'static str)> {
+        let caller = self.admit(request)?;
+        request.extensions_mut().insert(caller);
+        Ok(())
     }
 }
 
 /// Limits calls of some rpcs to `per_minute` per caller (a token bucket
 /// holding at most `per_minute` calls, refilled continuously).
-#[derive(Clone, Debug)]
-pub struct RateLayer {
-    state: Arc<RateState>,
-}
-
 #[derive(Debug)]
-struct RateState {
+pub struct RateLimit {
     paths: Vec<String>,
     per_minute: u32,
     buckets: Mutex<HashMap<String, (f64, Instant)>>,
 }
 
-impl RateLayer {
+impl RateLimit {
     /// Limits `paths` (full rpc paths) to `per_minute` calls per caller;
     /// 0 means no limit.
-    pub fn new(paths: Vec<String>, per_minute: u32) -> RateLayer {
-        RateLayer {
-            state: Arc::new(RateState {
-                paths,
-                per_minute,
-                buckets: Mutex::new(HashMap::new()),
-            }),
+    pub fn new(paths: Vec<String>, per_minute: u32) -> RateLimit {
+        RateLimit {
+            paths,
+            per_minute,
+            buckets: Mutex::new(HashMap::new()),
         }
     }
-}
 
-impl RateState {
     /// Takes one call from `caller`'s bucket; false when it is empty.
     fn take(&self, caller: &str, now: Instant) -> bool {
         let capacity = f64::from(self.per_minute);
@@ -203,64 +232,32 @@ impl RateState {
     }
 }
 
-impl<S> Layer<S> for RateLayer {
-    type Service = Rate<S>;
-    fn layer(&self, inner: S) -> Rate<S> {
-        Rate {
-            inner,
-            state: self.state.clone(),
-        }
-    }
-}
-
-/// The service [`RateLayer`] makes.
-#[derive(Clone, Debug)]
-pub struct Rate<S> {
-    inner: S,
-    state: Arc<RateState>,
-}
-
-impl<S, B, R> Service<http::Request<B>> for Rate<S>
-where
-    S: Service<http::Request<B>, Response = http::Response<R>> + Clone + Send + 'static,
-    S::Future: Send + 'static,
-    S::Error: Send + 'static,
-    B: Send + 'static,
-    R: Default + Send + 'static,
-{
-    type Response = http::Response<R>;
-    type Error = S::Error;
-    type Future = BoxFuture<Self::Response, Self::Error>;
-
-    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        self.inner.poll_ready(cx)
-    }
-
-    fn call(&mut self, request: http::Request<B>) -> Self::Future {
+impl Check for RateLimit {
+    fn check<B>(&self, request: &mut http::Request<B>) -> Result<(), (Status, &'static str)> {
         let path = request.uri().path();
-        let limited = self.state.per_minute > 0 && self.state.paths.iter().any(|p| p == path);
-        if limited {
-            let caller = request
-                .extensions()
-                .get::<Caller>()
-                .map(|c| c.0.clone())
-                .unwrap_or_default();
-            if !self.state.take(&caller, Instant::now()) {
-                let status = Status::resource_exhausted(format!(
-                    "{path}: more than {} calls per minute from {}",
-                    self.state.per_minute,
-                    if caller.is_empty() {
-                        "this caller"
-                    } else {
-                        &caller
-                    }
-                ));
-                return Box::pin(std::future::ready(Ok(reject(status, "rate_limited"))));
-            }
+        if self.per_minute == 0 || !self.paths.iter().any(|p| p == path) {
+            return Ok(());
         }
-        let clone = self.inner.clone();
-        let mut inner = std::mem::replace(&mut self.inner, clone);
-        Box::pin(inner.call(request))
+        let caller = request
+            .extensions()
+            .get::<Caller>()
+            .map(|c| c.0.clone())
+            .unwrap_or_default();
+        if self.take(&caller, Instant::now()) {
+            return Ok(());
+        }
+        Err((
+            Status::resource_exhausted(format!(
+                "{path}: more than {} calls per minute from {}",
+                self.per_minute,
+                if caller.is_empty() {
+                    "this caller"
+                } else {
+                    &caller
+                }
+            )),
+            "rate_limited",
+        ))
     }
 }
 
@@ -271,11 +268,7 @@ mod tests {
 
     #[test]
     fn a_bucket_refuses_past_its_rate_and_refills_over_time() {
-        let s = RateState {
-            paths: vec![],
-            per_minute: 3,
-            buckets: Mutex::new(HashMap::new()),
-        };
+        let s = RateLimit::new(vec![], 3);
         let t0 = Instant::now();
         assert!(s.take("a", t0) && s.take("a", t0) && s.take("a", t0));
         assert!(!s.take("a", t0), "a fourth call in the same instant");

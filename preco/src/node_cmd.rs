@@ -14,7 +14,7 @@ use preco_coordinator::service::CoordinatorService;
 use preco_coordinator::store::JobStore;
 use preco_learner::LearnerService;
 use preco_net::client::url;
-use preco_net::layers::RateLayer;
+use preco_net::layers::{RateLayer, RateLimit};
 use preco_proto::v1::cluster_server::ClusterServer;
 use preco_proto::v1::coordinator_server::CoordinatorServer;
 use preco_proto::v1::learner_server::LearnerServer;
@@ -157,10 +157,10 @@ pub fn coordinator(a: CoordinatorArgs) -> Result<ExitCode> {
             Some(addr) => Some(serve_health(addr, health.clone(), stop_rx.clone()).await?),
             None => None,
         };
-        let rate = RateLayer::new(
+        let rate = RateLayer::new(RateLimit::new(
             vec!["/preco.v1.Coordinator/SubmitJob".into()],
             a.limits.submits_per_minute,
-        );
+        ));
         let server = tokio::spawn(
             guard
                 .server(rpc_span, rate)?
@@ -267,7 +267,7 @@ pub fn learner(a: LearnerArgs) -> Result<ExitCode> {
             None => None,
         };
         let server = guard
-            .server(rpc_span, RateLayer::new(Vec::new(), 0))?
+            .server(rpc_span, RateLayer::new(RateLimit::new(Vec::new(), 0)))?
             .add_service(health)
             .add_service(reflection)
             .add_service(
