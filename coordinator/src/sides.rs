@@ -10,7 +10,7 @@ use preco_actor::{evaluate, merge_shards, EvalResult, TaskWorker, WorkerConfig};
 use preco_learner::{Learner, UpdateStats};
 use preco_policy::store::TensorFile;
 use preco_policy::trajectory::TrajectoryBatch;
-use preco_policy::Policy;
+use preco_policy::{Policy, PolicyError};
 use preco_streams::{rollout_stream, stream};
 use rand::rngs::StdRng;
 use rayon::prelude::*;
@@ -123,7 +123,16 @@ pub fn read_acting(
         }
     }
     let policy = Policy::new(like.config().clone(), 0, like.device())?;
-    policy.load_tensor_file(&weights, path)?;
+    // Errors name the tensors as the checkpoint stores them (under ACTING).
+    policy
+        .load_tensor_file(&weights, path)
+        .map_err(|e| match e {
+            PolicyError::File { path, message } => PolicyError::File {
+                path,
+                message: message.replace("tensor `", &format!("tensor `{ACTING}")),
+            },
+            other => other,
+        })?;
     Ok(Some((version, policy)))
 }
 

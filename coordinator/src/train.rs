@@ -455,7 +455,14 @@ pub fn resume_config(
     if let Some(n) = iterations {
         config.iterations = n;
     }
-    Ok(config.resolve()?.0)
+    // A stored config that no longer resolves is the file's fault: say so.
+    let (config, _) = config.resolve().map_err(|e| {
+        TrainError::Policy(PolicyError::File {
+            path: path.to_path_buf(),
+            message: format!("metadata `train/config`: {e}"),
+        })
+    })?;
+    Ok(config)
 }
 
 /// A fine-tune run's config: `config` with the trained policy's network and

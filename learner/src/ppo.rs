@@ -714,12 +714,15 @@ impl Learner {
         let config = preco_policy::weights::config_from_file(f, path)?;
         let policy = Policy::new(config, 0, device)?;
         policy.load_tensor_file(f, path)?;
-        let ppo: PpoConfig = serde_json::from_str(f.meta("learner/ppo", path)?).map_err(|e| {
+        let ppo_err = |e: &dyn std::fmt::Display| {
             LearnerError::Policy(preco_policy::PolicyError::File {
                 path: path.to_path_buf(),
                 message: format!("metadata `learner/ppo`: {e}"),
             })
-        })?;
+        };
+        let ppo: PpoConfig =
+            serde_json::from_str(f.meta("learner/ppo", path)?).map_err(|e| ppo_err(&e))?;
+        ppo.validate().map_err(|e| ppo_err(&e))?;
         let mut learner = Learner::new(policy, ppo);
         learner
             .adam

@@ -41,7 +41,11 @@ impl Reassembly {
         Ok(Reassembly {
             field,
             total,
-            buf: Vec::with_capacity(total),
+            // The announced size is only the peer's word: reserve one chunk
+            // and grow as the bytes arrive, so a stream that announces the
+            // limit and sends nothing costs nothing (a limit beyond memory
+            // would otherwise abort the process on the first chunk).
+            buf: Vec::with_capacity(total.min(CHUNK_BYTES)),
         })
     }
 

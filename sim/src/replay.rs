@@ -211,6 +211,21 @@ pub fn case_simulator(
         WorldSource::Given(w) => w.clone(),
     };
     let r = case_robot(case, source)?;
+    // The world grows to hold the robot: a placement far outside it would
+    // allocate an absurd grid (or overflow), so it has the world files' limit.
+    let need = (w.width() as u128).max(r.x as u128 + r.body.width() as u128)
+        * (w.height() as u128).max(r.y as u128 + r.body.height() as u128);
+    if need > crate::world_file::MAX_FILE_CELLS {
+        return Err(f.err(
+            "robot.placement_voxels",
+            format!(
+                "({}, {}) would grow the world to {need} cells, more than the limit of {}",
+                r.x,
+                r.y,
+                crate::world_file::MAX_FILE_CELLS
+            ),
+        ));
+    }
     w.add_object("robot", r.body, r.connections, r.x, r.y)?;
     Ok(Simulator::new(&w)?)
 }
@@ -356,7 +371,8 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
             let mut unstable = Vec::new();
             for t in 0..steps {
                 let a = actions_for(&f, t, n_act)?;
-                sim.set_action(robot, &a)?;
+                sim.set_action(robot, &a)
+                    .map_err(|e| f.err(&format!("actions[{t}]"), e.to_string()))?;
                 actions.push(a);
                 if let StepOutcome::Unstable { .. } = sim.step() {
                     unstable.push(t + 1);

@@ -178,7 +178,7 @@ fn path_key(parent: &str, key: &str) -> String {
 /// Largest world (in cells, width × height) a file may describe. EvoGym's own task
 /// worlds have at most a few thousand cells; the limit only stops a malformed file
 /// from making the reader allocate an absurd grid.
-const MAX_FILE_CELLS: u128 = 1 << 20;
+pub(crate) const MAX_FILE_CELLS: u128 = 1 << 20;
 
 /// Error-building context: the file name.
 struct Ctx<'a> {

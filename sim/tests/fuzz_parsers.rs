@@ -2,64 +2,22 @@
 //! `Body::from_codes` and `Body::validate_connections`. None of them may panic on
 //! any input; bad input must come back as a typed error.
 //!
-//! Each property runs a fixed number of cases; every test writes how many inputs it
-//! tried to stderr (directly, so the line shows without `--nocapture`), and the
-//! last one to finish writes the total.
+//! Each property runs a fixed number of cases (scaled by `PRECO_FUZZ_SCALE`);
+//! every test writes how many inputs it tried to stderr, and the last one to
+//! finish writes the total (`fuzz/suite.rs`).
+
+#[path = "../../fuzz/suite.rs"]
+mod suite;
 
 use preco_sim::{Body, BodyError, Material, World, WorldError};
 use proptest::prelude::*;
-use proptest::test_runner::{TestCaseError, TestRunner};
+use proptest::test_runner::TestCaseError;
 use std::collections::BTreeSet;
-use std::io::Write as _;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::OnceLock;
+use suite::Suite;
 
-/// Number of `#[test]` properties in this file (for the total line).
-const N_PROPERTIES: usize = 6;
-static TOTAL: AtomicUsize = AtomicUsize::new(0);
-static FINISHED: AtomicUsize = AtomicUsize::new(0);
-
-/// Runs one property for `cases` cases, counting and reporting the inputs tried
-/// and how many of them the code under test accepted (`test` returns `Ok(true)`).
-fn run_property<S: Strategy>(
-    name: &str,
-    cases: u32,
-    strategy: S,
-    test: impl Fn(S::Value) -> Result<bool, TestCaseError>,
-) {
-    let config = ProptestConfig {
-        cases,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    };
-    let mut runner = TestRunner::new(config);
-    let tried = AtomicUsize::new(0);
-    let accepted = AtomicUsize::new(0);
-    let result = runner.run(&strategy, |v| {
-        tried.fetch_add(1, Ordering::Relaxed);
-        if test(v)? {
-            accepted.fetch_add(1, Ordering::Relaxed);
-        }
-        Ok(())
-    });
-    let n = tried.load(Ordering::Relaxed);
-    let ok = accepted.load(Ordering::Relaxed);
-    let total = TOTAL.fetch_add(n, Ordering::SeqCst) + n;
-    let finished = FINISHED.fetch_add(1, Ordering::SeqCst) + 1;
-    let mut err = std::io::stderr().lock();
-    let _ = writeln!(err, "fuzz_parsers: {name}: {n} inputs tried, {ok} accepted");
-    if finished == N_PROPERTIES {
-        let _ = writeln!(
-            err,
-            "fuzz_parsers: total: {total} inputs tried over {N_PROPERTIES} properties"
-        );
-    }
-    drop(err);
-    if let Err(e) = result {
-        panic!("{name}: {e}");
-    }
-}
+static SUITE: Suite = Suite::new("fuzz_parsers", 6);
 
 /// The 13 EvoGym reference world files (read once).
 fn reference_texts() -> &'static [String] {
@@ -132,7 +90,7 @@ fn arbitrary_strings_never_panic() {
         "[{}\\[\\],:\"0-9a-z_ .eE+-]{0,120}",
         "\\{\"grid_width\": ?[0-9-]{1,3}, ?\"grid_height\": ?[0-9.]{1,3}, ?\"objects\": ?\\{[{}\\[\\],:\"0-9a-z_ ]{0,80}",
     ];
-    run_property("arbitrary strings", 4000, strategy, |s| parse_anything(&s));
+    SUITE.run("arbitrary strings", 4000, strategy, |s| parse_anything(&s));
 }
 
 /// One byte-level edit of a file.
@@ -160,7 +118,7 @@ fn edit_strategy() -> impl Strategy<Value = Edit> {
 fn mutated_world_files_never_panic() {
     let texts = reference_texts();
     let strategy = (0..texts.len(), prop::collection::vec(edit_strategy(), 1..4));
-    run_property("mutated world files", 1500, strategy, |(file, edits)| {
+    SUITE.run("mutated world files", 1500, strategy, |(file, edits)| {
         let mut bytes = texts[file].as_bytes().to_vec();
         for e in edits {
             let n = bytes.len().max(1);
@@ -299,7 +257,7 @@ fn random_world_json_parses_or_errors() {
             prop::collection::vec(gen_object(w, h), 0..4),
         )
     });
-    run_property("random world JSON", 3000, strategy, |(w, h, objects)| {
+    SUITE.run("random world JSON", 3000, strategy, |(w, h, objects)| {
         let text = write_world(w, h, &objects);
         match World::from_evogym_json(&text, "gen") {
             Ok(world) => {
@@ -381,7 +339,7 @@ fn is_tight(body: &Body) -> bool {
 #[test]
 fn random_api_worlds_round_trip() {
     let strategy = prop::collection::vec(api_object(), 1..5);
-    run_property("random API worlds", 1500, strategy, |objects| {
+    SUITE.run("random API worlds", 1500, strategy, |objects| {
         let mut world = World::new("api");
         for (k, (codes, x, y, mode, keep)) in objects.iter().enumerate() {
             let body = Body::from_codes(codes).map_err(|e| TestCaseError::fail(e.to_string()))?;
@@ -434,7 +392,7 @@ fn random_api_worlds_round_trip() {
 fn body_from_codes_ragged_rows() {
     let code = prop_oneof![8 => 0..=5i64, 1 => any::<i64>(), 1 => -2..9i64];
     let strategy = prop::collection::vec(prop::collection::vec(code, 0..5), 0..5);
-    run_property("Body::from_codes", 4000, strategy, |rows| {
+    SUITE.run("Body::from_codes", 4000, strategy, |rows| {
         let result = Body::from_codes(&rows);
         let width = rows.first().map_or(0, Vec::len);
         let bad_code = rows
@@ -482,7 +440,7 @@ fn body_validate_connections_random_pairs() {
             prop::collection::vec((index.clone(), index), 0..8),
         )
     });
-    run_property(
+    SUITE.run(
         "Body::validate_connections",
         4000,
         strategy,
