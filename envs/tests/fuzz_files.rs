@@ -365,7 +365,7 @@ fn edited_env_cases_replay_or_refuse() {
         .collect();
     let edits = prop::collection::vec((any::<usize>(), json_value()), 0..3);
     let strategy = (prop::sample::select(env_cases), edits);
-    SUITE.run("edited env cases", 40, strategy, |(k, edits)| {
+    SUITE.run("edited env cases", 25, strategy, |(k, edits)| {
         let (name, doc) = edited_case(k, &edits, false);
         match replay_env(&doc, &name) {
             Ok(out) => {

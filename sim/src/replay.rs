@@ -207,7 +207,9 @@ pub fn case_simulator(
 ) -> Result<Simulator, ReplayError> {
     let f = Fields { v: case, source };
     let mut w = match world {
-        WorldSource::Builtin => World::builtin(f.str("env_id")?)?,
+        WorldSource::Builtin => {
+            World::builtin(f.str("env_id")?).map_err(|e| f.err("env_id", e.to_string()))?
+        }
         WorldSource::Given(w) => w.clone(),
     };
     let r = case_robot(case, source)?;
@@ -226,7 +228,9 @@ pub fn case_simulator(
             ),
         ));
     }
-    w.add_object("robot", r.body, r.connections, r.x, r.y)?;
+    // The world names only itself: say which case and field.
+    w.add_object("robot", r.body, r.connections, r.x, r.y)
+        .map_err(|e| f.err("robot", e.to_string()))?;
     Ok(Simulator::new(&w)?)
 }
 
