@@ -39,8 +39,15 @@ impl TrainedPolicy {
         let pc = preco_policy::weights::config_from_file(&f, path)?;
         let policy = Policy::new(pc, 0, &Device::Cpu)?;
         policy.load_tensor_file(&f, path)?;
+        // The stored run config is the file's: its errors name the file.
+        let workers = config.worker_configs().map_err(|e| {
+            TrainError::Policy(preco_policy::PolicyError::File {
+                path: path.to_path_buf(),
+                message: format!("metadata `train/config`: {e}"),
+            })
+        })?;
         let mut stats = Vec::new();
-        for shards in config.worker_configs()? {
+        for shards in workers {
             // Shard 0 holds a split task's merged statistics.
             if let Some(w) = shards.first() {
                 stats.push((w.task, read_stats(w, &f, path)?.obs));

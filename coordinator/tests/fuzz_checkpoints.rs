@@ -563,8 +563,10 @@ fn apply_change(
     meta: &mut BTreeMap<String, String>,
     c: &Change,
 ) -> Expect {
+    // (Backticked in the store's messages; plain where a check names the
+    // array as its key, e.g. a replayed episode log.)
     let named = |n: &str| Expect {
-        names: vec![format!("`{n}`")],
+        names: vec![format!("`{n}`"), format!("{n}: ")],
     };
     let nt = tensors.len();
     let keys: Vec<String> = meta.keys().cloned().collect();
