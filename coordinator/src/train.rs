@@ -162,7 +162,8 @@ impl TrainConfig {
     fn resolve(mut self) -> Result<(TrainConfig, Vec<TaskId>), TrainError> {
         let ids = self.task_ids()?;
         let bad = |m: String| Err(TrainError::Config(m));
-        if self.width == 0 || self.height == 0 {
+        let n_cells = self.width.checked_mul(self.height).unwrap_or(0);
+        if n_cells == 0 {
             return bad(format!("design space {}×{}", self.width, self.height));
         }
         if self.envs_per_task == 0 || !self.steps_per_task.is_multiple_of(self.envs_per_task) {
@@ -180,14 +181,14 @@ impl TrainConfig {
                 self.envs_per_task, self.shards_per_task
             ));
         }
-        if self.steps_per_task * ids.len() < self.ppo.minibatches {
+        let transitions = self.steps_per_task.saturating_mul(ids.len());
+        if transitions < self.ppo.minibatches {
             return bad(format!(
-                "{} transitions per iteration cannot fill {} minibatches",
-                self.steps_per_task * ids.len(),
+                "{transitions} transitions per iteration cannot fill {} minibatches",
                 self.ppo.minibatches
             ));
         }
-        self.policy.n_cells = self.width * self.height;
+        self.policy.n_cells = n_cells;
         // Zero-pad every task vector to the largest (decisions D16), or to
         // the network's width when it starts from wider trained weights.
         self.policy.other_dim = ids
