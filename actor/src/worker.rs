@@ -597,9 +597,13 @@ impl TaskWorker {
             let log: Vec<Vec<f64>> = flat.chunks(n.max(1)).map(<[f64]>::to_vec).collect();
             let env = &mut w.envs[i];
             for (step, a) in log.iter().enumerate() {
-                let s = env
-                    .step(a)
-                    .map_err(|source| WorkerError::Env { task, source })?;
+                // A logged action the task refuses is the file's fault.
+                let s = env.step(a).map_err(|e| {
+                    WorkerError::Policy(PolicyError::File {
+                        path: path.to_path_buf(),
+                        message: format!("{name}: replayed step {step}: task {task}: {e}"),
+                    })
+                })?;
                 if s.terminated || s.truncated {
                     return Err(WorkerError::Policy(PolicyError::File {
                         path: path.to_path_buf(),

@@ -824,3 +824,27 @@ fn model_cards_with_small_widths() {
         },
     );
 }
+
+#[test]
+fn a_poisoned_episode_log_names_the_file() {
+    // Rare in the random properties: one value of a logged episode (replayed
+    // on resume) made NaN, negative or huge.
+    let f = TensorFile::from_bytes(&fixtures()[1], Path::new("fixture")).expect("fixture");
+    let tensors = raw_tensors(&f);
+    let logs: Vec<usize> = tensors
+        .iter()
+        .enumerate()
+        .filter(|(_, t)| t.name.ends_with("/actions") && !t.data.is_empty())
+        .map(|(i, _)| i)
+        .collect();
+    assert!(!logs.is_empty(), "the fixture has no episode logs");
+    for &i in &logs {
+        for v in [f64::NAN, -1.0, 1e300] {
+            let mut t = tensors.clone();
+            let mut meta = f.metadata.clone();
+            apply_change(&mut t, &mut meta, &Change::Value(i, 0, v));
+            let v = load_all(&write_raw(&t, &meta), &Expect::default(), true);
+            assert!(v.is_ok(), "{}: {v:?}", tensors[i].name);
+        }
+    }
+}
