@@ -115,8 +115,44 @@ impl PolicyConfig {
                 requirement: "must be a positive number".into(),
             });
         }
+        // A crafted file or job spec must not make the learner allocate
+        // without bound: the encoder's weights (4 d² + 2 d d_ff per layer)
+        // stay within MAX_ENCODER_WEIGHTS (the paper's network has 0.2 M).
+        let per_layer = self
+            .d_model
+            .saturating_mul(self.d_model)
+            .saturating_mul(4)
+            .saturating_add(self.d_model.saturating_mul(self.d_ff).saturating_mul(2));
+        let encoder = per_layer.saturating_mul(self.layers);
+        if encoder > MAX_ENCODER_WEIGHTS {
+            return Err(ConfigError {
+                field: "layers, d_model, d_ff",
+                value: format!(
+                    "{} × ({} d_model, {} d_ff)",
+                    self.layers, self.d_model, self.d_ff
+                ),
+                requirement: format!("{encoder} encoder weights; must be ≤ {MAX_ENCODER_WEIGHTS}"),
+            });
+        }
+        at_most("n_cells", self.n_cells, 1 << 16)?;
+        at_most("token_dim", self.token_dim, 1 << 16)?;
+        at_most("decoder_hidden", self.decoder_hidden, 1 << 16)?;
         Ok(())
     }
+}
+
+/// Most encoder weights a network may have (1 G: 4 GiB of f32).
+pub const MAX_ENCODER_WEIGHTS: usize = 1 << 30;
+
+fn at_most(field: &'static str, value: usize, max: usize) -> Result<(), ConfigError> {
+    if value > max {
+        return Err(ConfigError {
+            field,
+            value: value.to_string(),
+            requirement: format!("must be ≤ {max}"),
+        });
+    }
+    Ok(())
 }
 
 /// An unusable [`PolicyConfig`] value: `d_model: 0 (must be ≥ 1)`.

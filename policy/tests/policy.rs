@@ -274,9 +274,19 @@ fn weights_round_trip_and_wrong_shapes_are_named() {
 }
 
 #[test]
-fn zero_sizes_and_widths_not_divisible_by_the_heads_are_errors_naming_the_field() {
+fn zero_or_huge_sizes_and_widths_not_divisible_by_the_heads_are_errors_naming_the_field() {
     type Spoil = fn(&mut PolicyConfig);
-    let cases: [(&str, &str, Spoil); 8] = [
+    let cases: [(&str, &str, Spoil); 10] = [
+        (
+            "layers, d_model, d_ff",
+            "layers, d_model, d_ff: 2 × (1048576 d_model",
+            |c| c.d_model = 1 << 20,
+        ),
+        (
+            "layers, d_model, d_ff",
+            "layers, d_model, d_ff: 18446744073709551615 ×",
+            |c| c.layers = usize::MAX,
+        ),
         ("layers", "layers: 0 (must be ≥ 1)", |c| c.layers = 0),
         ("heads", "heads: 0 (must be ≥ 1)", |c| c.heads = 0),
         ("d_model", "d_model: 0 (must be ≥ 1)", |c| c.d_model = 0),

@@ -147,11 +147,30 @@ pub fn case_simulator(
 ) -> Result<Simulator, ReplayError> {
     let f = Fields { v: case, source };
     let mut w = match world {
-        WorldSource::Builtin => World::builtin(f.str("env_id")?)?,
+        WorldSource::Builtin => {
+            World::builtin(f.str("env_id")?).map_err(|e| f.err("env_id", e.to_string()))?
+        }
         WorldSource::Given(w) => w.clone(),
     };
     let r = case_robot(case, source)?;
-    w.add_object("robot", r.body, r.connections, r.x, r.y)?;
+    // The world grows to hold the robot: a placement far outside it would
+    // allocate an absurd grid (or overflow), so it has the world files' limit.
+    let need = (w.width() as u128).max(r.x as u128 + r.body.width() as u128)
+        * (w.height() as u128).max(r.y as u128 + r.body.height() as u128);
+    if need > preco_sim::MAX_FILE_CELLS {
+        return Err(f.err(
+            "robot.placement_voxels",
+            format!(
+                "({}, {}) would grow the world to {need} cells, more than the limit of {}",
+                r.x,
+                r.y,
+                preco_sim::MAX_FILE_CELLS
+            ),
+        ));
+    }
+    // The world names only itself: say which case and field.
+    w.add_object("robot", r.body, r.connections, r.x, r.y)
+        .map_err(|e| f.err("robot", e.to_string()))?;
     Ok(Simulator::new(&w)?)
 }
 
@@ -296,7 +315,8 @@ pub fn replay(case: &Value, source: &str, world: &WorldSource) -> Result<Value, 
             let mut unstable = Vec::new();
             for t in 0..steps {
                 let a = actions_for(&f, t, n_act)?;
-                sim.set_action(robot, &a)?;
+                sim.set_action(robot, &a)
+                    .map_err(|e| f.err(&format!("actions[{t}]"), e.to_string()))?;
                 actions.push(a);
                 if let StepOutcome::Unstable { .. } = sim.step() {
                     unstable.push(t + 1);

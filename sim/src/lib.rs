@@ -55,3 +55,4 @@ pub use simulator::{SimError, Simulator, SnapshotView, StepOutcome};
 pub use terrain::builtin_robot_placement;
 pub use voxel::Voxel;
 pub use world::{World, WorldError, WorldObject};
+pub use world_file::MAX_FILE_CELLS;
