@@ -802,6 +802,9 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                 gamma,
                 other_dim,
                 fixed_body: body.map(|rows| Body::from_codes(&rows).expect("valid codes")),
+                // Connections need a body that holds together; the robot
+                // file suite fuzzes them (replay/tests/fuzz_files.rs).
+                fixed_connections: None,
                 policy,
                 learner_address,
             }
