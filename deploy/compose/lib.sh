@@ -33,6 +33,8 @@ teardown() {
 cluster_up() {
     local limit=$1
     trap teardown EXIT
+    # A signal (the deadline below, Ctrl-C, a kill) exits through teardown.
+    trap 'exit 143' TERM INT
     ( sleep "$limit"; echo "FAILED: over ${limit}s" >&2; kill -TERM $$ ) &
     deadline=$!
     log "up (project $project, job port 127.0.0.1:$PRECO_PORT)"
