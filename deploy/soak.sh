@@ -24,10 +24,10 @@ if ! docker info >/dev/null 2>&1; then
     exit 0
 fi
 source "$(dirname "${BASH_SOURCE[0]}")/compose/lib.sh"
-# The job's size follows the run time: about 0.85 s per undisturbed
-# iteration here with 4 actors on 2 cores, about 1 s with the kills and
-# restarts; PRECO_SOAK_ITERATIONS overrides.
-iterations="${PRECO_SOAK_ITERATIONS:-$run_s}"
+# The job's size follows the run time: about 0.75 s per iteration here
+# with 4 actors on 2 cores, kills and restarts included (1,800 iterations
+# took 1,352 s); PRECO_SOAK_ITERATIONS overrides.
+iterations="${PRECO_SOAK_ITERATIONS:-$(( run_s * 4 / 3 ))}"
 flags=(--tasks Walker-v0,UpStepper-v0 --iterations "$iterations" --steps-per-task 128 --envs-per-task 4
        --layers 1 --d-model 32 --d-ff 64 --eval-interval 10 --checkpoint-interval 1 --seed 5)
 
