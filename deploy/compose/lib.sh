@@ -17,6 +17,9 @@ fail() { echo "${PRECO_PROJECT_TAG:-compose}: FAILED: $*" >&2; exit 1; }
 
 teardown() {
     local code=$?
+    trap - TERM INT
+    set +e # teardown goes on whatever fails in it
+    # The deadline's sleep first: its subshell then ends without acting.
     [[ -n "$deadline" ]] && { pkill -P "$deadline" 2>/dev/null; kill "$deadline" 2>/dev/null; }
     [[ -n "$watcher" ]] && kill "$watcher" 2>/dev/null
     if [[ $code -ne 0 ]]; then
@@ -35,7 +38,7 @@ cluster_up() {
     trap teardown EXIT
     # A signal (the deadline below, Ctrl-C, a kill) exits through teardown.
     trap 'exit 143' TERM INT
-    ( sleep "$limit"; echo "FAILED: over ${limit}s" >&2; kill -TERM $$ ) &
+    ( sleep "$limit" && { echo "FAILED: over ${limit}s" >&2; kill -TERM $$; } ) &
     deadline=$!
     log "up (project $project, job port 127.0.0.1:$PRECO_PORT)"
     "${compose[@]}" up -d
