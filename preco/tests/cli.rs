@@ -9,6 +9,26 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+/// A one-iteration Walker-v0 run on the smallest network (`preco train`
+/// flags without `--out`).
+const SMALL_RUN: [&str; 15] = [
+    "--tasks",
+    "Walker-v0",
+    "--iterations",
+    "1",
+    "--steps-per-task",
+    "64",
+    "--envs-per-task",
+    "2",
+    "--layers",
+    "1",
+    "--d-model",
+    "16",
+    "--d-ff",
+    "32",
+    "--quiet",
+];
+
 /// A file of the golden data, e.g. `physics/passive_speed_bot.json`.
 fn reference(rel: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/evogym");
@@ -394,23 +414,7 @@ fn train_rejects_bad_input_and_resumes_a_run() {
     ]);
     assert_code(&o, 2, "resume without a checkpoint");
     assert!(stderr(&o).contains("no checkpoint"), "{}", stderr(&o));
-    let small = [
-        "--tasks",
-        "Walker-v0",
-        "--iterations",
-        "1",
-        "--steps-per-task",
-        "64",
-        "--envs-per-task",
-        "2",
-        "--layers",
-        "1",
-        "--d-model",
-        "16",
-        "--d-ff",
-        "32",
-        "--quiet",
-    ];
+    let small = SMALL_RUN;
     let mut args = vec!["train", "--out", out.to_str().unwrap()];
     args.extend(small);
     assert_code(&preco(&args), 0, "short training run");
@@ -756,30 +760,12 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     // An explicit --lr-horizon is kept on resume, and the iterations past
     // it are announced as running at lr 0.
     let explicit = tmp.path("explicit");
-    let mut args: Vec<String> = [
-        "train",
-        "--tasks",
-        "Walker-v0",
-        "--iterations",
-        "1",
-        "--steps-per-task",
-        "64",
-        "--envs-per-task",
-        "2",
-        "--layers",
-        "1",
-        "--d-model",
-        "16",
-        "--d-ff",
-        "32",
-        "--quiet",
-        "--lr-horizon",
-        "2",
-        "--out",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let mut args: Vec<String> = ["train"]
+        .iter()
+        .chain(SMALL_RUN.iter())
+        .chain(["--lr-horizon", "2", "--out"].iter())
+        .map(|s| s.to_string())
+        .collect();
     args.push(explicit.to_str().unwrap().into());
     assert_code(&preco(&args), 0, "1 iteration with --lr-horizon 2");
     let o = preco_logged([
