@@ -14,6 +14,10 @@
 # (`--lr-horizon 2000`), so these are that run's first 1M steps rather than a
 # shorter run whose learning rate reaches 0 at 1M (decisions D15).
 #
+# SEEDS="4 5 6" picks the seeds (default 1 2 3); PRECO_BIN=path runs that
+# binary instead of building target/release/preco (a copy keeps a long run on
+# one build while the tree changes).
+#
 # PARALLEL=1 runs the three seeds at once, one thread each (same results as
 # one after another: the chunked update does not depend on the thread count);
 # otherwise they run one after another, each on every core. An interrupted
@@ -24,14 +28,16 @@ out="${1:-runs/learning-walker}"
 iterations="${2:-200}"
 shift $(( $# > 2 ? 2 : $# ))
 preset="${PRESET:-paper}"
-cargo build --release -p preco
+seeds="${SEEDS:-1 2 3}"
+bin="${PRECO_BIN:-./target/release/preco}"
+[[ -n "${PRECO_BIN:-}" ]] || cargo build --release -p preco
 run_seed() {
     local seed="$1"; shift
     local dir="$out/seed$seed"
     if [[ -f "$dir/checkpoint.safetensors" ]]; then
-        ./target/release/preco train --out "$dir" --resume --iterations "$iterations" --quiet
+        "$bin" train --out "$dir" --resume --iterations "$iterations" --quiet
     else
-        ./target/release/preco train --tasks Walker-v0 --preset "$preset" --steps-per-task 5120 \
+        "$bin" train --tasks Walker-v0 --preset "$preset" --steps-per-task 5120 \
             --iterations "$iterations" --lr-horizon 2000 --seed "$seed" --eval-interval 5 \
             --checkpoint-interval 5 --out "$dir" --quiet "$@"
     fi
@@ -39,12 +45,12 @@ run_seed() {
 if [[ "${PARALLEL:-0}" == 1 ]]; then
     mkdir -p "$out"
     pids=()
-    for seed in 1 2 3; do
+    for seed in $seeds; do
         RAYON_NUM_THREADS=1 run_seed "$seed" "$@" > "$out/seed$seed.log" 2>&1 &
         pids+=("$!")
     done
     for pid in "${pids[@]}"; do wait "$pid"; done  # fails if any seed failed
 else
-    for seed in 1 2 3; do run_seed "$seed" "$@"; done
+    for seed in $seeds; do run_seed "$seed" "$@"; done
 fi
 python3 bench/learning/summarize.py "$out"/seed*/

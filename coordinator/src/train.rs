@@ -5,7 +5,7 @@ use crate::sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 use candle_core::Device;
 use preco_actor::{EvalResult, WorkerConfig, WorkerError};
 use preco_envs::{CodesignConfig, EnvError, TaskId};
-use preco_learner::{linear_lr, Learner, LearnerError, PpoConfig, UpdateStats};
+use preco_learner::{linear_lr, ActionRatio, Learner, LearnerError, PpoConfig, UpdateStats};
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::TrajectoryBatch;
 use preco_policy::{Policy, PolicyConfig, PolicyError};
@@ -136,13 +136,20 @@ impl TrainConfig {
     }
 
     /// A small budget that finishes in minutes on a laptop: 1-layer d = 64
-    /// network, 1024 steps per task per iteration, 20 iterations.
+    /// network, 1024 steps per task per iteration, 20 iterations, and
+    /// per-cell PPO ratios for both kinds of step (preco's default learner;
+    /// the `paper` preset keeps the reference's joint ratios; decisions D28).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
         TrainConfig {
             iterations: 20,
             steps_per_task: 1024,
             envs_per_task: 8,
             policy: PolicyConfig::reference_small(25, 0),
+            ppo: PpoConfig {
+                design_ratio: ActionRatio::PerCell,
+                control_ratio: ActionRatio::PerCell,
+                ..PpoConfig::default()
+            },
             eval_interval: 5,
             checkpoint_interval: 5,
             ..TrainConfig::paper(tasks)

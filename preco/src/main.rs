@@ -39,6 +39,8 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Co-design training: from scratch on one task, or pre-training on several.
     Train(Box<train_cmd::TrainArgs>),
+    /// Fine-tune a pre-trained run on new tasks (PreCo-FT).
+    Finetune(Box<train_cmd::FinetuneArgs>),
     /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
     Eval(train_cmd::EvalArgs),
     /// The coordinator: job API, actor and learner registry, scheduling.
@@ -107,6 +109,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Env(c) => env_cmd::run(c),
         Command::Bench(c) => bench::run(c),
         Command::Train(a) => train_cmd::train(*a),
+        Command::Finetune(a) => train_cmd::finetune(*a),
         Command::Eval(a) => train_cmd::eval(a),
         Command::Coordinator(a) => node_cmd::coordinator(a),
         Command::Learner(a) => node_cmd::learner(a),

@@ -42,7 +42,8 @@ pub enum VariantArg {
 pub enum RatioArg {
     /// The reference: one ratio of the joint probability of all cells.
     Joint,
-    /// One clipped ratio per cell (our option, decisions D20).
+    /// One clipped ratio per cell (ours, decisions D20; the small preset's
+    /// default, D28).
     PerCell,
 }
 
@@ -117,12 +118,14 @@ pub struct RunFlags {
     /// from-scratch run.
     #[arg(long)]
     lr_horizon: Option<usize>,
-    /// PPO ratio of design steps: `joint` (the reference, default) or
-    /// `per-cell` (each cell's ratio clipped on its own; decisions D20).
+    /// PPO ratio of design steps: `per-cell` (each cell's ratio clipped on
+    /// its own; the small preset's default, decisions D20, D28) or `joint`
+    /// (the reference; the paper preset's default).
     #[arg(long, value_enum)]
     design_ratio: Option<RatioArg>,
-    /// PPO ratio of control steps: `joint` (the reference, default) or
-    /// `per-cell` (each actuator's ratio clipped on its own; decisions D20).
+    /// PPO ratio of control steps: `per-cell` (each actuator's ratio clipped
+    /// on its own; the small preset's default, decisions D20, D28) or
+    /// `joint` (the reference; the paper preset's default).
     #[arg(long, value_enum)]
     control_ratio: Option<RatioArg>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
@@ -242,11 +245,10 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
     Ok(config)
 }
 
-/// `--resume` continues the saved run as it was configured: only
-/// `--iterations` (a new total), `--out` and the run-time flags may be given.
-fn refuse_settings_on_resume(a: &TrainArgs) -> Result<()> {
-    let r = &a.run;
-    let set: Vec<&str> = [
+/// The run flags given on the command line (those that change a run's
+/// settings), by flag name; `--iterations` is not among them.
+fn settings_given(r: &RunFlags) -> Vec<&'static str> {
+    [
         ("--tasks", r.tasks != PRETRAIN_TASKS),
         ("--preset", !matches!(r.preset, PresetArg::Small)),
         ("--steps-per-task", r.steps_per_task.is_some()),
@@ -266,16 +268,20 @@ fn refuse_settings_on_resume(a: &TrainArgs) -> Result<()> {
         ("--design-ratio", r.design_ratio.is_some()),
         ("--control-ratio", r.control_ratio.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
-        ("--robot", a.robot.is_some()),
-        ("--config", a.config.is_some()),
     ]
     .into_iter()
     .filter_map(|(flag, given)| given.then_some(flag))
-    .collect();
+    .collect()
+}
+
+/// `--resume` continues the saved run in `out` as it was configured: only
+/// `--iterations` (a new total), `--out` and the run-time flags may be
+/// given; `set` lists the settings given besides.
+fn refuse_settings_on_resume(out: &std::path::Path, set: Vec<&str>) -> Result<()> {
     if !set.is_empty() {
         bail!(
             "--resume continues the run saved in {} with its own settings; {} cannot change them (only --iterations can extend the run)",
-            a.out.display(),
+            out.display(),
             set.join(", ")
         );
     }
@@ -293,8 +299,17 @@ fn fmt_score(x: f64) -> String {
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     let device = preco_policy::device(&a.device)?;
-    let mut trainer = if a.resume {
-        refuse_settings_on_resume(&a)?;
+    let trainer = if a.resume {
+        let mut set = settings_given(&a.run);
+        set.extend(
+            [
+                ("--robot", a.robot.is_some()),
+                ("--config", a.config.is_some()),
+            ]
+            .into_iter()
+            .filter_map(|(flag, given)| given.then_some(flag)),
+        );
+        refuse_settings_on_resume(&a.out, set)?;
         if !checkpoint.exists() {
             bail!("{}: no checkpoint to resume from", checkpoint.display());
         }
@@ -309,16 +324,23 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         }
         Trainer::new_on(build_config(&a)?, a.out.clone(), &device)?
     };
+    run_with_progress(trainer, a.quiet)
+}
+
+/// Runs `trainer` to its planned end, with a progress bar unless `quiet`
+/// and a log line per evaluation.
+fn run_with_progress(mut trainer: Trainer, quiet: bool) -> Result<ExitCode> {
     let c = trainer.config().clone();
+    let out = trainer.out_dir().to_path_buf();
     tracing::info!(
         tasks = %c.tasks.join(","),
         iterations = c.iterations,
         steps_per_task = c.steps_per_task,
         params = trainer.policy().n_params(),
-        out = %a.out.display(),
+        out = %out.display(),
         "training"
     );
-    let bar = if a.quiet {
+    let bar = if quiet {
         ProgressBar::hidden()
     } else {
         let b = ProgressBar::new(c.iterations as u64);
@@ -359,9 +381,125 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         "done: {} iterations, last evaluation {}; outputs in {} (metrics.csv, TensorBoard events, best_design.json/png, policy.safetensors, {CHECKPOINT_FILE})",
         trainer.iteration(),
         fmt_score(last_eval),
-        a.out.display()
+        out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// `preco finetune` options: the run flags give the budget (preset,
+/// iterations, steps, PPO settings); the network and design space are the
+/// source's (decisions D21).
+#[derive(Args, Debug)]
+pub struct FinetuneArgs {
+    /// The pre-trained run: its directory or its checkpoint file
+    /// (`checkpoint.safetensors`, which holds the observation statistics
+    /// fine-tuning starts from).
+    #[arg(long)]
+    from: PathBuf,
+    /// Comma-separated target task(s), usually one unseen task.
+    #[arg(long)]
+    task: String,
+    #[command(flatten)]
+    run: RunFlags,
+    /// Run directory (default: runs/finetune-TASK).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue the fine-tune run in `--out` from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    quiet: bool,
+    /// Where the network runs: cpu, or cuda / cuda:N (built with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+/// Fine-tuning iterations when `--iterations` is not given: the paper's
+/// protocol (PreCo-FT, 300 iterations).
+pub const FINETUNE_ITERATIONS: usize = 300;
+
+/// The checkpoint a `--from` path names: the file itself, or a run
+/// directory's checkpoint.
+pub fn source_checkpoint(from: &std::path::Path) -> Result<PathBuf> {
+    let path = if from.is_dir() {
+        from.join(CHECKPOINT_FILE)
+    } else {
+        from.to_path_buf()
+    };
+    if !path.exists() {
+        bail!("--from {}: no such checkpoint", path.display());
+    }
+    Ok(path)
+}
+
+/// The spec of a fine-tune run: the run flags on `task`, the paper's 300
+/// iterations unless given. Flags that would change the network are
+/// refused: it is the source's.
+fn finetune_spec(a: &FinetuneArgs) -> Result<RunSpec> {
+    let r = &a.run;
+    if r.tasks != PRETRAIN_TASKS {
+        bail!("preco finetune takes its target tasks from --task, not --tasks");
+    }
+    let network: Vec<&str> = [
+        ("--layers", r.layers.is_some()),
+        ("--d-model", r.d_model.is_some()),
+        ("--d-ff", r.d_ff.is_some()),
+        ("--variant", r.variant.is_some()),
+    ]
+    .into_iter()
+    .filter_map(|(flag, given)| given.then_some(flag))
+    .collect();
+    if !network.is_empty() {
+        bail!(
+            "{}: a fine-tune run keeps the network of --from {}",
+            network.join(", "),
+            a.from.display()
+        );
+    }
+    let mut spec = run_spec(r, None)?;
+    spec.tasks = split_tasks(&a.task);
+    if spec.tasks.is_empty() {
+        bail!("--task {:?}: no task named", a.task);
+    }
+    spec.iterations = Some(r.iterations.unwrap_or(FINETUNE_ITERATIONS));
+    Ok(spec)
+}
+
+pub fn finetune(a: FinetuneArgs) -> Result<ExitCode> {
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/finetune-{}", a.task.replace(',', "+"))));
+    let checkpoint = out.join(CHECKPOINT_FILE);
+    let device = preco_policy::device(&a.device)?;
+    let trainer = if a.resume {
+        refuse_settings_on_resume(&out, settings_given(&a.run))?;
+        if !checkpoint.exists() {
+            bail!("{}: no checkpoint to resume from", checkpoint.display());
+        }
+        Trainer::resume_on(&checkpoint, out, a.run.iterations, &device)?
+    } else {
+        if checkpoint.exists() {
+            bail!(
+                "{} already holds a run (checkpoint {}); pass --resume to continue it or choose another --out",
+                out.display(),
+                checkpoint.display()
+            );
+        }
+        let spec = finetune_spec(&a)?;
+        let from = source_checkpoint(&a.from)?;
+        let source =
+            TrainedPolicy::load(&from).with_context(|| format!("--from {}", from.display()))?;
+        tracing::info!(
+            from = %from.display(),
+            trained_on = %source.config.tasks.join(","),
+            iteration = source.iteration,
+            "fine-tuning"
+        );
+        Trainer::finetune_on(spec.to_config(None), out, &source, &device)?
+    };
+    run_with_progress(trainer, a.quiet)
 }
 
 /// `preco eval` options.

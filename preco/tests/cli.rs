@@ -789,3 +789,117 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     let lr = csv_column(&explicit.join("metrics.csv"), "lr");
     assert_eq!(lr[2].parse::<f64>().unwrap(), 0.0, "{lr:?}");
 }
+
+#[test]
+fn finetune_continues_a_pretrained_run_on_a_new_task_resumes_and_refuses_bad_input() {
+    let tmp = TempDir::new("finetune");
+    let pre = tmp.path("pre");
+    let mut args = vec!["train", "--out", pre.to_str().unwrap()];
+    args.extend(SMALL_RUN);
+    assert_code(&preco(&args), 0, "pre-training");
+    let budget = ["--steps-per-task", "64", "--envs-per-task", "2", "--quiet"];
+    let finetune = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "finetune",
+            "--from",
+            pre.to_str().unwrap(),
+            "--task",
+            "BridgeWalker-v0",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(budget);
+        args.extend(extra);
+        preco(&args)
+    };
+    // Two iterations at once, and one then resumed to two: the same bytes.
+    let whole = tmp.path("whole");
+    assert_code(&finetune(&whole, &["--iterations", "2"]), 0, "fine-tune");
+    let cols = csv_column(&whole.join("metrics.csv"), "eval/BridgeWalker-v0");
+    assert_eq!(cols.len(), 2, "two iterations on the new task");
+    let split = tmp.path("split");
+    assert_code(
+        &finetune(&split, &["--iterations", "1"]),
+        0,
+        "fine-tune, 1 iteration",
+    );
+    let o = preco([
+        "finetune",
+        "--from",
+        pre.to_str().unwrap(),
+        "--task",
+        "BridgeWalker-v0",
+        "--out",
+        split.to_str().unwrap(),
+        "--resume",
+        "--iterations",
+        "2",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resumed fine-tune");
+    assert!(
+        std::fs::read(whole.join("policy.safetensors")).unwrap()
+            == std::fs::read(split.join("policy.safetensors")).unwrap(),
+        "a resumed fine-tune differs from an uninterrupted one"
+    );
+    // Its checkpoint evaluates like any run's, on the task it was tuned on.
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        whole.join("checkpoint.safetensors").to_str().unwrap(),
+        "--task",
+        "BridgeWalker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval of the fine-tuned run");
+    assert!(
+        stdout(&o).contains("\"statistics\":\"own\""),
+        "{}",
+        stdout(&o)
+    );
+    // Bad input is refused, naming what is wrong.
+    let bad = tmp.path("bad");
+    for (extra, expect) in [
+        (vec!["--layers", "3"], "--layers"),
+        (vec!["--d-model", "64"], "keeps the network"),
+        (vec!["--tasks", "Walker-v0"], "--task"),
+    ] {
+        let o = finetune(&bad, &extra);
+        assert_code(&o, 2, expect);
+        assert!(stderr(&o).contains(expect), "{expect}: {}", stderr(&o));
+    }
+    let o = preco([
+        "finetune",
+        "--from",
+        tmp.path("nothing-here").to_str().unwrap(),
+        "--task",
+        "BridgeWalker-v0",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "missing source");
+    assert!(stderr(&o).contains("nothing-here"), "{}", stderr(&o));
+    let o = preco([
+        "finetune",
+        "--from",
+        pre.join("policy.safetensors").to_str().unwrap(),
+        "--task",
+        "BridgeWalker-v0",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "weights without a run");
+    assert!(stderr(&o).contains("policy.safetensors"), "{}", stderr(&o));
+    let o = preco([
+        "finetune",
+        "--from",
+        pre.to_str().unwrap(),
+        "--task",
+        "NoSuchTask-v9",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "unknown task");
+    assert!(stderr(&o).contains("NoSuchTask-v9"), "{}", stderr(&o));
+    assert!(!bad.join("checkpoint.safetensors").exists());
+}

@@ -222,6 +222,32 @@ fn finetune_and_evaluate_jobs_run_from_a_finished_job() {
     let rows = std::fs::read_to_string(fetched.join("metrics.csv")).unwrap_or_default();
     assert_eq!(rows.lines().count(), 3, "two iterations of metrics");
     assert!(rows.contains("eval/BridgeWalker-v0"));
+    // `preco finetune` from the fetched pre-training runs the same code:
+    // the same bytes and metrics as the job.
+    let source = c.fetch(&pretrain);
+    let embedded_ft = c.dir.join("embedded-finetune");
+    let mut args: Vec<String> = vec![
+        "finetune".into(),
+        "--quiet".into(),
+        "--from".into(),
+        source.display().to_string(),
+        "--task".into(),
+        "BridgeWalker-v0".into(),
+        "--out".into(),
+        embedded_ft.display().to_string(),
+    ];
+    // The job's flags but its tasks (--tasks, value) and network.
+    let network = ["--tasks", "--layers", "--d-model", "--d-ff"];
+    let flags = job_flags("2", "128");
+    for pair in flags.chunks(2) {
+        if !network.contains(&pair[0].as_str()) {
+            args.extend(pair.iter().cloned());
+        }
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, _, err) = preco_system_tests::run(&args, Duration::from_secs(240));
+    assert_eq!(code, 0, "preco finetune failed: {err}");
+    assert_same_run(&embedded_ft, &fetched);
     // Evaluate the pre-trained policy on a trained and an unseen task.
     let evaluate = submit(
         &c,
