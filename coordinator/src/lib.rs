@@ -16,6 +16,7 @@
 pub mod core;
 mod eval;
 pub mod learner_node;
+pub mod meco;
 pub mod remote;
 pub mod service;
 pub mod sides;

@@ -18,7 +18,7 @@ use std::time::Instant;
 /// File name of the latest checkpoint in a run directory.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 /// Format tag of checkpoints.
-const CHECKPOINT_FORMAT: &str = "preco-checkpoint-v1";
+pub(crate) const CHECKPOINT_FORMAT: &str = "preco-checkpoint-v1";
 
 /// Errors of a training run.
 #[derive(Debug, thiserror::Error)]

@@ -15,6 +15,17 @@ use preco_sim::Robot;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod meco;
+
+/// Training algorithm (the PreCo paper's method and its baselines).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AlgoArg {
+    /// PreCo: multi-task PPO on all tasks at once.
+    Preco,
+    /// MeCo: Reptile over per-task PPO inner loops (decisions D31).
+    Meco,
+}
+
 /// PreCo's pre-training tasks (the paper's K = 4).
 pub const PRETRAIN_TASKS: &str = "Walker-v0,PlatformJumper-v0,UpStepper-v0,ObstacleTraverser-v0";
 
@@ -137,6 +148,18 @@ pub struct RunFlags {
 pub struct TrainArgs {
     #[command(flatten)]
     run: RunFlags,
+    /// Training algorithm; `--iterations`, `--eval-interval`,
+    /// `--checkpoint-interval` and `--lr-horizon` count outer steps for
+    /// `meco`.
+    #[arg(long, value_enum, default_value_t = AlgoArg::Preco)]
+    algo: AlgoArg,
+    /// MeCo: PPO iterations of each task's inner loop per outer step
+    /// (default 20, the paper's).
+    #[arg(long)]
+    inner_iterations: Option<usize>,
+    /// MeCo: Reptile's meta learning rate (default 0.25, the paper's).
+    #[arg(long)]
+    meta_lr: Option<f64>,
     /// Run directory (metrics, checkpoints, best design, final weights).
     #[arg(long, default_value = "runs/pretrain")]
     out: PathBuf,
@@ -292,6 +315,15 @@ fn fmt_score(x: f64) -> String {
 
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
     let checkpoint = a.out.join(CHECKPOINT_FILE);
+    // A MeCo run resumes as one whatever --algo says (decisions D31).
+    if a.algo == AlgoArg::Meco
+        || (a.resume && preco_coordinator::meco::is_meco_checkpoint(&checkpoint))
+    {
+        return meco::train(a);
+    }
+    if a.inner_iterations.is_some() || a.meta_lr.is_some() {
+        bail!("--inner-iterations and --meta-lr are MeCo settings: add --algo meco");
+    }
     let device = preco_policy::device(&a.device)?;
     let mut trainer = if a.resume {
         refuse_settings_on_resume(&a)?;

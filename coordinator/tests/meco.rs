@@ -1,0 +1,257 @@
+//! MeCo runs: a tiny run learns, a seeded run gives the same bytes twice, a
+//! resumed run equals the uninterrupted one, one task at meta-lr 1 is plain
+//! PPO, and the checkpoint loads as a trained policy.
+
+use preco_coordinator::meco::{MecoReport, MecoSettings, MecoTrainer, MECO_META};
+use preco_coordinator::{TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
+use preco_envs::TaskId;
+use preco_policy::store::TensorFile;
+use preco_policy::PolicyConfig;
+use std::path::{Path, PathBuf};
+
+const TASKS: [&str; 2] = ["Walker-v0", "UpStepper-v0"];
+
+/// A tiny run on `tasks` of `outer` outer steps.
+fn tiny(tasks: &[&str], outer: usize) -> TrainConfig {
+    let mut c = TrainConfig::small(tasks.iter().map(|s| s.to_string()).collect());
+    c.iterations = outer;
+    c.steps_per_task = 96;
+    c.envs_per_task = 3;
+    c.eval_interval = 1;
+    c.checkpoint_interval = 1;
+    c.policy = PolicyConfig {
+        layers: 1,
+        d_model: 16,
+        d_ff: 32,
+        decoder_hidden: 16,
+        ..c.policy
+    };
+    c.ppo.epochs = 2;
+    c.ppo.minibatches = 4;
+    c
+}
+
+fn inner(n: usize) -> MecoSettings {
+    MecoSettings {
+        inner_iterations: n,
+        meta_lr: 0.25,
+    }
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("preco-meco-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+/// A metrics file without its timing columns (`*_seconds`, steps/s).
+fn metrics_without_timings(dir: &Path) -> Vec<Vec<String>> {
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let rows: Vec<Vec<String>> = csv
+        .lines()
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    let keep: Vec<bool> = rows[0]
+        .iter()
+        .map(|h| !(h.ends_with("seconds") || h.ends_with("per_second")))
+        .collect();
+    rows.iter()
+        .map(|r| {
+            r.iter()
+                .zip(&keep)
+                .filter(|(_, &k)| k)
+                .map(|(v, _)| v.clone())
+                .collect()
+        })
+        .collect()
+}
+
+/// Asserts that `files` have the same bytes in both run folders, naming the
+/// checkpoint entries that differ.
+fn assert_same_bytes(a: &Path, b: &Path, files: &[&str]) {
+    for file in files {
+        let x = std::fs::read(a.join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        let y = std::fs::read(b.join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        if x == y {
+            continue;
+        }
+        let mut differ = Vec::new();
+        if let (Ok(fa), Ok(fb)) = (
+            TensorFile::load(&a.join(file)),
+            TensorFile::load(&b.join(file)),
+        ) {
+            differ.extend(
+                fa.metadata
+                    .iter()
+                    .filter(|(k, v)| fb.metadata.get(*k) != Some(v))
+                    .map(|(k, _)| format!("metadata {k}")),
+            );
+            differ.extend(
+                fa.arrays
+                    .iter()
+                    .filter(|(k, v)| fb.arrays.get(*k) != Some(v))
+                    .map(|(k, _)| format!("array {k}")),
+            );
+        }
+        panic!(
+            "{file} differs between {} and {}: {differ:?}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+fn run(config: TrainConfig, settings: MecoSettings, out: &Path) -> (MecoTrainer, Vec<MecoReport>) {
+    let mut t = MecoTrainer::new(config, settings, out.to_path_buf()).unwrap();
+    let mut reports = Vec::new();
+    t.run(|r| reports.push(r.clone())).unwrap();
+    (t, reports)
+}
+
+#[test]
+fn a_seeded_meco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
+    let (a, b, h) = (dir("seed-a"), dir("seed-b"), dir("seed-half"));
+    let (ta, reports) = run(tiny(&TASKS, 3), inner(2), &a);
+    let (tb, _) = run(tiny(&TASKS, 3), inner(2), &b);
+    assert!(ta.policy().values().unwrap() == tb.policy().values().unwrap());
+    let files = [
+        CHECKPOINT_FILE,
+        "policy.safetensors",
+        "policy.json",
+        "best_design.json",
+    ];
+    assert_same_bytes(&a, &b, &files);
+    assert_eq!(metrics_without_timings(&a), metrics_without_timings(&b));
+    // Timesteps count every inner iteration of every task: 2 tasks × 2
+    // inner iterations × 96 steps per outer step.
+    let steps: Vec<u64> = reports.iter().map(|r| r.report.timesteps).collect();
+    assert_eq!(steps, vec![384, 768, 1152]);
+    assert_eq!(reports[2].policy_iterations, 12);
+    assert!(reports.iter().all(|r| r.meta_step_norm > 0.0));
+
+    // Stop after 1 outer step (as a crash would), resume to 3.
+    // The first half plans 3 outer steps' learning-rate decay.
+    let mut half = tiny(&TASKS, 3);
+    half.iterations = 1;
+    half.lr_horizon = Some(3);
+    let mut whole_cfg = tiny(&TASKS, 3);
+    whole_cfg.lr_horizon = Some(3);
+    let w = dir("seed-whole");
+    let (tw, _) = run(whole_cfg, inner(2), &w);
+    run(half, inner(2), &h);
+    let mut second = MecoTrainer::resume(&h.join(CHECKPOINT_FILE), h.clone(), Some(3)).unwrap();
+    assert_eq!(second.iteration(), 1);
+    second.run(|_| {}).unwrap();
+    assert!(tw.policy().values().unwrap() == second.policy().values().unwrap());
+    assert_same_bytes(&w, &h, &files);
+    assert_eq!(metrics_without_timings(&w), metrics_without_timings(&h));
+    // Another seed is another run.
+    let mut other = tiny(&TASKS, 1);
+    other.seed = 1;
+    let o = dir("seed-other");
+    let (to, _) = run(other, inner(2), &o);
+    let mut first = MecoTrainer::new(tiny(&TASKS, 1), inner(2), dir("seed-first")).unwrap();
+    first.step().unwrap();
+    assert!(to.policy().values().unwrap() != first.policy().values().unwrap());
+    for d in [a, b, h, w, o, dir("seed-first")] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn meco_on_one_task_at_meta_lr_one_is_plain_ppo() {
+    // One task, θ ← θ'_1: the outer step is the inner loop, which must be
+    // exactly a PreCo run of as many iterations (same streams, learning
+    // rates, fresh optimiser, statistics).
+    // The horizon counts outer steps for MeCo, iterations for PreCo: both
+    // decay over the same 3 PPO iterations.
+    let mut c = tiny(&["Walker-v0"], 1);
+    c.lr_horizon = Some(1);
+    let settings = MecoSettings {
+        inner_iterations: 3,
+        meta_lr: 1.0,
+    };
+    let mut meco = MecoTrainer::new(c.clone(), settings, dir("one-meco")).unwrap();
+    let r = meco.step().unwrap();
+    let mut ppo = c;
+    ppo.iterations = 3;
+    ppo.lr_horizon = Some(3);
+    let mut trainer = Trainer::new(ppo, dir("one-ppo")).unwrap();
+    let mut timesteps = 0;
+    for _ in 0..3 {
+        timesteps = trainer.step().unwrap().timesteps;
+    }
+    assert!(meco.policy().values().unwrap() == trainer.policy().values().unwrap());
+    assert_eq!(r.report.timesteps, timesteps);
+    // At meta-lr 0.25 θ moves a quarter of the way.
+    let mut c = tiny(&["Walker-v0"], 1);
+    c.lr_horizon = Some(1);
+    let mut quarter = MecoTrainer::new(
+        c,
+        MecoSettings {
+            inner_iterations: 3,
+            meta_lr: 0.25,
+        },
+        dir("one-quarter"),
+    )
+    .unwrap();
+    let theta0 = quarter.policy().values().unwrap();
+    quarter.step().unwrap();
+    let adapted = trainer.policy().values().unwrap();
+    for (p, t) in quarter.policy().values().unwrap().iter().enumerate() {
+        for (i, &x) in t.iter().enumerate() {
+            let t0 = f64::from(theta0[p][i]);
+            let want = (t0 + 0.25 * (f64::from(adapted[p][i]) - t0)) as f32;
+            assert_eq!(x, want, "parameter {p}[{i}]");
+        }
+    }
+}
+
+#[test]
+fn a_meco_checkpoint_loads_as_a_trained_policy() {
+    let d = dir("load");
+    let (t, _) = run(tiny(&TASKS, 1), inner(1), &d);
+    let path = d.join(CHECKPOINT_FILE);
+    let trained = TrainedPolicy::load(&path).unwrap();
+    assert!(trained.policy.values().unwrap() == t.policy().values().unwrap());
+    assert_eq!(trained.iteration, 1);
+    assert_eq!(trained.config.tasks, TASKS.map(String::from).to_vec());
+    let tasks: Vec<TaskId> = trained.stats.iter().map(|(t, _)| *t).collect();
+    assert_eq!(tasks, vec![TaskId::Walker, TaskId::UpStepper]);
+    // Each task kept statistics of its own inner loops.
+    assert!(trained.stats.iter().all(|(_, s)| s.count > 1.0));
+    assert!(trained.stats[0].1.mean != trained.stats[1].1.mean);
+    // It evaluates on a trained task as the run did, and zero-shot.
+    let (r, _) = trained.evaluate(TaskId::Walker).unwrap();
+    let ours = t.evaluate().unwrap();
+    assert_eq!(r.total_return, ours[0].total_return);
+    trained.evaluate(TaskId::BridgeWalker).unwrap();
+    // A plain PreCo resume refuses it; MeCo's resume refuses a PreCo one.
+    assert!(TensorFile::load(&path)
+        .unwrap()
+        .metadata
+        .contains_key(MECO_META));
+    assert!(Trainer::resume(&path, d.clone(), None).is_err());
+    let p = dir("load-preco");
+    let mut preco = Trainer::new(tiny(&["Walker-v0"], 1), p.clone()).unwrap();
+    preco.run(|_| {}).unwrap();
+    let e = MecoTrainer::resume(&p.join(CHECKPOINT_FILE), p.clone(), None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(MECO_META) && e.contains(CHECKPOINT_FILE), "{e}");
+    for d in [d, p] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn bad_meco_runs_are_refused_naming_the_setting() {
+    let mut c = tiny(&TASKS, 1);
+    c.max_policy_lag = 1;
+    let e = MecoTrainer::new(c, inner(1), dir("bad")).unwrap_err();
+    assert!(e.to_string().contains("max_policy_lag"), "{e}");
+    let e = MecoTrainer::new(tiny(&TASKS, 1), inner(0), dir("bad")).unwrap_err();
+    assert!(e.to_string().contains("inner_iterations"), "{e}");
+    let e = MecoTrainer::new(tiny(&["Walker-v9"], 1), inner(1), dir("bad")).unwrap_err();
+    assert!(e.to_string().contains("Walker-v9"), "{e}");
+}

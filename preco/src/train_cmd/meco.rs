@@ -1,0 +1,147 @@
+//! `preco train --algo meco`: the MeCo baseline, Reptile over per-task PPO
+//! inner loops (decisions D31).
+
+use super::{build_config, fmt_score, refuse_settings_on_resume, TrainArgs};
+use anyhow::{bail, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use preco_coordinator::meco::{MecoSettings, MecoTrainer};
+use preco_coordinator::{fmt_lr, CHECKPOINT_FILE};
+use std::process::ExitCode;
+
+/// The MeCo run the flags describe. Without `--iterations` (and without
+/// `--config`), the outer steps match the preset's PreCo budget in policy
+/// iterations (`⌈iterations / (inner·K)⌉`), and evaluations and checkpoints
+/// come every outer step unless `--eval-interval`/`--checkpoint-interval`
+/// say otherwise.
+fn start(a: &TrainArgs) -> Result<MecoTrainer> {
+    let device = preco_policy::device(&a.device)?;
+    let checkpoint = a.out.join(CHECKPOINT_FILE);
+    if a.resume {
+        refuse_settings_on_resume(a)?;
+        let set: Vec<&str> = [
+            ("--inner-iterations", a.inner_iterations.is_some()),
+            ("--meta-lr", a.meta_lr.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(flag, given)| given.then_some(flag))
+        .collect();
+        if !set.is_empty() {
+            bail!(
+                "--resume continues the MeCo run saved in {} with its own settings; {} cannot change them",
+                a.out.display(),
+                set.join(", ")
+            );
+        }
+        if !checkpoint.exists() {
+            bail!("{}: no checkpoint to resume from", checkpoint.display());
+        }
+        return Ok(MecoTrainer::resume_on(
+            &checkpoint,
+            a.out.clone(),
+            a.run.iterations,
+            &device,
+        )?);
+    }
+    if checkpoint.exists() {
+        bail!(
+            "{} already holds a run (checkpoint {}); pass --resume to continue it or choose another --out",
+            a.out.display(),
+            checkpoint.display()
+        );
+    }
+    let defaults = MecoSettings::default();
+    let settings = MecoSettings {
+        inner_iterations: a.inner_iterations.unwrap_or(defaults.inner_iterations),
+        meta_lr: a.meta_lr.unwrap_or(defaults.meta_lr),
+    };
+    if let Err(e) = settings.validate() {
+        let flag = if settings.inner_iterations == 0 {
+            "--inner-iterations"
+        } else {
+            "--meta-lr"
+        };
+        bail!("{flag}: {e}");
+    }
+    let mut config = build_config(a)?;
+    if a.config.is_none() {
+        if a.run.iterations.is_none() {
+            config.iterations = settings.outer_steps_for(config.iterations, config.tasks.len());
+        }
+        if a.run.eval_interval.is_none() {
+            config.eval_interval = 1;
+        }
+        if a.run.checkpoint_interval.is_none() {
+            config.checkpoint_interval = 1;
+        }
+    }
+    Ok(MecoTrainer::new_on(
+        config,
+        settings,
+        a.out.clone(),
+        &device,
+    )?)
+}
+
+/// Runs (or resumes) a MeCo run with a progress bar over outer steps.
+pub fn train(a: TrainArgs) -> Result<ExitCode> {
+    let mut t = start(&a)?;
+    let c = t.config().clone();
+    let s = t.settings().clone();
+    tracing::info!(
+        algo = "meco",
+        tasks = %c.tasks.join(","),
+        outer_steps = c.iterations,
+        inner_iterations = s.inner_iterations,
+        meta_lr = s.meta_lr,
+        steps_per_task = c.steps_per_task,
+        params = t.policy().n_params(),
+        out = %a.out.display(),
+        "training"
+    );
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(c.iterations as u64);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} outer  {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        b.set_position(t.iteration() as u64);
+        b
+    };
+    let mut last_eval = f64::NAN;
+    t.run(|r| {
+        let it = &r.report;
+        if let Some(e) = it.eval_score {
+            last_eval = e;
+            tracing::info!(
+                iteration = it.iteration,
+                timesteps = it.timesteps,
+                policy_iterations = r.policy_iterations,
+                eval = %fmt_score(e),
+                train = %fmt_score(it.train_score),
+                design = ?it.eval_design,
+                "evaluation"
+            );
+        }
+        bar.set_position(it.iteration as u64 + 1);
+        bar.set_message(format!(
+            "steps {}  eval {}  train {}  lr {}  meta step {:.3}",
+            it.timesteps,
+            fmt_score(last_eval),
+            fmt_score(it.train_score),
+            fmt_lr(it.update.lr),
+            r.meta_step_norm
+        ));
+    })?;
+    bar.finish();
+    println!(
+        "done: {} MeCo outer steps ({} policy iterations), last evaluation {}; outputs in {} (metrics.csv, TensorBoard events, best_design.json/png, policy.safetensors, {CHECKPOINT_FILE})",
+        t.iteration(),
+        t.iteration() * c.tasks.len() * s.inner_iterations,
+        fmt_score(last_eval),
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
