@@ -154,15 +154,28 @@ pub struct MecoReport {
     pub policy_iterations: u64,
     /// L2 norm of the meta update θ_new − θ.
     pub meta_step_norm: f64,
-    /// Each task's training score at the end of its inner loop (mean raw
-    /// return of its last 10 episodes), in task order.
-    pub task_train_scores: Vec<(String, f64)>,
+    /// Each task's inner loop, in task order.
+    pub inner: Vec<InnerReport>,
+}
+
+/// What one task's inner loop did in an outer step.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct InnerReport {
+    /// Task name.
+    pub task: String,
+    /// Mean raw return of the task's last 10 training episodes at the end
+    /// of the loop (NaN before any).
+    pub train_score: f64,
+    /// Each inner PPO update's statistics, in order.
+    pub updates: Vec<UpdateStats>,
 }
 
 impl MecoReport {
-    /// The metrics row: PreCo's columns, then [`MECO_COLUMNS`].
+    /// The metrics row: `iteration` (the outer step), PreCo's columns,
+    /// then [`MECO_COLUMNS`].
     pub fn metrics(&self) -> Vec<(String, f64)> {
-        let mut m = self.report.metrics();
+        let mut m = vec![("iteration".to_string(), self.report.iteration as f64)];
+        m.extend(self.report.metrics());
         m.push((MECO_COLUMNS[0].into(), self.policy_iterations as f64));
         m.push((MECO_COLUMNS[1].into(), self.meta_step_norm));
         m
@@ -170,7 +183,8 @@ impl MecoReport {
 
     /// The metric columns of a MeCo run on `tasks`.
     pub fn metric_columns(tasks: &[TaskId]) -> Vec<String> {
-        let mut c = IterationReport::metric_columns(tasks);
+        let mut c = vec!["iteration".to_string()];
+        c.extend(IterationReport::metric_columns(tasks));
         c.extend(MECO_COLUMNS.iter().map(|s| s.to_string()));
         c
     }
@@ -431,7 +445,7 @@ impl MecoTrainer {
         let lrs: Vec<f64> = (0..settings.inner_iterations)
             .map(|i| self.lr_at(o, i))
             .collect();
-        let results: Vec<InnerResult> = self
+        let mut results: Vec<InnerResult> = self
             .rollouts
             .par_iter_mut()
             .enumerate()
@@ -441,7 +455,10 @@ impl MecoTrainer {
                 )
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let adapted: Vec<Vec<Vec<f32>>> = results.iter().map(|r| r.adapted.clone()).collect();
+        let adapted: Vec<Vec<Vec<f32>>> = results
+            .iter_mut()
+            .map(|r| std::mem::take(&mut r.adapted))
+            .collect();
         let next = reptile_update(&theta, &adapted, settings.meta_lr)?;
         let meta_step_norm = step_norm(&theta, &next);
         self.theta.set_values(&next)?;
@@ -484,10 +501,14 @@ impl MecoTrainer {
             report,
             policy_iterations: (self.outer * k_tasks * settings.inner_iterations) as u64,
             meta_step_norm,
-            task_train_scores: tasks
+            inner: tasks
                 .iter()
-                .zip(&results)
-                .map(|(t, r)| (t.name().to_string(), r.train_score))
+                .zip(results)
+                .map(|(t, r)| InnerReport {
+                    task: t.name().to_string(),
+                    train_score: r.train_score,
+                    updates: r.updates,
+                })
                 .collect(),
         })
     }

@@ -255,3 +255,94 @@ fn bad_meco_runs_are_refused_naming_the_setting() {
     let e = MecoTrainer::new(tiny(&["Walker-v9"], 1), inner(1), dir("bad")).unwrap_err();
     assert!(e.to_string().contains("Walker-v9"), "{e}");
 }
+
+/// One column of a metrics file, by header name.
+fn column(dir: &Path, name: &str) -> Vec<String> {
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    lines
+        .map(|l| l.split(',').nth(col).unwrap_or("").to_string())
+        .collect()
+}
+
+#[test]
+fn a_tiny_meco_run_adapts_every_task_and_writes_its_outputs() {
+    let d = dir("tiny");
+    let mut c = tiny(&TASKS, 3);
+    c.ppo.epochs = 4;
+    let (t, reports) = run(c, inner(2), &d);
+    assert_eq!(t.iteration(), 3);
+    assert_eq!(reports.len(), 3);
+    for r in &reports {
+        assert_eq!(r.inner.len(), 2);
+        for task in &r.inner {
+            assert_eq!(task.updates.len(), 2);
+            // Every inner PPO update fits its task's fresh data: the first
+            // minibatch's loss is lower after the update's steps.
+            for (i, u) in task.updates.iter().enumerate() {
+                assert!(
+                    u.first_loss_after < u.first_loss,
+                    "outer {} {} inner {i}: loss {} → {}",
+                    r.report.iteration,
+                    task.task,
+                    u.first_loss,
+                    u.first_loss_after
+                );
+                assert_eq!(u.samples, 96);
+            }
+        }
+        assert!(r.meta_step_norm > 0.0 && r.meta_step_norm.is_finite());
+        let e = r.report.eval_score.expect("evaluated every outer step");
+        assert!(e.is_finite());
+        assert_eq!(r.report.eval.len(), 2);
+    }
+    // The inner learning rate decays over the run: outer step j starts at
+    // lr0·(1 − j/3).
+    let lr0 = t.config().ppo.lr;
+    for (j, r) in reports.iter().enumerate() {
+        assert!((r.report.update.lr - lr0 * (1.0 - j as f64 / 3.0)).abs() < 1e-15);
+        let inner_lrs: Vec<f64> = r.inner[0].updates.iter().map(|u| u.lr).collect();
+        let want = [
+            lr0 * (1.0 - (2 * j) as f64 / 6.0),
+            lr0 * (1.0 - (2 * j + 1) as f64 / 6.0),
+        ];
+        assert!(
+            inner_lrs
+                .iter()
+                .zip(want)
+                .all(|(a, b)| (a - b).abs() < 1e-15),
+            "{inner_lrs:?} vs {want:?}"
+        );
+    }
+    // metrics.csv: one row per outer step with the columns `preco
+    // experiment` reads.
+    assert_eq!(column(&d, "iteration"), ["0", "1", "2"]);
+    assert_eq!(column(&d, "timesteps"), ["384", "768", "1152"]);
+    assert_eq!(column(&d, "policy_iterations"), ["4", "8", "12"]);
+    let eval: Vec<f64> = column(&d, "eval_score")
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert_eq!(eval.len(), 3);
+    let per_task = column(&d, "eval/UpStepper-v0");
+    assert!(per_task.iter().all(|s| s.parse::<f64>().is_ok()));
+    // best_design.json in the Trainer's schema, at the best evaluation.
+    let best: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("best_design.json")).unwrap()).unwrap();
+    let best_it = best["iteration"].as_u64().unwrap() as usize;
+    let top = eval.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    assert_eq!(eval[best_it], top);
+    assert_eq!(best["body"].as_array().unwrap().len(), 5);
+    assert_eq!(best["eval"].as_array().unwrap().len(), 2);
+    assert!(best["eval"][0]["task"] == "Walker-v0");
+    // The final θ.
+    let p = preco_policy::Policy::load(&d.join("policy.safetensors"), &candle_core::Device::Cpu)
+        .unwrap();
+    assert!(p.values().unwrap() == t.policy().values().unwrap());
+    std::fs::remove_dir_all(&d).ok();
+}
