@@ -705,11 +705,10 @@ fn inner_loop(
         rollout_seconds: 0.0,
         update_seconds: 0.0,
     };
-    for i in 0..n {
+    for (i, &lr) in lrs.iter().enumerate().take(n) {
         let g = (outer * k_tasks + k) * n + i;
         let span = tracing::debug_span!("meco_inner", task = task.name(), iteration = g);
         let _guard = span.enter();
-        let lr = lrs[i];
         let t0 = Instant::now();
         let batches = side.collect(&learner.policy, learner.version, g)?;
         out.rollout_seconds += t0.elapsed().as_secs_f64();

@@ -789,3 +789,62 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     let lr = csv_column(&explicit.join("metrics.csv"), "lr");
     assert_eq!(lr[2].parse::<f64>().unwrap(), 0.0, "{lr:?}");
 }
+
+#[test]
+fn train_algo_meco_runs_resumes_as_meco_and_its_checkpoint_evaluates() {
+    let tmp = TempDir::new("meco");
+    let out = tmp.0.join("run");
+    let out_s = out.to_str().unwrap();
+    // MeCo settings without --algo meco are refused, by name.
+    let mut args = vec!["train", "--out", out_s, "--inner-iterations", "2"];
+    args.extend(SMALL_RUN);
+    let o = preco(&args);
+    assert_code(&o, 2, "--inner-iterations without --algo meco");
+    assert!(stderr(&o).contains("--algo meco"), "{}", stderr(&o));
+    args.extend(["--algo", "meco", "--meta-lr", "0.5"]);
+    assert_code(&preco(&args), 0, "a MeCo run");
+    let metrics = out.join("metrics.csv");
+    assert_eq!(csv_column(&metrics, "iteration"), ["0"]);
+    assert_eq!(csv_column(&metrics, "timesteps"), ["128"]);
+    assert_eq!(csv_column(&metrics, "policy_iterations"), ["2"]);
+    assert!(csv_column(&metrics, "eval_score")[0].parse::<f64>().is_ok());
+    assert!(out.join("best_design.json").exists() && out.join("policy.safetensors").exists());
+    // --resume continues it as MeCo without --algo, keeping its settings.
+    let o = preco([
+        "train",
+        "--out",
+        out_s,
+        "--resume",
+        "--meta-lr",
+        "0.1",
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "resume changing the meta-lr");
+    assert!(stderr(&o).contains("--meta-lr"), "{}", stderr(&o));
+    let o = preco([
+        "train",
+        "--out",
+        out_s,
+        "--resume",
+        "--iterations",
+        "2",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resume a MeCo run");
+    assert!(stdout(&o).contains("MeCo"), "{}", stdout(&o));
+    assert_eq!(csv_column(&metrics, "policy_iterations"), ["2", "4"]);
+    // The checkpoint is a trained policy for `preco eval`.
+    let ckpt = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval of a MeCo checkpoint");
+    let v: Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["iteration"], 2);
+    assert_eq!(v["results"][0]["statistics"], "own");
+}
