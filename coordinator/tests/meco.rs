@@ -226,6 +226,18 @@ fn a_meco_checkpoint_loads_as_a_trained_policy() {
     let ours = t.evaluate().unwrap();
     assert_eq!(r.total_return, ours[0].total_return);
     trained.evaluate(TaskId::BridgeWalker).unwrap();
+    // Fine-tuning (PreCo-FT's path, here MeCo-FT) starts from θ.
+    let ft_dir = dir("load-ft");
+    let mut ft = Trainer::finetune_on(
+        tiny(&["BridgeWalker-v0"], 1),
+        ft_dir.clone(),
+        &trained,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert!(ft.policy().values().unwrap() == t.policy().values().unwrap());
+    ft.run(|_| {}).unwrap();
+    std::fs::remove_dir_all(&ft_dir).ok();
     // A plain PreCo resume refuses it; MeCo's resume refuses a PreCo one.
     assert!(TensorFile::load(&path)
         .unwrap()
