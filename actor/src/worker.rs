@@ -61,6 +61,9 @@ pub struct WorkerConfig {
     pub fixed_body: Option<Body>,
     /// The fixed robot's connections (`None`: full connectivity).
     pub fixed_connections: Option<Vec<(usize, usize)>>,
+    /// Designing: the canvas every episode starts from instead of the MDP's
+    /// default (CuCo's later curriculum stages; decisions D30).
+    pub initial_design: Option<Body>,
     /// Discount of the return used for reward normalisation.
     pub gamma: f64,
     /// Clip of normalised observations.
@@ -81,6 +84,7 @@ impl WorkerConfig {
             codesign: CodesignConfig::default(),
             fixed_body: None,
             fixed_connections: None,
+            initial_design: None,
             gamma: 0.99,
             clip_obs: 10.0,
             clip_reward: 10.0,
@@ -89,7 +93,16 @@ impl WorkerConfig {
 
     fn make_env(&self) -> Result<CodesignEnv, WorkerError> {
         match &self.fixed_body {
-            None => Ok(CodesignEnv::new(self.task, self.codesign)),
+            None => match &self.initial_design {
+                None => Ok(CodesignEnv::new(self.task, self.codesign)),
+                Some(initial) => {
+                    CodesignEnv::with_initial_design(self.task, self.codesign, initial.clone())
+                        .map_err(|source| WorkerError::Env {
+                            task: self.task.name(),
+                            source,
+                        })
+                }
+            },
             Some(body) => CodesignEnv::control_only_connected(
                 self.task,
                 self.codesign,

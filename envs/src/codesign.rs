@@ -156,6 +156,45 @@ pub struct CodesignEnv {
     fixed_body: Option<Body>,
     /// Its connections (`None`: full connectivity).
     fixed_connections: Option<Vec<(usize, usize)>>,
+    /// The canvas every episode's design starts from, instead of the default
+    /// (all empty, or the rigid centre seed with the growth gate): CuCo's
+    /// later curriculum stages start from the previous stage's body
+    /// (decisions D30).
+    initial_design: Option<Body>,
+}
+
+/// The rigid centre seed of CuCo's NCA (`morphogens[0, c, c] = 1`): all empty
+/// but the cell (height / 2, width / 2).
+pub fn seed_canvas(width: usize, height: usize) -> Body {
+    let mut b = Body::empty(width, height);
+    if width > 0 && height > 0 {
+        b.set(height / 2, width / 2, Material::Rigid);
+    }
+    b
+}
+
+/// CuCo's curriculum hand-over canvas (`new_design[0][2:stage, 2:stage] =
+/// previous body`, decisions D30): the seed canvas of the new `width`×`height`
+/// stage with `previous` pasted over its centre. The reference's slice is of
+/// the new stage's bordered canvas (its 1-cell empty border is index 0), so
+/// border rows 2..stage are interior rows 1..stage−1: for 3×3 → 5×5 the old
+/// body fills interior rows and columns 1..=3, centred, replacing the seed
+/// voxel. A previous body that does not fit, or is off-centre by an odd
+/// difference, is placed at offset ⌊(new − old)/2⌋ and clipped. An empty
+/// previous body (nothing to grow from) leaves the plain seed.
+pub fn curriculum_canvas(previous: &Body, width: usize, height: usize) -> Body {
+    let mut b = seed_canvas(width, height);
+    if previous.voxel_count() == 0 {
+        return b;
+    }
+    let off_r = height.saturating_sub(previous.height()) / 2;
+    let off_c = width.saturating_sub(previous.width()) / 2;
+    for r in 0..previous.height().min(height) {
+        for c in 0..previous.width().min(width) {
+            b.set(off_r + r, off_c + c, previous.get(r, c));
+        }
+    }
+    b
 }
 
 impl CodesignEnv {
@@ -200,6 +239,7 @@ impl CodesignEnv {
             env: None,
             fixed_body: Some(body),
             fixed_connections: connections,
+            initial_design: None,
         };
         e.reset_checked()?;
         Ok(e)
@@ -217,9 +257,36 @@ impl CodesignEnv {
             env: None,
             fixed_body: None,
             fixed_connections: None,
+            initial_design: None,
         };
         e.reset();
         e
+    }
+
+    /// A designing environment whose episodes start from `initial` (a canvas
+    /// of the design space's size; checked) instead of the default canvas.
+    pub fn with_initial_design(
+        task: TaskId,
+        config: CodesignConfig,
+        initial: Body,
+    ) -> Result<CodesignEnv, EnvError> {
+        if (initial.width(), initial.height()) != (config.width, config.height) {
+            return Err(EnvError::RobotDoesNotFit {
+                width: initial.width(),
+                height: initial.height(),
+                space_width: config.width,
+                space_height: config.height,
+            });
+        }
+        let mut e = CodesignEnv::new(task, config);
+        e.initial_design = Some(initial);
+        e.reset();
+        Ok(e)
+    }
+
+    /// Design steps taken in the current episode.
+    pub fn design_steps_done(&self) -> usize {
+        self.design_done
     }
 
     /// Number of cells N.
@@ -261,14 +328,11 @@ impl CodesignEnv {
             self.stage = Stage::Control;
             return Ok(self.observation());
         }
-        self.canvas = Body::empty(self.config.width, self.config.height);
-        if self.config.growth_gate {
-            self.canvas.set(
-                self.config.height / 2,
-                self.config.width / 2,
-                Material::Rigid,
-            );
-        }
+        self.canvas = match &self.initial_design {
+            Some(b) => b.clone(),
+            None if self.config.growth_gate => seed_canvas(self.config.width, self.config.height),
+            None => Body::empty(self.config.width, self.config.height),
+        };
         self.stage = Stage::Design;
         self.design_done = 0;
         self.env = None;
@@ -671,5 +735,77 @@ mod tests {
             assert!(s.design_success);
             assert_eq!(s.obs.modular.len(), size * size * 9);
         }
+    }
+
+    fn cuco(size: usize) -> CodesignConfig {
+        CodesignConfig {
+            width: size,
+            height: size,
+            design_steps: 10,
+            growth_gate: true,
+            design_encoding: DesignEncoding::Raw,
+            ..CodesignConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_cuco_design_episode_takes_ten_gated_design_steps() {
+        let mut env = CodesignEnv::new(TaskId::Walker, cuco(5));
+        let obs = env.reset();
+        // The rigid centre seed; raw codes, the centre's own window position 4.
+        assert_eq!(env.design().voxel_count(), 1);
+        assert_eq!(obs.design.len(), 25 * 9);
+        assert_eq!(obs.design[12 * 9 + 4], 1.0);
+        // Step 1: only the centre's 3×3 window takes the sampled material.
+        let s = env.step(&[3.0; 25]).unwrap();
+        assert!(s.design_success && s.obs.stage == Stage::Design);
+        assert_eq!(env.design().voxel_count(), 9);
+        assert_eq!(env.design().get(0, 0), Material::Empty, "gated off");
+        // Steps 2..=9 stay in the design stage; the body fills the grid.
+        for step in 2..10 {
+            let s = env.step(&[4.0; 25]).unwrap();
+            assert_eq!(s.obs.stage, Stage::Design, "design step {step}");
+            assert_eq!(env.design_steps_done(), step);
+        }
+        assert_eq!(env.design().voxel_count(), 25);
+        let s = env.step(&[3.0; 25]).unwrap();
+        assert_eq!(s.obs.stage, Stage::Control, "the 10th design step builds the robot");
+        assert_eq!(env.design_steps_done(), 10);
+        assert!(s.obs.act_mask.iter().all(|&m| m == 0));
+    }
+
+    #[test]
+    fn an_invalid_intermediate_cuco_design_ends_the_episode() {
+        let mut env = CodesignEnv::new(TaskId::Walker, cuco(5));
+        // From the rigid seed, a first step without an actuator is invalid.
+        let s = env.step(&[2.0; 25]).unwrap();
+        assert!(s.terminated && !s.design_success);
+    }
+
+    #[test]
+    fn the_curriculum_canvas_pastes_the_old_body_into_the_centre() {
+        let small = Body::from_codes(&[vec![3, 3, 0], vec![4, 1, 4], vec![2, 0, 3]]).unwrap();
+        let c = curriculum_canvas(&small, 5, 5);
+        assert_eq!(
+            c.to_codes(),
+            vec![
+                vec![0, 0, 0, 0, 0],
+                vec![0, 3, 3, 0, 0],
+                vec![0, 4, 1, 4, 0],
+                vec![0, 2, 0, 3, 0],
+                vec![0, 0, 0, 0, 0],
+            ]
+        );
+        // An empty previous body leaves the centre seed.
+        assert_eq!(curriculum_canvas(&Body::empty(3, 3), 5, 5), seed_canvas(5, 5));
+        let mut env = CodesignEnv::with_initial_design(TaskId::Walker, cuco(5), c.clone()).unwrap();
+        env.reset();
+        assert_eq!(env.design(), &c);
+        // The gate opens around the pasted body: every cell but the corner
+        // (0, 4), whose window holds no voxel, takes its material.
+        env.step(&[3.0; 25]).unwrap();
+        assert_eq!(env.design().voxel_count(), 24);
+        assert_eq!(env.design().get(0, 4), Material::Empty);
+        assert!(CodesignEnv::with_initial_design(TaskId::Walker, cuco(5), small).is_err());
     }
 }

@@ -25,8 +25,8 @@ pub mod task;
 
 pub use batch::BatchEnv;
 pub use codesign::{
-    CodesignConfig, CodesignEnv, CodesignObs, CodesignStep, DesignEncoding, Stage, TokenOrder,
-    CONTROL_TOKEN_DIM,
+    curriculum_canvas, seed_canvas, CodesignConfig, CodesignEnv, CodesignObs, CodesignStep,
+    DesignEncoding, Stage, TokenOrder, CONTROL_TOKEN_DIM,
 };
 pub use robot::{is_valid_design, sample_robot};
 pub use task::{EnvError, StepResult, TaskEnv, TaskId, TaskRules};

@@ -8,6 +8,11 @@ pub const N_MATERIALS: usize = 5;
 pub const MODULAR_DIM: usize = 9;
 /// Width of a one-hot 3×3 design neighbourhood (9 neighbours × 5 materials).
 pub const DESIGN_DIM: usize = 45;
+/// Width of a raw 3×3 design neighbourhood (9 material codes): the input of
+/// CuCo's NCA designer.
+pub const RAW_DESIGN_DIM: usize = 9;
+/// Hidden width of CuCo's NCA (`MorphFCNet`: 9 → 64 → 64 → 5).
+pub const NCA_HIDDEN: usize = 64;
 
 /// How design and control share parameters.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -18,6 +23,12 @@ pub enum Variant {
     Shared,
     /// PreCo-Sep: separate design and control networks (one critic).
     Separate,
+    /// CuCo: the NCA designer (`MorphFCNet`, one shared local rule on each
+    /// cell's raw 3×3 window) and a transformer controller; the critic also
+    /// values design steps, on the windows / 3 with a zero task vector
+    /// (`modular-codesign.md` §2.3, decisions D30). Tokens are
+    /// `[raw window (9), control token (9)]`.
+    Cuco,
 }
 
 /// Everything that fixes the shapes and behaviour of a policy.
@@ -77,6 +88,27 @@ impl PolicyConfig {
         }
     }
 
+    /// CuCo's networks (`modular-codesign.md` §5.2): the reference-small
+    /// controller and critic (1 layer, d = 64, feed-forward 128, σ 0.2) and
+    /// the NCA designer, on raw design windows.
+    pub fn cuco(n_cells: usize, other_dim: usize) -> PolicyConfig {
+        PolicyConfig {
+            variant: Variant::Cuco,
+            token_dim: RAW_DESIGN_DIM + MODULAR_DIM,
+            ..PolicyConfig::reference_small(n_cells, other_dim)
+        }
+    }
+
+    /// Width of the tokens the transformers read: the whole token, or for
+    /// CuCo its control part (its design part goes to the NCA, and to the
+    /// critic in the control part's place).
+    pub fn encoder_token_dim(&self) -> usize {
+        match self.variant {
+            Variant::Cuco => MODULAR_DIM,
+            Variant::Shared | Variant::Separate => self.token_dim,
+        }
+    }
+
     /// Checks the sizes are usable; every path that builds a network
     /// ([`crate::Policy::new`], weights and checkpoint files, training
     /// configs and job specs) goes through here, so a 0 width, head or layer
@@ -96,6 +128,16 @@ impl PolicyConfig {
         };
         at_least("n_cells", self.n_cells, 1)?;
         at_least("token_dim", self.token_dim, MODULAR_DIM)?;
+        if self.variant == Variant::Cuco && self.token_dim != RAW_DESIGN_DIM + MODULAR_DIM {
+            return Err(ConfigError {
+                field: "token_dim",
+                value: self.token_dim.to_string(),
+                requirement: format!(
+                    "must be {} for the cuco variant (raw 3×3 window, control token)",
+                    RAW_DESIGN_DIM + MODULAR_DIM
+                ),
+            });
+        }
         at_least("layers", self.layers, 1)?;
         at_least("heads", self.heads, 1)?;
         at_least("d_model", self.d_model, 1)?;

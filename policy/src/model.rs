@@ -5,7 +5,7 @@
 //! on detached copies (rollouts), and the optimiser and checkpoints see one
 //! flat, named list.
 
-use crate::config::{PolicyConfig, Variant, N_MATERIALS};
+use crate::config::{PolicyConfig, Variant, MODULAR_DIM, NCA_HIDDEN, N_MATERIALS, RAW_DESIGN_DIM};
 use crate::decoder_head::{decoder_head, HeadActivation};
 use crate::encoder_layer;
 use crate::input::PolicyInput;
@@ -53,13 +53,32 @@ struct Head {
     out: Linear,
 }
 
+/// CuCo's NCA designer (`MorphFCNet`): `Linear(9→64) → tanh → Linear(64→64)
+/// → tanh → Linear(64→5)` on each cell's raw window.
+#[derive(Clone, Copy, Debug)]
+struct Nca {
+    l1: Linear,
+    l2: Linear,
+    l3: Linear,
+}
+
+/// What chooses the materials.
+#[derive(Clone, Copy, Debug)]
+enum Designer {
+    /// A decoder head on a transformer encoder (PreCo, PreCo-Sep).
+    Head(Head),
+    /// CuCo's NCA.
+    Nca(Nca),
+}
+
 #[derive(Clone, Debug)]
 struct Layout {
-    /// Shared encoder (PreCo) or the design encoder (PreCo-Sep).
+    /// Shared encoder (PreCo), the design encoder (PreCo-Sep) or the control
+    /// encoder (CuCo).
     actor: Encoder,
     /// PreCo-Sep only: the control encoder.
     control: Option<Encoder>,
-    design_head: Head,
+    design: Designer,
     control_head: Head,
     critic: Encoder,
     value_head: Head,
@@ -210,7 +229,7 @@ impl Initializer {
     fn encoder(&mut self, name: &str, c: &PolicyConfig) -> Encoder {
         let input = self.linear(
             &format!("{name}.embed"),
-            c.token_dim,
+            c.encoder_token_dim(),
             c.d_model,
             Some(0.1),
             None,
@@ -236,7 +255,7 @@ impl Initializer {
     /// Decoder `Linear(d+k+F → h) → act → Linear(h → out)`, the last layer
     /// U(±0.1) with zero bias.
     fn head(&mut self, name: &str, c: &PolicyConfig, out: usize) -> Head {
-        let fan_in = c.d_model + c.other_dim + c.token_dim;
+        let fan_in = c.d_model + c.other_dim + c.encoder_token_dim();
         Head {
             hidden: self.linear(
                 &format!("{name}.hidden"),
@@ -252,6 +271,17 @@ impl Initializer {
                 Some(0.1),
                 Some(0.0),
             ),
+        }
+    }
+}
+
+impl Initializer {
+    /// CuCo's `MorphFCNet`, PyTorch's default `nn.Linear` initialisation.
+    fn nca(&mut self, name: &str) -> Nca {
+        Nca {
+            l1: self.linear(&format!("{name}.l1"), RAW_DESIGN_DIM, NCA_HIDDEN, None, None),
+            l2: self.linear(&format!("{name}.l2"), NCA_HIDDEN, NCA_HIDDEN, None, None),
+            l3: self.linear(&format!("{name}.l3"), NCA_HIDDEN, N_MATERIALS, None, None),
         }
     }
 }
@@ -289,21 +319,27 @@ impl Policy {
             match config.variant {
                 Variant::Shared => "actor",
                 Variant::Separate => "design",
+                Variant::Cuco => "control",
             },
             &config,
         );
         let control = match config.variant {
-            Variant::Shared => None,
+            Variant::Shared | Variant::Cuco => None,
             Variant::Separate => Some(init.encoder("control", &config)),
         };
-        let design_head = init.head("design_head", &config, N_MATERIALS);
+        let design = match config.variant {
+            Variant::Shared | Variant::Separate => {
+                Designer::Head(init.head("design_head", &config, N_MATERIALS))
+            }
+            Variant::Cuco => Designer::Nca(init.nca("nca")),
+        };
         let control_head = init.head("control_head", &config, 1);
         let critic = init.encoder("critic", &config);
         let value_head = init.head("value_head", &config, 1);
         let layout = Layout {
             actor,
             control,
-            design_head,
+            design,
             control_head,
             critic,
             value_head,
@@ -400,6 +436,10 @@ impl Policy {
     fn forward_with(&self, p: &[Tensor], x: &PolicyInput) -> Result<PolicyOutput, PolicyError> {
         let c = &self.config;
         let l = &self.layout;
+        let design_head = match l.design {
+            Designer::Head(h) => h,
+            Designer::Nca(nca) => return self.forward_cuco(p, x, nca),
+        };
         let (nd, nc) = (x.n_design, x.n_control());
         let (b, n) = (x.len(), c.n_cells);
 
@@ -442,7 +482,7 @@ impl Policy {
         let design_logits = if nd > 0 {
             head(
                 p,
-                &l.design_head,
+                &design_head,
                 &design_enc,
                 &x.other.narrow(0, 0, nd)?,
                 &x.tokens.narrow(0, 0, nd)?,
@@ -471,6 +511,120 @@ impl Policy {
             control_mean,
             values,
         })
+    }
+}
+
+impl Policy {
+    /// CuCo (decisions D30): the NCA on the design rows' raw windows; the
+    /// controller on the control rows' control tokens; the critic on both,
+    /// design rows as windows / 3 with a zero task vector and no padding
+    /// (`NCA.design_act`), so a design value is the mean over all N cells.
+    fn forward_cuco(
+        &self,
+        p: &[Tensor],
+        x: &PolicyInput,
+        nca: Nca,
+    ) -> Result<PolicyOutput, PolicyError> {
+        let c = &self.config;
+        let l = &self.layout;
+        let (nd, nc) = (x.n_design, x.n_control());
+        let (b, n) = (x.len(), c.n_cells);
+        let (r, m) = (RAW_DESIGN_DIM, MODULAR_DIM);
+        let dev = &self.device;
+        let windows = x.tokens.narrow(0, 0, nd)?.narrow(2, 0, r)?.contiguous()?;
+        let control = x.tokens.narrow(0, nd, nc)?.narrow(2, r, m)?.contiguous()?;
+        let control_other = x.other.narrow(0, nd, nc)?.contiguous()?;
+        let critic = || -> candle_core::Result<Tensor> {
+            if b == 0 {
+                return Tensor::zeros(0, DType::F32, dev);
+            }
+            let tokens = Tensor::cat(&[&(&windows / 3.0)?, &control], 0)?;
+            let zeros = Tensor::zeros((nd, c.other_dim), DType::F32, dev)?;
+            let other = Tensor::cat(&[&zeros, &control_other], 0)?;
+            let enc = encode(p, &l.critic, c, &tokens, &x.key_bias)?;
+            let v = head(p, &l.value_head, &enc, &other, &tokens, Act::Relu)?;
+            let mut v = v.reshape((b, n))?;
+            if c.critic_output_relu {
+                v = v.relu()?;
+            }
+            (v * &x.keep)?.sum(1)? / x.keep.sum(1)?
+        };
+        let actor = || -> candle_core::Result<(Tensor, Tensor)> {
+            let logits = if nd > 0 {
+                let h = windows.reshape((nd * n, r))?;
+                let h = linear(p, nca.l1, &h)?.tanh()?;
+                let h = linear(p, nca.l2, &h)?.tanh()?;
+                linear(p, nca.l3, &h)?.reshape((nd, n, N_MATERIALS))?
+            } else {
+                Tensor::zeros((0, n, N_MATERIALS), DType::F32, dev)?
+            };
+            let mean = if nc > 0 {
+                let bias = x.key_bias.narrow(0, nd, nc)?.contiguous()?;
+                let enc = encode(p, &l.actor, c, &control, &bias)?;
+                head(
+                    p,
+                    &l.control_head,
+                    &enc,
+                    &control_other,
+                    &control,
+                    Act::Tanh,
+                )?
+                .tanh()?
+                .reshape((nc, n))?
+            } else {
+                Tensor::zeros((0, n), DType::F32, dev)?
+            };
+            Ok((logits, mean))
+        };
+        let (values, actor) = rayon::join(critic, actor);
+        let (design_logits, control_mean) = actor?;
+        Ok(PolicyOutput {
+            design_logits,
+            control_mean,
+            values: values?,
+        })
+    }
+
+    /// The parameters that depend on the sequence length N: each encoder's
+    /// position embedding (`*.position`).
+    pub fn is_position_embedding(name: &str) -> bool {
+        name.ends_with(".position")
+    }
+
+    /// A policy for `config` (same network, another design space) that keeps
+    /// `self`'s parameters but the position embeddings, which are drawn
+    /// afresh from `seed` for the new sequence length: CuCo's curriculum
+    /// hand-over (`reset_seq_size`; decisions D30). Every other parameter
+    /// must have the same name and shape in both.
+    pub fn with_new_sequence_length(
+        &self,
+        config: PolicyConfig,
+        seed: u64,
+    ) -> Result<Policy, PolicyError> {
+        let fresh = Policy::new(config, seed, &self.device)?;
+        let mut values = fresh.values()?;
+        let old = self.values()?;
+        if fresh.names != self.names {
+            return Err(PolicyError::Config {
+                field: "parameters".into(),
+                value: "the new network's parameters differ from the old one's".into(),
+            });
+        }
+        for (i, name) in fresh.names.iter().enumerate() {
+            if Policy::is_position_embedding(name) {
+                continue;
+            }
+            if values[i].len() != old[i].len() {
+                return Err(PolicyError::Input {
+                    field: "parameter values",
+                    expected: values[i].len(),
+                    got: old[i].len(),
+                });
+            }
+            values[i].clone_from(&old[i]);
+        }
+        fresh.set_values(&values)?;
+        Ok(fresh)
     }
 }
 
