@@ -14,6 +14,7 @@
 #![warn(missing_docs)]
 
 pub mod core;
+pub mod cuco;
 mod eval;
 pub mod learner_node;
 pub mod remote;
@@ -29,5 +30,5 @@ pub use sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 pub use spec::{Preset, RunSpec};
 pub use train::{
     finetune_config, finetune_stats, fmt_lr, read_run, resume_config, timing_path, IterationReport,
-    RunProgress, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE,
+    NcaDesign, RunProgress, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE,
 };

@@ -109,6 +109,26 @@ pub struct TrainConfig {
     /// `None`, the default, for full connectivity.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fixed_connections: Option<Vec<(usize, usize)>>,
+    /// CuCo's design MDP (several NCA design steps from the rigid centre
+    /// seed through the growth gate, raw design windows; decisions D30);
+    /// `None`, the default: PreCo's single design step (D10).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nca_design: Option<NcaDesign>,
+}
+
+/// CuCo's design MDP in a run (`modular-codesign.md` §1.3, §5.2).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NcaDesign {
+    /// Design steps per episode (CuCo: 10).
+    pub design_steps: usize,
+    /// Per task name, the canvas (rows of material codes, top first, the
+    /// design space's size) its episodes start from; a task not listed
+    /// starts from the rigid centre seed. CuCo's later curriculum stages
+    /// start from the previous stage's final evaluated body, pasted into the
+    /// seed canvas's centre.
+    #[serde(default)]
+    pub initial_designs: std::collections::BTreeMap<String, Vec<Vec<i64>>>,
 }
 
 impl TrainConfig {
@@ -132,6 +152,7 @@ impl TrainConfig {
             max_policy_lag: 0,
             fixed_robot: None,
             fixed_connections: None,
+            nca_design: None,
         }
     }
 
@@ -238,6 +259,48 @@ impl TrainConfig {
         } else if self.fixed_connections.is_some() {
             return bad("fixed_connections without a fixed_robot".into());
         }
+        let cuco = self.policy.variant == preco_policy::Variant::Cuco;
+        match &self.nca_design {
+            None if cuco => {
+                return bad("the cuco network needs nca_design (its design MDP)".into());
+            }
+            None => {}
+            Some(_) if !cuco => {
+                return bad(format!(
+                    "nca_design needs the cuco network, not policy.variant {:?}",
+                    self.policy.variant
+                ));
+            }
+            Some(_) if self.fixed_robot.is_some() => {
+                return bad("nca_design with a fixed_robot (nothing to design)".into());
+            }
+            Some(nca) => {
+                if nca.design_steps == 0 {
+                    return bad("nca_design.design_steps is 0".into());
+                }
+                for (task, rows) in &nca.initial_designs {
+                    let id = TaskId::from_name(task)
+                        .map_err(|e| TrainError::Config(format!("nca_design.initial_designs: {e}")))?;
+                    if !ids.contains(&id) {
+                        return bad(format!(
+                            "nca_design.initial_designs names {task}, which is not a task of the run"
+                        ));
+                    }
+                    let body = preco_sim::Body::from_codes(rows).map_err(|e| {
+                        TrainError::Config(format!("nca_design.initial_designs[{task}]: {e}"))
+                    })?;
+                    if (body.width(), body.height()) != (self.width, self.height) {
+                        return bad(format!(
+                            "nca_design.initial_designs[{task}] is {}×{}, the design space {}×{}",
+                            body.width(),
+                            body.height(),
+                            self.width,
+                            self.height
+                        ));
+                    }
+                }
+            }
+        }
         Ok((self, ids))
     }
 
@@ -254,6 +317,8 @@ impl TrainConfig {
         self.height = source.height;
         self.fixed_robot = source.fixed_robot.clone();
         self.fixed_connections = source.fixed_connections.clone();
+        // A CuCo network keeps designing in its own MDP (decisions D30).
+        self.nca_design = source.nca_design.clone();
         self
     }
 
@@ -308,6 +373,17 @@ impl TrainConfig {
             .as_ref()
             .and_then(|rows| preco_sim::Body::from_codes(rows).ok());
         w.fixed_connections = self.fixed_connections.clone();
+        if let Some(nca) = &self.nca_design {
+            // CuCo (decisions D30): its design steps, growth gate and raw
+            // windows, and the stage's initial canvas.
+            w.codesign.design_steps = nca.design_steps;
+            w.codesign.growth_gate = true;
+            w.codesign.design_encoding = preco_envs::DesignEncoding::Raw;
+            w.initial_design = nca
+                .initial_designs
+                .get(task.name())
+                .and_then(|rows| preco_sim::Body::from_codes(rows).ok());
+        }
         w
     }
 }
@@ -446,6 +522,8 @@ pub struct Trainer {
     /// The planned iterations saved in the checkpoint a resumed run started
     /// from (for the learning-rate schedule's log line).
     planned_before: Option<usize>,
+    /// Extra metadata written into every checkpoint (CuCo's stage).
+    checkpoint_metadata: std::collections::BTreeMap<String, String>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -659,6 +737,27 @@ impl Trainer {
         )
     }
 
+    /// A fresh run (iteration 0, fresh optimiser and statistics) that starts
+    /// from `policy`'s weights instead of `config.seed`'s initialisation:
+    /// CuCo's next curriculum stage (decisions D30).
+    pub fn new_with_policy(
+        config: TrainConfig,
+        out_dir: PathBuf,
+        policy: Policy,
+    ) -> Result<Trainer, TrainError> {
+        let (config, _) = config.resolve()?;
+        let learner = Learner::new(policy, config.ppo.clone());
+        let rollouts =
+            EmbeddedRollouts::new(config.worker_configs()?, config.seed, config.horizon())?;
+        Trainer::start_embedded(config, out_dir, learner, rollouts)
+    }
+
+    /// Adds `key = value` to the metadata of every checkpoint this run
+    /// writes (CuCo's `cuco/stage`).
+    pub fn set_checkpoint_metadata(&mut self, key: &str, value: String) {
+        self.checkpoint_metadata.insert(key.to_string(), value);
+    }
+
     /// A fine-tune run (PreCo-FT): a new run on `config`'s tasks from a
     /// trained policy's weights, with a fresh optimiser and each task's
     /// observation statistics from the trained run, pooled for unseen tasks
@@ -712,6 +811,7 @@ impl Trainer {
             metrics: None,
             resumed_at: progress.iteration,
             planned_before: None,
+            checkpoint_metadata: Default::default(),
         })
     }
 
@@ -998,6 +1098,9 @@ impl Trainer {
         f.metadata.insert("train/config".into(), config);
         f.metadata
             .insert("train/iteration".into(), self.iteration.to_string());
+        for (k, v) in &self.checkpoint_metadata {
+            f.metadata.insert(k.clone(), v.clone());
+        }
         f.insert(
             "train/best_eval",
             vec![1],

@@ -161,6 +161,9 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),
             Some(Variant::Separate) => "separate".into(),
+            // Not a job variant (CuCo runs embedded; decisions D30): the
+            // coordinator refuses it by name.
+            Some(Variant::Cuco) => "cuco".into(),
         },
         max_policy_lag: u(spec.max_policy_lag),
     }

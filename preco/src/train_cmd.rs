@@ -4,6 +4,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use preco_coordinator::cuco::{CucoConfig, CucoRun, CUCO_FILE};
 use preco_coordinator::{
     fmt_lr, Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer,
     CHECKPOINT_FILE,
@@ -35,6 +36,19 @@ pub enum VariantArg {
     Shared,
     /// PreCo-Sep: separate design and control networks.
     Separate,
+}
+
+/// The co-design algorithm (PreCo and its baselines share `preco train`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum AlgoArg {
+    /// PreCo: one universal design-and-control policy (`--variant` applies).
+    #[default]
+    Preco,
+    /// PreCo-Sep: `--variant separate`.
+    PrecoSep,
+    /// CuCo: NCA designer, transformer controller, curriculum 3×3 → 5×5
+    /// (decisions D30).
+    Cuco,
 }
 
 /// How a step's PPO ratio is formed.
@@ -137,6 +151,14 @@ pub struct RunFlags {
 pub struct TrainArgs {
     #[command(flatten)]
     run: RunFlags,
+    /// Co-design algorithm.
+    #[arg(long, value_enum, default_value_t = AlgoArg::Preco)]
+    pub algo: AlgoArg,
+    /// CuCo: iterations of each curriculum stage, one value for all or a
+    /// comma-separated list, one per stage (default: `--iterations` split
+    /// evenly over the stages).
+    #[arg(long, value_delimiter = ',')]
+    stage_iterations: Option<Vec<usize>>,
     /// Run directory (metrics, checkpoints, best design, final weights).
     #[arg(long, default_value = "runs/pretrain")]
     out: PathBuf,
@@ -222,7 +244,10 @@ fn build_config(a: &TrainArgs) -> Result<TrainConfig> {
         }
         None => None,
     };
-    let config = spec.to_config(base);
+    let mut config = spec.to_config(base);
+    if a.algo == AlgoArg::PrecoSep {
+        config.policy.variant = Variant::Separate;
+    }
     // The network settings are checked (as the run will check them) here so
     // that the error names where a bad value came from: the flag, or the
     // config file.
@@ -291,6 +316,12 @@ fn fmt_score(x: f64) -> String {
 }
 
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
+    if a.algo == AlgoArg::Cuco || (a.resume && CucoRun::exists(&a.out)) {
+        return train_cuco(a);
+    }
+    if a.stage_iterations.is_some() {
+        bail!("--stage-iterations applies to --algo cuco only");
+    }
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     let device = preco_policy::device(&a.device)?;
     let mut trainer = if a.resume {
@@ -358,6 +389,103 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     println!(
         "done: {} iterations, last evaluation {}; outputs in {} (metrics.csv, TensorBoard events, best_design.json/png, policy.safetensors, {CHECKPOINT_FILE})",
         trainer.iteration(),
+        fmt_score(last_eval),
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `preco train --algo cuco`: the CuCo baseline (decisions D30).
+fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
+    let device = preco_policy::device(&a.device)?;
+    let mut run = if a.resume {
+        refuse_settings_on_resume(&a)?;
+        if a.stage_iterations.is_some() || a.run.iterations.is_some() {
+            bail!(
+                "--resume continues the cuco run in {} with its planned stages; --iterations and --stage-iterations cannot change them",
+                a.out.display()
+            );
+        }
+        if !CucoRun::exists(&a.out) {
+            bail!(
+                "{}: no cuco run to resume ({CUCO_FILE} is missing)",
+                a.out.display()
+            );
+        }
+        CucoRun::resume_on(a.out.clone(), &device)?
+    } else {
+        if CucoRun::exists(&a.out) || a.out.join(CHECKPOINT_FILE).exists() {
+            bail!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                a.out.display()
+            );
+        }
+        let mut config = build_config(&a)?;
+        // CuCo's controller and critic are the reference-small transformer
+        // (1 layer, d 64, feed-forward 128) whatever the preset, unless the
+        // flags say otherwise (decisions D30).
+        let p = &mut config.policy;
+        p.layers = a.run.layers.unwrap_or(1);
+        p.d_model = a.run.d_model.unwrap_or(64);
+        p.d_ff = a.run.d_ff.unwrap_or(128);
+        if a.run.variant.is_some() {
+            bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
+        }
+        let cuco = CucoConfig::new(config, a.stage_iterations.as_deref())
+            .context("--algo cuco")?;
+        CucoRun::new_on(cuco, a.out.clone(), &device)?
+    };
+    let c = run.config().clone();
+    tracing::info!(
+        tasks = %c.train.tasks.join(","),
+        stages = ?c.stages,
+        stage_iterations = ?c.stage_iterations,
+        steps_per_task = c.train.steps_per_task,
+        out = %a.out.display(),
+        "training cuco"
+    );
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(c.train.iterations as u64);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} it  {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        b.set_position(run.iteration() as u64);
+        b
+    };
+    let mut last_eval = f64::NAN;
+    run.run(|r| {
+        if let Some(e) = r.report.eval_score {
+            last_eval = e;
+            tracing::info!(
+                stage = r.stage,
+                iteration = r.iteration,
+                timesteps = r.timesteps,
+                eval = %fmt_score(e),
+                train = %fmt_score(r.report.train_score),
+                design = ?r.report.eval_design,
+                "evaluation"
+            );
+        }
+        bar.set_position(r.iteration as u64 + 1);
+        bar.set_message(format!(
+            "stage {}x{}  steps {}  eval {}  train {}  lr {}",
+            r.size,
+            r.size,
+            r.timesteps,
+            fmt_score(last_eval),
+            fmt_score(r.report.train_score),
+            fmt_lr(r.report.update.lr),
+        ));
+    })?;
+    bar.finish();
+    println!(
+        "done: {} iterations over stages {:?}, last evaluation {}; outputs in {} (metrics.csv, best_design.json, policy.safetensors, {CHECKPOINT_FILE}; each stage in stage-NxN/)",
+        run.iteration(),
+        c.stages,
         fmt_score(last_eval),
         a.out.display()
     );
