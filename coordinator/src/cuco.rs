@@ -93,7 +93,10 @@ impl CucoConfig {
             }
         };
         if let Some(s) = stage_iterations.iter().position(|&i| i == 0) {
-            return bad(format!("stage {} ({}×{}) has 0 iterations", s, stages[s], stages[s]));
+            return bad(format!(
+                "stage {} ({}×{}) has 0 iterations",
+                s, stages[s], stages[s]
+            ));
         }
         train.iterations = stage_iterations.iter().sum();
         let p = &train.policy;
@@ -327,8 +330,7 @@ impl CucoRun {
         };
         let dir = config.stage_dir(&out_dir, s);
         let ckpt = dir.join(CHECKPOINT_FILE);
-        let mut trainer =
-            Trainer::resume_on(&ckpt, dir, Some(config.stage_iterations[s]), device)?;
+        let mut trainer = Trainer::resume_on(&ckpt, dir, Some(config.stage_iterations[s]), device)?;
         trainer.set_checkpoint_metadata("cuco/stage", s.to_string());
         let mut run = CucoRun {
             config,
@@ -451,10 +453,11 @@ impl CucoRun {
             self.advance()?;
         }
         let last = self.config.stage_dir(&self.out_dir, self.stage);
-        copy_atomic(
-            &last.join("policy.safetensors"),
-            &self.out_dir.join("policy.safetensors"),
-        )?;
+        for f in ["policy.safetensors", "policy.json"] {
+            if last.join(f).exists() {
+                copy_atomic(&last.join(f), &self.out_dir.join(f))?;
+            }
+        }
         copy_atomic(
             &last.join(CHECKPOINT_FILE),
             &self.out_dir.join(CHECKPOINT_FILE),

@@ -279,8 +279,9 @@ impl TrainConfig {
                     return bad("nca_design.design_steps is 0".into());
                 }
                 for (task, rows) in &nca.initial_designs {
-                    let id = TaskId::from_name(task)
-                        .map_err(|e| TrainError::Config(format!("nca_design.initial_designs: {e}")))?;
+                    let id = TaskId::from_name(task).map_err(|e| {
+                        TrainError::Config(format!("nca_design.initial_designs: {e}"))
+                    })?;
                     if !ids.contains(&id) {
                         return bad(format!(
                             "nca_design.initial_designs names {task}, which is not a task of the run"

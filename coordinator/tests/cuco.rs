@@ -83,10 +83,22 @@ const SAME_BYTES: &[&str] = &[
 
 fn assert_same_run(a: &Path, b: &Path) {
     for f in SAME_BYTES {
-        let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap());
-        assert!(x == y, "{f} differs between {} and {}", a.display(), b.display());
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(
+            x == y,
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
     }
-    for f in ["metrics.csv", "stage-3x3/metrics.csv", "stage-5x5/metrics.csv"] {
+    for f in [
+        "metrics.csv",
+        "stage-3x3/metrics.csv",
+        "stage-5x5/metrics.csv",
+    ] {
         assert_eq!(
             metrics_without_timings(&a.join(f)),
             metrics_without_timings(&b.join(f)),
@@ -132,8 +144,12 @@ fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
             // ...but the position embeddings are new, for 25 tokens.
             assert_eq!(a.len(), 9 * 16, "{n}");
             assert_eq!(b.len(), 25 * 16, "{n}");
-            let fresh = Policy::new(next.config().policy.clone(), next.config().seed, p1.device())
-                .unwrap();
+            let fresh = Policy::new(
+                next.config().policy.clone(),
+                next.config().seed,
+                p1.device(),
+            )
+            .unwrap();
             let i = fresh.names().iter().position(|x| x == n).unwrap();
             assert_eq!(&fresh.values().unwrap()[i], &b, "{n}: fresh values");
         } else {
@@ -172,7 +188,8 @@ fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
         .filter(|(k, _)| k.starts_with("adam/m/"))
         .all(|(_, a)| matches!(&a.data, preco_policy::store::ArrayData::F32(v) if v.iter().all(|&x| x == 0.0))));
     let old = TensorFile::load(&ck0).unwrap();
-    let count = |f: &TensorFile, p: &Path| f.f64("worker/Walker-v0/obs_rms/count", &[1], p).unwrap()[0];
+    let count =
+        |f: &TensorFile, p: &Path| f.f64("worker/Walker-v0/obs_rms/count", &[1], p).unwrap()[0];
     assert!(
         count(&f, &ck) < count(&old, &ck0),
         "observation statistics start over"
@@ -189,7 +206,11 @@ fn a_tiny_cuco_run_learns_and_its_checkpoint_loads() {
     config.train.ppo.lr = 3e-3;
     let out = dir("learns");
     let initial = Policy::new(
-        config.stage_config(0, Default::default()).resolved().unwrap().policy,
+        config
+            .stage_config(0, Default::default())
+            .resolved()
+            .unwrap()
+            .policy,
         config.stage_seed(0),
         &candle_core::Device::Cpu,
     )
@@ -257,7 +278,11 @@ fn a_cuco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
     // Snapshots of run a as a crash would leave it: mid stage 0 (after
     // iteration 1's checkpoint), just past the boundary (stage 1 begun,
     // nothing of it checkpointed) and mid stage 1.
-    let snaps = [(1usize, dir("snap-mid0")), (2, dir("snap-boundary")), (3, dir("snap-mid1"))];
+    let snaps = [
+        (1usize, dir("snap-mid0")),
+        (2, dir("snap-boundary")),
+        (3, dir("snap-mid1")),
+    ];
     let mut run = CucoRun::new(config.clone(), a.clone()).unwrap();
     run.run(|r| {
         for (at, d) in &snaps {
@@ -267,7 +292,10 @@ fn a_cuco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
         }
     })
     .unwrap();
-    CucoRun::new(config, b.clone()).unwrap().run(|_| {}).unwrap();
+    CucoRun::new(config, b.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
     assert_same_run(&a, &b);
     for (at, d) in &snaps {
         let mut resumed = CucoRun::resume(d.clone()).unwrap();

@@ -769,7 +769,11 @@ mod tests {
         }
         assert_eq!(env.design().voxel_count(), 25);
         let s = env.step(&[3.0; 25]).unwrap();
-        assert_eq!(s.obs.stage, Stage::Control, "the 10th design step builds the robot");
+        assert_eq!(
+            s.obs.stage,
+            Stage::Control,
+            "the 10th design step builds the robot"
+        );
         assert_eq!(env.design_steps_done(), 10);
         assert!(s.obs.act_mask.iter().all(|&m| m == 0));
     }
@@ -797,7 +801,10 @@ mod tests {
             ]
         );
         // An empty previous body leaves the centre seed.
-        assert_eq!(curriculum_canvas(&Body::empty(3, 3), 5, 5), seed_canvas(5, 5));
+        assert_eq!(
+            curriculum_canvas(&Body::empty(3, 3), 5, 5),
+            seed_canvas(5, 5)
+        );
         let mut env = CodesignEnv::with_initial_design(TaskId::Walker, cuco(5), c.clone()).unwrap();
         env.reset();
         assert_eq!(env.design(), &c);

@@ -279,7 +279,13 @@ impl Initializer {
     /// CuCo's `MorphFCNet`, PyTorch's default `nn.Linear` initialisation.
     fn nca(&mut self, name: &str) -> Nca {
         Nca {
-            l1: self.linear(&format!("{name}.l1"), RAW_DESIGN_DIM, NCA_HIDDEN, None, None),
+            l1: self.linear(
+                &format!("{name}.l1"),
+                RAW_DESIGN_DIM,
+                NCA_HIDDEN,
+                None,
+                None,
+            ),
             l2: self.linear(&format!("{name}.l2"), NCA_HIDDEN, NCA_HIDDEN, None, None),
             l3: self.linear(&format!("{name}.l3"), NCA_HIDDEN, N_MATERIALS, None, None),
         }

@@ -61,7 +61,10 @@ fn the_nca_has_morphfcnets_shapes_and_5125_parameters() {
     for ((name, shape), (en, es)) in shapes.iter().zip(expect) {
         assert_eq!((name.as_str(), shape), (en, &es));
     }
-    let nca: usize = shapes.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+    let nca: usize = shapes
+        .iter()
+        .map(|(_, s)| s.iter().product::<usize>())
+        .sum();
     assert_eq!(nca, 5125);
     // Controller and critic are the reference's 40,641 each (§2.2).
     assert_eq!(p.n_params(), 2 * 40_641 + 5125);
@@ -86,7 +89,12 @@ fn the_nca_is_one_local_rule_on_raw_windows() {
     batch.push(row).unwrap();
     let input = PolicyInput::new(&batch, None, &Device::Cpu).unwrap();
     let out = p.forward_detached(&input).unwrap();
-    let logits = out.design_logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let logits = out
+        .design_logits
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     // The MLP by hand from the weights: raw codes (no /3), tanh, tanh.
     let names = p.names();
     let values = p.values().unwrap();
@@ -117,7 +125,11 @@ fn the_nca_is_one_local_rule_on_raw_windows() {
         let l = layer(&h, get("nca.l3.weight"), get("nca.l3.bias"), 5, false);
         for m in 0..5 {
             let got = f64::from(logits[cell * 5 + m]);
-            assert!((got - l[m]).abs() < 1e-4, "cell {cell} material {m}: {got} vs {}", l[m]);
+            assert!(
+                (got - l[m]).abs() < 1e-4,
+                "cell {cell} material {m}: {got} vs {}",
+                l[m]
+            );
         }
     }
     // Cells with the same window get the same logits (all-empty corners).
@@ -138,7 +150,11 @@ fn the_nca_is_one_local_rule_on_raw_windows() {
         .unwrap();
     assert_eq!(
         logits,
-        out2.design_logits.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        out2.design_logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     );
 }
 
@@ -161,7 +177,12 @@ fn a_design_action_is_scored_over_all_cells_and_valued_with_a_zero_task_vector()
     let acted = p.act(&batch, ActMode::Sample, &mut rng).unwrap();
     let input = PolicyInput::new(&batch, None, &Device::Cpu).unwrap();
     let out = p.forward_detached(&input).unwrap();
-    let logits = out.design_logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let logits = out
+        .design_logits
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     // Sum over all 9 cells, gated or not.
     let by_hand: f64 = (0..9)
         .map(|c| dist::log_softmax(&logits[c * 5..c * 5 + 5])[acted.actions[0][c] as usize])
@@ -218,7 +239,9 @@ fn a_cuco_batch_mixes_design_and_control_rows() {
     }
     let mut rng = StdRng::seed_from_u64(2);
     let acted = p.act(&batch, ActMode::Sample, &mut rng).unwrap();
-    assert!(acted.actions[1].iter().all(|m| m.fract() == 0.0 && *m < 5.0));
+    assert!(acted.actions[1]
+        .iter()
+        .all(|m| m.fract() == 0.0 && *m < 5.0));
     assert_eq!(acted.values[0], acted.values[2]);
     let input = PolicyInput::new(&batch, None, &Device::Cpu).unwrap();
     let actions: Vec<f32> = input
@@ -234,8 +257,17 @@ fn a_cuco_batch_mixes_design_and_control_rows() {
     // Gradients reach the NCA, the controller and the critic.
     let loss = (ev.log_probs.sum_all().unwrap() + ev.values.sum_all().unwrap()).unwrap();
     let grads = loss.backward().unwrap();
-    for prefix in ["nca.l1", "control.embed", "critic.embed", "control_head.out"] {
-        let i = p.names().iter().position(|n| n.starts_with(prefix)).unwrap();
+    for prefix in [
+        "nca.l1",
+        "control.embed",
+        "critic.embed",
+        "control_head.out",
+    ] {
+        let i = p
+            .names()
+            .iter()
+            .position(|n| n.starts_with(prefix))
+            .unwrap();
         let g = grads.get(p.vars()[i].as_tensor()).expect(prefix);
         let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
         assert!(norm > 0.0, "{prefix} has no gradient");

@@ -429,10 +429,11 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
         p.d_model = a.run.d_model.unwrap_or(64);
         p.d_ff = a.run.d_ff.unwrap_or(128);
         if a.run.variant.is_some() {
-            bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
+            bail!(
+                "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
+            );
         }
-        let cuco = CucoConfig::new(config, a.stage_iterations.as_deref())
-            .context("--algo cuco")?;
+        let cuco = CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")?;
         CucoRun::new_on(cuco, a.out.clone(), &device)?
     };
     let c = run.config().clone();

@@ -789,3 +789,75 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     let lr = csv_column(&explicit.join("metrics.csv"), "lr");
     assert_eq!(lr[2].parse::<f64>().unwrap(), 0.0, "{lr:?}");
 }
+
+#[test]
+fn train_algo_cuco_runs_its_curriculum_resumes_and_evaluates() {
+    let tmp = TempDir::new("cuco");
+    let out = tmp.path("run");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend(SMALL_RUN);
+        args.extend(["--algo", "cuco", "--out", out.to_str().unwrap()]);
+        args.extend(extra);
+        preco(args)
+    };
+    // One stage too many, and a CuCo flag without CuCo: errors naming them.
+    let o = run(&["--stage-iterations", "1,2,3"]);
+    assert_code(&o, 2, "three stage lengths");
+    assert!(
+        stderr(&o).contains("stage_iterations has 3 values"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco(["train", "--stage-iterations", "1", "--out", "unused"]);
+    assert_code(&o, 2, "--stage-iterations without cuco");
+    assert!(stderr(&o).contains("--algo cuco"), "{}", stderr(&o));
+    let o = run(&["--stage-iterations", "1"]);
+    assert_code(&o, 0, "cuco run");
+    for f in [
+        "cuco.json",
+        "stage-3x3/checkpoint.safetensors",
+        "stage-5x5/checkpoint.safetensors",
+        "checkpoint.safetensors",
+        "policy.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let m = out.join("metrics.csv");
+    assert_eq!(csv_column(&m, "iteration"), ["0", "1"]);
+    assert_eq!(csv_column(&m, "stage"), ["0", "1"]);
+    assert_eq!(csv_column(&m, "timesteps"), ["64", "128"]);
+    let best = read_json(&out.join("best_design.json"));
+    assert_eq!(best["width"], 5, "{best}");
+    // A finished run resumes to nothing more; its plan cannot change.
+    let o = preco([
+        "train",
+        "--resume",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "resume of a finished cuco run");
+    let o = preco([
+        "train",
+        "--resume",
+        "--iterations",
+        "9",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "resume with new iterations");
+    // The final checkpoint evaluates: a 5×5 NCA design.
+    let checkpoint = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval");
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["results"][0]["body"].as_array().unwrap().len(), 5, "{v}");
+}
