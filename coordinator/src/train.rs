@@ -318,8 +318,24 @@ impl TrainConfig {
         self.height = source.height;
         self.fixed_robot = source.fixed_robot.clone();
         self.fixed_connections = source.fixed_connections.clone();
-        // A CuCo network keeps designing in its own MDP (decisions D30).
-        self.nca_design = source.nca_design.clone();
+        // A CuCo network keeps designing in its own MDP (decisions D30): a
+        // task it trained on starts from its own canvas, any other from the
+        // first training task's.
+        self.nca_design = source.nca_design.clone().map(|mut n| {
+            let fallback = source
+                .tasks
+                .iter()
+                .find_map(|t| n.initial_designs.get(t).cloned());
+            n.initial_designs = self
+                .tasks
+                .iter()
+                .filter_map(|t| {
+                    let canvas = n.initial_designs.get(t).cloned().or(fallback.clone())?;
+                    Some((t.clone(), canvas))
+                })
+                .collect();
+            n
+        });
         self
     }
 

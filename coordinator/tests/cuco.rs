@@ -269,6 +269,22 @@ fn a_tiny_cuco_run_learns_and_its_checkpoint_loads() {
     let (r, _) = trained.evaluate(TaskId::Walker).unwrap();
     assert_eq!(r.design.width(), 5);
     assert_eq!(r.total_return, last);
+    // CuCo-FT: a fine-tune run from it on another task keeps the NCA design
+    // MDP, starting from the trained task's canvas, and trains.
+    let source_canvas =
+        trained.config.nca_design.as_ref().unwrap().initial_designs["Walker-v0"].clone();
+    let mut ft = TrainConfig::small(vec!["Climber-v0".into()]);
+    ft.iterations = 1;
+    ft.steps_per_task = 128;
+    ft.envs_per_task = 4;
+    let ft_out = dir("finetune");
+    let mut t =
+        Trainer::finetune_on(ft, ft_out.clone(), &trained, &candle_core::Device::Cpu).unwrap();
+    let nca = t.config().nca_design.clone().unwrap();
+    assert_eq!(nca.design_steps, 10);
+    assert_eq!(nca.initial_designs["Climber-v0"], source_canvas);
+    t.run(|_| {}).unwrap();
+    assert!(ft_out.join(CHECKPOINT_FILE).exists());
 }
 
 #[test]
