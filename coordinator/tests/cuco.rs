@@ -163,6 +163,10 @@ fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
     assert_eq!(nca.initial_designs["Walker-v0"], canvas.to_codes());
     let w = next.config().worker_config(TaskId::Walker);
     assert_eq!(w.initial_design, Some(canvas.clone()));
+    // CuCo's MDP: 10 gated design steps on raw windows.
+    assert_eq!(w.codesign.design_steps, 10);
+    assert!(w.codesign.growth_gate);
+    assert_eq!(w.codesign.design_encoding, preco_envs::DesignEncoding::Raw);
     for r in 0..5 {
         for c in 0..5 {
             let inner = (1..4).contains(&r) && (1..4).contains(&c);

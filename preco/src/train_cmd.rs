@@ -620,6 +620,25 @@ mod tests {
     }
 
     #[test]
+    fn algo_preco_sep_is_the_separate_variant_and_cuco_flags_parse() {
+        let cmd = Cmd::parse_from(["train", "--algo", "preco-sep"]);
+        assert_eq!(cmd.train.algo, AlgoArg::PrecoSep);
+        assert_eq!(
+            build_config(&cmd.train).unwrap().policy.variant,
+            Variant::Separate
+        );
+        let cmd = Cmd::parse_from(["train", "--algo", "cuco", "--stage-iterations", "3,4"]);
+        assert_eq!(cmd.train.algo, AlgoArg::Cuco);
+        assert_eq!(cmd.train.stage_iterations, Some(vec![3, 4]));
+        let cmd = Cmd::parse_from(["train"]);
+        assert_eq!(cmd.train.algo, AlgoArg::Preco);
+        assert_eq!(
+            build_config(&cmd.train).unwrap().policy.variant,
+            Variant::Shared
+        );
+    }
+
+    #[test]
     fn a_malformed_robot_file_names_the_file_and_the_field() {
         for (name, robot, field) in [
             (
