@@ -22,7 +22,7 @@ use crate::train::{read_run, IterationReport, NcaDesign, TrainConfig, TrainError
 use crate::CHECKPOINT_FILE;
 use candle_core::Device;
 use preco_envs::{curriculum_canvas, TaskId};
-use preco_policy::{PolicyConfig, Variant};
+use preco_policy::PolicyConfig;
 use preco_streams::{stream, UPDATE_STREAM};
 use preco_telemetry::MetricsSink;
 use rand::Rng;
@@ -200,8 +200,8 @@ pub struct CucoReport {
 /// CuCo's hand-over from a finished stage to the next (decisions D30): the
 /// next stage's run, its network carrying `prev`'s weights but for fresh
 /// position embeddings, each task starting from `prev`'s final deterministic
-/// body pasted into the seed canvas's centre. Returns the new stage's config
-/// too.
+/// body pasted into the seed canvas's centre; a fresh optimiser, fresh
+/// statistics and a restarted learning rate come with the new run.
 pub fn hand_over(
     config: &CucoConfig,
     prev: &Trainer,
@@ -499,9 +499,4 @@ fn publish_best(
         copy_atomic(&png, &out_dir.join("best_design.png"))?;
     }
     Ok(())
-}
-
-/// True for a CuCo network.
-pub fn is_cuco(config: &TrainConfig) -> bool {
-    config.policy.variant == Variant::Cuco
 }
