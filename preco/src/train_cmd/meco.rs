@@ -1,7 +1,7 @@
 //! `preco train --algo meco`: the MeCo baseline, Reptile over per-task PPO
 //! inner loops (decisions D31).
 
-use super::{build_config, fmt_score, refuse_settings_on_resume, TrainArgs};
+use super::{build_config, fmt_score, refuse_settings_on_resume, train_settings_given, TrainArgs};
 use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::meco::{MecoSettings, MecoTrainer};
@@ -17,7 +17,7 @@ fn start(a: &TrainArgs) -> Result<MecoTrainer> {
     let device = preco_policy::device(&a.device)?;
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     if a.resume {
-        refuse_settings_on_resume(a)?;
+        refuse_settings_on_resume(&a.out, train_settings_given(a))?;
         let set: Vec<&str> = [
             ("--inner-iterations", a.inner_iterations.is_some()),
             ("--meta-lr", a.meta_lr.is_some()),
