@@ -15,6 +15,8 @@ use preco_sim::Robot;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod ga_cmd;
+
 /// PreCo's pre-training tasks (the paper's K = 4).
 pub const PRETRAIN_TASKS: &str = "Walker-v0,PlatformJumper-v0,UpStepper-v0,ObstacleTraverser-v0";
 
@@ -26,6 +28,17 @@ pub enum PresetArg {
     Small,
     /// The paper: 3 layers, d = 128, 5120 steps per task, 2000 iterations.
     Paper,
+}
+
+/// Which method `preco train` runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum AlgoArg {
+    /// PreCo: the universal co-design policy.
+    #[default]
+    Preco,
+    /// Evolution Gym's GA baseline: evolved bodies, one MLP PPO each
+    /// (decisions D29).
+    Ga,
 }
 
 /// Network variant.
@@ -135,8 +148,13 @@ pub struct RunFlags {
 /// `preco train` options.
 #[derive(Args, Debug)]
 pub struct TrainArgs {
+    /// The method: `preco` (default) or `ga` (Evolution Gym's GA baseline).
+    #[arg(long, value_enum, default_value_t = AlgoArg::Preco)]
+    algo: AlgoArg,
     #[command(flatten)]
     run: RunFlags,
+    #[command(flatten)]
+    ga: ga_cmd::GaFlags,
     /// Run directory (metrics, checkpoints, best design, final weights).
     #[arg(long, default_value = "runs/pretrain")]
     out: PathBuf,
@@ -291,6 +309,10 @@ fn fmt_score(x: f64) -> String {
 }
 
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
+    if a.algo == AlgoArg::Ga {
+        return ga_cmd::train(&a);
+    }
+    ga_cmd::refuse_ga_flags(&a)?;
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     let device = preco_policy::device(&a.device)?;
     let mut trainer = if a.resume {
