@@ -375,12 +375,12 @@ pub fn train_robot(
         let mut returns = vec![0f32; n];
         let mut gae = vec![0f32; e];
         for t in (0..t_len).rev() {
-            for k in 0..e {
+            for (k, gae) in gae.iter_mut().enumerate() {
                 let i = t * e + k;
                 let m1 = mask_buf[i + e];
                 let delta = reward_buf[i] + g * value_buf[i + e] * m1 - value_buf[i];
-                gae[k] = delta + g * lam * m1 * gae[k];
-                returns[i] = gae[k] + value_buf[i];
+                *gae = delta + g * lam * m1 * *gae;
+                returns[i] = *gae + value_buf[i];
             }
         }
         let mut adv: Vec<f32> = (0..n).map(|i| returns[i] - value_buf[i]).collect();
@@ -452,7 +452,7 @@ pub fn train_robot(
             let (r, steps) = evaluate(&net, &obs_rms, task, body, cfg.episode_steps)?;
             evaluations.push((j, r));
             tracing::debug!(iteration = j, eval = r, steps, "robot evaluation");
-            if best.as_ref().map_or(true, |b| r > b.fitness) {
+            if best.as_ref().is_none_or(|b| r > b.fitness) {
                 best = Some(RobotTraining {
                     fitness: r,
                     fitness_steps: steps,

@@ -360,7 +360,7 @@ impl GaRun {
             .state
             .best
             .as_ref()
-            .map_or(true, |b| trained.fitness > b.fitness);
+            .is_none_or(|b| trained.fitness > b.fitness);
         if improved {
             self.state.best = Some(Best {
                 robot: m.robot,
