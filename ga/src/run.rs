@@ -87,8 +87,10 @@ impl GaConfig {
                 why,
             })
         };
-        if self.population < 2 {
-            return bad("population", self.population, "must be at least 2");
+        // With 2 the two survivors fill the population and no child is
+        // ever bred (the reference then loops forever).
+        if self.population < 3 {
+            return bad("population", self.population, "must be at least 3");
         }
         if self.max_evaluations < self.population {
             return bad(
@@ -540,6 +542,13 @@ impl GaRun {
                     }
                 }
             }
+        }
+        if children == 0 {
+            // Unreachable with population ≥ 3 (validate): ceil(0.6·pop) < pop.
+            return Err(GaError::NoNewChild {
+                generation: next,
+                tries,
+            });
         }
         self.state.generation = next;
         self.save_checkpoint()?;

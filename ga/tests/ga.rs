@@ -218,6 +218,10 @@ fn bad_settings_and_bad_checkpoints_are_named() {
     let e = GaRun::create(c, tmp("bad")).unwrap_err().to_string();
     assert!(e.contains("max_evaluations = 3"), "{e}");
     let mut c = tiny_config();
+    c.population = 2;
+    let e = GaRun::create(c, tmp("bad")).unwrap_err().to_string();
+    assert!(e.contains("population = 2"), "{e}");
+    let mut c = tiny_config();
     c.inner.task = "Walkr-v0".into();
     let e = GaRun::create(c, tmp("bad")).unwrap_err().to_string();
     assert!(e.contains("Walkr-v0"), "{e}");

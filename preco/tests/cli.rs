@@ -789,3 +789,58 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     let lr = csv_column(&explicit.join("metrics.csv"), "lr");
     assert_eq!(lr[2].parse::<f64>().unwrap(), 0.0, "{lr:?}");
 }
+
+#[test]
+fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
+    let tmp = TempDir::new("ga");
+    let out = tmp.0.join("ga");
+    let out_s = out.to_str().unwrap();
+    let o = preco(["train", "--algo", "ga", "--out", out_s, "--quiet"]);
+    assert_code(&o, 2, "GA on the four pre-training tasks");
+    assert!(stderr(&o).contains("one task"), "{}", stderr(&o));
+    let run = [
+        "train",
+        "--algo",
+        "ga",
+        "--tasks",
+        "Walker-v0",
+        "--population",
+        "3",
+        "--max-evaluations",
+        "4",
+        "--inner-iterations",
+        "1",
+        "--episode-steps",
+        "20",
+        "--seed",
+        "4",
+        "--out",
+        out_s,
+        "--quiet",
+    ];
+    assert_code(&preco(run), 0, "tiny GA run");
+    let files = ["metrics.csv", "best_design.json", "policy.safetensors"];
+    let before: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(out.join(f)).unwrap())
+        .collect();
+    let csv = String::from_utf8(before[0].clone()).unwrap();
+    assert_eq!(csv.lines().count(), 5, "{csv}");
+    assert!(csv.starts_with("step,iteration,generation,timesteps,eval_score,"));
+    assert_code(&preco(run), 2, "a second GA run into the same folder");
+    let o = preco([
+        "train", "--algo", "ga", "--resume", "--seed", "5", "--out", out_s, "--quiet",
+    ]);
+    assert_code(&o, 2, "resume with another seed");
+    assert!(stderr(&o).contains("--seed"), "{}", stderr(&o));
+    let o = preco([
+        "train", "--algo", "ga", "--resume", "--out", out_s, "--quiet",
+    ]);
+    assert_code(&o, 0, "resume a finished GA run");
+    for (f, b) in files.iter().zip(&before) {
+        assert_eq!(&std::fs::read(out.join(f)).unwrap(), b, "{f}");
+    }
+    let o = preco(["train", "--population", "3", "--out", out_s, "--quiet"]);
+    assert_code(&o, 2, "a GA flag without --algo ga");
+    assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));
+}
