@@ -16,6 +16,7 @@ use preco_sim::Robot;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod ga_cmd;
 mod meco;
 
 /// PreCo's pre-training tasks (the paper's K = 4).
@@ -53,6 +54,9 @@ pub enum AlgoArg {
     Cuco,
     /// MeCo: Reptile over per-task PPO inner loops (decisions D31).
     Meco,
+    /// Evolution Gym's GA baseline: evolved bodies, one MLP PPO each
+    /// (decisions D29).
+    Ga,
 }
 
 /// How a step's PPO ratio is formed.
@@ -159,7 +163,8 @@ pub struct TrainArgs {
     #[command(flatten)]
     run: RunFlags,
     /// MeCo: PPO iterations of each task's inner loop per outer step
-    /// (default 20, the paper's).
+    /// (default 20, the paper's). GA: PPO iterations (4 envs × 128 steps
+    /// each) per robot (default 100).
     #[arg(long)]
     inner_iterations: Option<usize>,
     /// MeCo: Reptile's meta learning rate (default 0.25, the paper's).
@@ -175,6 +180,8 @@ pub struct TrainArgs {
     /// evenly over the stages).
     #[arg(long, value_delimiter = ',')]
     stage_iterations: Option<Vec<usize>>,
+    #[command(flatten)]
+    ga: ga_cmd::GaFlags,
     /// Run directory (metrics, checkpoints, best design, final weights).
     #[arg(long, default_value = "runs/pretrain")]
     out: PathBuf,
@@ -355,6 +362,10 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     if a.stage_iterations.is_some() {
         bail!("--stage-iterations applies to --algo cuco only");
     }
+    if a.algo == AlgoArg::Ga {
+        return ga_cmd::train(&a);
+    }
+    ga_cmd::refuse_ga_flags(&a)?;
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     // A MeCo run resumes as one whatever --algo says (decisions D31).
     if a.algo == AlgoArg::Meco
@@ -363,7 +374,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         return meco::train(a);
     }
     if a.inner_iterations.is_some() || a.meta_lr.is_some() {
-        bail!("--inner-iterations and --meta-lr are MeCo settings: add --algo meco");
+        bail!("--inner-iterations and --meta-lr are MeCo (or, --inner-iterations, GA) settings: add --algo meco");
     }
     let device = preco_policy::device(&a.device)?;
     let trainer = if a.resume {

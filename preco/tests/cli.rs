@@ -478,16 +478,18 @@ fn train_rejects_bad_input_and_resumes_a_run() {
             .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
             .collect()
     };
-    // Joint ratios (the default) report no per-cell clip fraction; the
-    // per-cell options do, and both report the design entropy (iteration 0
-    // starts every environment with a design step).
-    assert!(column(&csv, "cell_clip_fraction")[0].is_nan(), "{csv}");
-    let out_c = tmp.0.join("per-cell");
-    let mut args = vec!["train", "--out", out_c.to_str().unwrap()];
+    // Per-cell ratios (the small preset's default, D28) report a per-cell
+    // clip fraction; the reference's joint ratios do not; both report the
+    // design entropy (iteration 0 starts every environment with a design
+    // step).
+    let out_j = tmp.0.join("joint");
+    let mut args = vec!["train", "--out", out_j.to_str().unwrap()];
     args.extend(small);
-    args.extend(["--design-ratio", "per-cell", "--control-ratio", "per-cell"]);
-    assert_code(&preco(&args), 0, "training run with per-cell ratios");
-    let csv = std::fs::read_to_string(out_c.join("metrics.csv")).unwrap();
+    args.extend(["--design-ratio", "joint", "--control-ratio", "joint"]);
+    assert_code(&preco(&args), 0, "training run with joint ratios");
+    let joint = std::fs::read_to_string(out_j.join("metrics.csv")).unwrap();
+    assert!(column(&joint, "cell_clip_fraction")[0].is_nan(), "{joint}");
+    assert!(column(&joint, "design_entropy")[0] > 0.0, "{joint}");
     let f = column(&csv, "cell_clip_fraction")[0];
     assert!((0.0..=1.0).contains(&f), "cell_clip_fraction {f}: {csv}");
     let h = column(&csv, "design_entropy")[0];
@@ -1033,4 +1035,59 @@ fn train_algo_cuco_runs_its_curriculum_resumes_and_evaluates() {
     assert_code(&o, 0, "eval");
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["results"][0]["body"].as_array().unwrap().len(), 5, "{v}");
+}
+
+#[test]
+fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
+    let tmp = TempDir::new("ga");
+    let out = tmp.0.join("ga");
+    let out_s = out.to_str().unwrap();
+    let o = preco(["train", "--algo", "ga", "--out", out_s, "--quiet"]);
+    assert_code(&o, 2, "GA on the four pre-training tasks");
+    assert!(stderr(&o).contains("one task"), "{}", stderr(&o));
+    let run = [
+        "train",
+        "--algo",
+        "ga",
+        "--tasks",
+        "Walker-v0",
+        "--population",
+        "3",
+        "--max-evaluations",
+        "4",
+        "--inner-iterations",
+        "1",
+        "--episode-steps",
+        "20",
+        "--seed",
+        "4",
+        "--out",
+        out_s,
+        "--quiet",
+    ];
+    assert_code(&preco(run), 0, "tiny GA run");
+    let files = ["metrics.csv", "best_design.json", "policy.safetensors"];
+    let before: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(out.join(f)).unwrap())
+        .collect();
+    let csv = String::from_utf8(before[0].clone()).unwrap();
+    assert_eq!(csv.lines().count(), 5, "{csv}");
+    assert!(csv.starts_with("step,iteration,generation,timesteps,eval_score,"));
+    assert_code(&preco(run), 2, "a second GA run into the same folder");
+    let o = preco([
+        "train", "--algo", "ga", "--resume", "--seed", "5", "--out", out_s, "--quiet",
+    ]);
+    assert_code(&o, 2, "resume with another seed");
+    assert!(stderr(&o).contains("--seed"), "{}", stderr(&o));
+    let o = preco([
+        "train", "--algo", "ga", "--resume", "--out", out_s, "--quiet",
+    ]);
+    assert_code(&o, 0, "resume a finished GA run");
+    for (f, b) in files.iter().zip(&before) {
+        assert_eq!(&std::fs::read(out.join(f)).unwrap(), b, "{f}");
+    }
+    let o = preco(["train", "--population", "3", "--out", out_s, "--quiet"]);
+    assert_code(&o, 2, "a GA flag without --algo ga");
+    assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));
 }
