@@ -1,0 +1,254 @@
+//! Running a plan: each step a child `preco` process (or the in-process
+//! random baseline), done steps skipped, interrupted ones resumed
+//! (decisions D32).
+
+use crate::plan::{Plan, Step, StepKind};
+use crate::random::random_baseline;
+use crate::{io, write_file, ExperimentError, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+/// The marker of a finished step, written after its child exited 0.
+pub const DONE_FILE: &str = "done.json";
+/// The child's stderr (and stdout, but for zero-shot steps).
+pub const STEP_LOG: &str = "step.log";
+/// A zero-shot or random step's result.
+pub const EVAL_FILE: &str = "eval.json";
+/// The checkpoint a train or finetune step resumes from.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+
+/// What `done.json` holds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DoneMarker {
+    /// The step's id.
+    pub step: String,
+    /// Its planned command line ([`Step::signature`]).
+    pub command: String,
+    /// The command line that finished it (`--resume` for a continued step).
+    pub ran: String,
+    /// Whether it was continued from a checkpoint.
+    pub resumed: bool,
+    /// Wall time of the last invocation, seconds.
+    pub wall_seconds: f64,
+}
+
+/// What happened to a step.
+#[derive(Clone, Debug, PartialEq)]
+pub enum StepOutcome {
+    /// Already done (its `done.json` matches the plan).
+    Skipped,
+    /// Run now, from the start or continued with `--resume`.
+    Ran {
+        /// Continued from a checkpoint.
+        resumed: bool,
+        /// Seconds.
+        seconds: f64,
+    },
+    /// Needs `preco train --algo X`, which this build rejects.
+    Unavailable(&'static str),
+}
+
+/// The `--algo` values the `preco` binary `exe` accepts, from `preco train
+/// --help` (an older build without `--algo` accepts none).
+pub fn available_algos(exe: &Path) -> Result<BTreeSet<String>> {
+    let out = Command::new(exe)
+        .args(["train", "--help"])
+        .stdin(Stdio::null())
+        .output()
+        .map_err(io("run", exe))?;
+    Ok(parse_algos(&String::from_utf8_lossy(&out.stdout)))
+}
+
+/// The `--algo` values named in a `--help` text: the words of the `--algo`
+/// option's description, up to the next option.
+pub fn parse_algos(help: &str) -> BTreeSet<String> {
+    let Some(start) = help.find("--algo") else {
+        return BTreeSet::new();
+    };
+    let rest = &help[start + "--algo".len()..];
+    let end = ["\n  -", "\n      --"]
+        .iter()
+        .filter_map(|p| rest.find(p))
+        .min()
+        .unwrap_or(rest.len());
+    rest[..end]
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+        .filter(|w| !w.is_empty())
+        .map(str::to_string)
+        .collect()
+}
+
+/// Reads a step's `done.json`, if any.
+pub fn read_done(step: &Step, out: &Path) -> Result<Option<DoneMarker>> {
+    let path = step.dir(out).join(DONE_FILE);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| ExperimentError::Format {
+                path,
+                message: e.to_string(),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io("read", &path)(e)),
+    }
+}
+
+/// Runs `plan` under `out` with the `preco` binary `exe`. `observe(k, n,
+/// step, outcome)` is called before each step (`None`) and after it.
+/// Stops at the first failing step, naming it; rerunning continues there.
+pub fn run_plan(
+    plan: &Plan,
+    out: &Path,
+    exe: &Path,
+    algos: &BTreeSet<String>,
+    mut observe: impl FnMut(usize, usize, &Step, Option<&StepOutcome>),
+) -> Result<Vec<StepOutcome>> {
+    let n = plan.steps.len();
+    let mut outcomes = Vec::with_capacity(n);
+    for (k, step) in plan.steps.iter().enumerate() {
+        observe(k, n, step, None);
+        let outcome = run_step(step, out, exe, algos)?;
+        observe(k, n, step, Some(&outcome));
+        outcomes.push(outcome);
+    }
+    Ok(outcomes)
+}
+
+fn run_step(step: &Step, out: &Path, exe: &Path, algos: &BTreeSet<String>) -> Result<StepOutcome> {
+    let span = tracing::info_span!("step", step = %step.id, task = %step.task);
+    let _g = span.enter();
+    let dir = step.dir(out);
+    let planned = step.signature();
+    if let Some(done) = read_done(step, out)? {
+        if done.command != planned {
+            return Err(ExperimentError::PlanMismatch {
+                step: step.id.clone(),
+                dir,
+                found: done.command,
+                planned,
+            });
+        }
+        tracing::info!("done before; skipped");
+        return Ok(StepOutcome::Skipped);
+    }
+    if let Some(a) = step.algo {
+        if !algos.contains(a) {
+            tracing::warn!(
+                algo = a,
+                "preco train --algo {a} is not available in this build; skipped"
+            );
+            return Ok(StepOutcome::Unavailable(a));
+        }
+    }
+    let started = Instant::now();
+    let resumed = matches!(step.kind, StepKind::Train | StepKind::Finetune)
+        && dir.join(CHECKPOINT_FILE).exists();
+    let ran = match step.kind {
+        StepKind::Random => {
+            std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+            let r = random_baseline(&step.task, step.seed, step.episodes)?;
+            let text = serde_json::to_vec_pretty(&r).map_err(|e| ExperimentError::Format {
+                path: dir.join(EVAL_FILE),
+                message: e.to_string(),
+            })?;
+            write_file(&dir.join(EVAL_FILE), &text)?;
+            tracing::info!(mean_return = r.mean_return, "random baseline");
+            planned.clone()
+        }
+        _ => {
+            if !resumed && dir.exists() {
+                // A run that stopped before its first checkpoint starts over.
+                std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
+            }
+            std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+            let args = Step::render(
+                if resumed {
+                    &step.resume_args
+                } else {
+                    &step.args
+                },
+                out,
+            );
+            run_child(step, exe, &args, &dir)?;
+            format!("preco {}", args.join(" "))
+        }
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    let marker = DoneMarker {
+        step: step.id.clone(),
+        command: planned,
+        ran,
+        resumed,
+        wall_seconds: seconds,
+    };
+    let text = serde_json::to_vec_pretty(&marker).map_err(|e| ExperimentError::Format {
+        path: dir.join(DONE_FILE),
+        message: e.to_string(),
+    })?;
+    write_file(&dir.join(DONE_FILE), &text)?;
+    tracing::info!(seconds, resumed, "step done");
+    Ok(StepOutcome::Ran { resumed, seconds })
+}
+
+fn run_child(step: &Step, exe: &Path, args: &[String], dir: &Path) -> Result<()> {
+    let log_path = dir.join(STEP_LOG);
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(io("open", &log_path))?;
+    let err_log = log.try_clone().map_err(io("open", &log_path))?;
+    tracing::info!(command = %format!("preco {}", args.join(" ")), "running");
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stderr(err_log);
+    if step.kind == StepKind::ZeroShot {
+        let output = cmd
+            .stdout(Stdio::piped())
+            .output()
+            .map_err(io("run", exe))?;
+        check_status(step, output.status, &log_path)?;
+        let eval = dir.join(crate::exec::EVAL_FILE);
+        serde_json::from_slice::<serde_json::Value>(&output.stdout).map_err(|e| {
+            ExperimentError::Format {
+                path: eval.clone(),
+                message: format!("preco eval --json printed no JSON: {e}"),
+            }
+        })?;
+        write_file(&eval, &output.stdout)?;
+    } else {
+        let status = cmd.stdout(log).status().map_err(io("run", exe))?;
+        check_status(step, status, &log_path)?;
+    }
+    Ok(())
+}
+
+fn check_status(step: &Step, status: std::process::ExitStatus, log: &Path) -> Result<()> {
+    if status.success() {
+        return Ok(());
+    }
+    Err(ExperimentError::StepFailed {
+        step: step.id.clone(),
+        status: status.to_string(),
+        log: log.to_path_buf(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_algo_values_are_read_from_the_help_text_of_the_algo_option_only() {
+        let help = "Options:\n      --tasks <TASKS>\n          tasks [default: ga]\n      --algo <ALGO>\n          Which co-design algorithm\n\n          Possible values:\n          - preco:     PreCo\n          - preco-sep: PreCo-Sep\n          - meco:      MeCo (Reptile)\n\n          [default: preco]\n\n      --preset <PRESET>\n          cuco\n";
+        let a = parse_algos(help);
+        assert!(a.contains("meco") && a.contains("preco-sep") && a.contains("preco"));
+        assert!(!a.contains("ga") && !a.contains("cuco"), "{a:?}");
+        let short =
+            "  --algo <ALGO>  [default: preco] [possible values: preco, ga]\n  --out <OUT>\n";
+        assert!(parse_algos(short).contains("ga"));
+        assert!(parse_algos("  --tasks <T>  meco\n").is_empty());
+    }
+}
