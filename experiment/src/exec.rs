@@ -239,6 +239,99 @@ fn check_status(step: &Step, status: std::process::ExitStatus, log: &Path) -> Re
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::budget::Budget;
+    use crate::plan::{Method, PlanOptions, Table};
+
+    fn scratch_plan() -> Plan {
+        Plan::new(PlanOptions {
+            tables: vec![Table::One],
+            budget: Budget::Tiny.spec(),
+            seeds: vec![1],
+            methods: vec![Method::Scratch, Method::Ga],
+            extended: false,
+            targets: Some(vec!["Hurdler-v0".into()]),
+        })
+    }
+
+    #[test]
+    fn a_failing_step_stops_the_plan_naming_the_step_and_its_log() {
+        let out = std::env::temp_dir().join(format!("preco-exp-fail-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let plan = scratch_plan();
+        let mut seen = Vec::new();
+        let e = run_plan(
+            &plan,
+            &out,
+            Path::new("/bin/false"),
+            &BTreeSet::new(),
+            |k, _, s, o| seen.push((k, s.id.clone(), o.cloned())),
+        )
+        .unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.contains("step seed1/scratch/Hurdler-v0 failed") && text.contains("step.log"),
+            "{text}"
+        );
+        assert!(!out
+            .join("seed1/scratch/Hurdler-v0")
+            .join(DONE_FILE)
+            .exists());
+        // The GA step after it never started.
+        assert_eq!(seen.len(), 1);
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn a_step_done_by_another_command_line_is_refused_and_a_missing_algo_is_skipped() {
+        let out = std::env::temp_dir().join(format!("preco-exp-mismatch-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let plan = scratch_plan();
+        let marker = DoneMarker {
+            step: plan.steps[0].id.clone(),
+            command: "preco train --iterations 999".into(),
+            ran: String::new(),
+            resumed: false,
+            wall_seconds: 1.0,
+        };
+        write_file(
+            &plan.steps[0].dir(&out).join(DONE_FILE),
+            &serde_json::to_vec(&marker).unwrap(),
+        )
+        .unwrap();
+        let e = run_plan(
+            &plan,
+            &out,
+            Path::new("/bin/false"),
+            &BTreeSet::new(),
+            |_, _, _, _| {},
+        )
+        .unwrap_err();
+        assert!(matches!(e, ExperimentError::PlanMismatch { .. }), "{e}");
+        assert!(e.to_string().contains("--iterations 999"), "{e}");
+        // Done as planned: skipped; GA without `--algo ga`: not available.
+        let marker = DoneMarker {
+            command: plan.steps[0].signature(),
+            ..marker
+        };
+        write_file(
+            &plan.steps[0].dir(&out).join(DONE_FILE),
+            &serde_json::to_vec(&marker).unwrap(),
+        )
+        .unwrap();
+        let o = run_plan(
+            &plan,
+            &out,
+            Path::new("/bin/false"),
+            &BTreeSet::new(),
+            |_, _, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(
+            o,
+            vec![StepOutcome::Skipped, StepOutcome::Unavailable("ga")]
+        );
+        std::fs::remove_dir_all(&out).unwrap();
+    }
 
     #[test]
     fn the_algo_values_are_read_from_the_help_text_of_the_algo_option_only() {

@@ -10,6 +10,7 @@ mod bench_cluster;
 mod bench_train;
 mod client_cmd;
 mod env_cmd;
+mod experiment_cmd;
 mod node_cmd;
 mod serve;
 mod sim_cmd;
@@ -43,6 +44,9 @@ enum Command {
     Finetune(Box<train_cmd::FinetuneArgs>),
     /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
     Eval(train_cmd::EvalArgs),
+    /// A table of the PreCo paper: all its runs at a budget and seeds,
+    /// resumable, and results.md/results.csv with plots.
+    Experiment(Box<experiment_cmd::ExperimentArgs>),
     /// The coordinator: job API, actor and learner registry, scheduling.
     Coordinator(node_cmd::CoordinatorArgs),
     /// A learner: runs a job's PPO, fed by actors.
@@ -111,6 +115,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Train(a) => train_cmd::train(*a),
         Command::Finetune(a) => train_cmd::finetune(*a),
         Command::Eval(a) => train_cmd::eval(a),
+        Command::Experiment(a) => experiment_cmd::experiment(*a),
         Command::Coordinator(a) => node_cmd::coordinator(a),
         Command::Learner(a) => node_cmd::learner(a),
         Command::Actor(a) => node_cmd::actor(a),
