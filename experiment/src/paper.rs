@@ -107,8 +107,11 @@ pub const TABLE1: [(&str, [(f64, f64); 6]); 5] = [
     ),
 ];
 
+/// A reported value: (mean, std).
+pub type Reported = (f64, f64);
+
 /// Table 3: (task, PreCo-Scratch, PreCo-Sep-Scratch).
-pub const TABLE3: [(&str, (f64, f64), (f64, f64)); 10] = [
+pub const TABLE3: [(&str, Reported, Reported); 10] = [
     ("Walker-v0", (10.47, 0.01), (10.46, 0.01)),
     ("Climber-v0", (2.23, 0.87), (0.43, 0.02)),
     ("Hurdler-v0", (2.76, 1.39), (2.07, 1.33)),

@@ -58,7 +58,7 @@ pub fn random_baseline(task: &str, seed: u64, episodes: usize) -> Result<RandomB
     for ep in 0..episodes {
         let mut rng = preco_streams::stream(seed, ep, RANDOM_BASELINE_STREAM | index);
         let body = sample_robot(h, w, &UNIFORM, || rng.gen::<f64>());
-        let mut env = CodesignEnv::new(id, config.clone());
+        let mut env = CodesignEnv::new(id, config);
         env.reset();
         let codes: Vec<f64> = body
             .to_codes()
