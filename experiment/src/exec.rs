@@ -19,6 +19,10 @@ pub const STEP_LOG: &str = "step.log";
 pub const EVAL_FILE: &str = "eval.json";
 /// The checkpoint a train or finetune step resumes from.
 pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// What an interrupted run leaves to resume from: PreCo's and MeCo's
+/// checkpoint, CuCo's curriculum (D30; its stages checkpoint in
+/// subdirectories), the GA's checkpoint (D29).
+pub const RESUMABLE_FILES: [&str; 3] = [CHECKPOINT_FILE, "cuco.json", "ga_checkpoint.json"];
 
 /// What `done.json` holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -62,11 +66,13 @@ pub fn available_algos(exe: &Path) -> Result<BTreeSet<String>> {
     Ok(parse_algos(&String::from_utf8_lossy(&out.stdout)))
 }
 
-/// The `--algo` values named in a `--help` text: the words of the `--algo`
-/// option's description, up to the next option.
+/// The `--algo` values a `--help` text lists: in the `--algo` option's
+/// section (up to the next option), clap's long form (`- meco: …` lines)
+/// or its short form (`[possible values: preco, meco]`).
 pub fn parse_algos(help: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
     let Some(start) = help.find("--algo") else {
-        return BTreeSet::new();
+        return out;
     };
     let rest = &help[start + "--algo".len()..];
     let end = ["\n  -", "\n      --"]
@@ -74,11 +80,24 @@ pub fn parse_algos(help: &str) -> BTreeSet<String> {
         .filter_map(|p| rest.find(p))
         .min()
         .unwrap_or(rest.len());
-    rest[..end]
-        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
-        .filter(|w| !w.is_empty())
-        .map(str::to_string)
-        .collect()
+    let section = &rest[..end];
+    for line in section.lines() {
+        if let Some(item) = line.trim_start().strip_prefix("- ") {
+            if let Some((name, _)) = item.split_once(':') {
+                out.insert(name.trim().to_string());
+            }
+        }
+    }
+    if let Some(i) = section.find("[possible values: ") {
+        let list = &section[i + "[possible values: ".len()..];
+        let list = &list[..list.find(']').unwrap_or(list.len())];
+        out.extend(
+            list.split(',')
+                .map(|v| v.trim().to_string())
+                .filter(|v| !v.is_empty()),
+        );
+    }
+    out
 }
 
 /// Reads a step's `done.json`, if any.
@@ -145,7 +164,7 @@ fn run_step(step: &Step, out: &Path, exe: &Path, algos: &BTreeSet<String>) -> Re
     }
     let started = Instant::now();
     let resumed = matches!(step.kind, StepKind::Train | StepKind::Finetune)
-        && dir.join(CHECKPOINT_FILE).exists();
+        && RESUMABLE_FILES.iter().any(|f| dir.join(f).exists());
     let ran = match step.kind {
         StepKind::Random => {
             std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;

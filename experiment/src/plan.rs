@@ -137,6 +137,25 @@ impl Method {
     }
 }
 
+/// MeCo's inner PPO iterations per task and outer step (the paper's 20).
+pub const MECO_INNER_ITERATIONS: usize = 20;
+/// Environment steps of one GA PPO update (4 environments × 128 steps).
+pub const GA_STEPS_PER_UPDATE: usize = 512;
+/// GA population (the PreCo paper's).
+pub const GA_POPULATION: usize = 12;
+/// GA PPO updates per robot at most (the GA's default, 100).
+pub const GA_MAX_UPDATES: usize = 100;
+
+/// The GA's (population, robots, updates per robot) for `env_steps`
+/// environment steps: at least two populations' worth of robots, each
+/// with at most 100 updates.
+pub fn ga_budget(env_steps: usize) -> (usize, usize, usize) {
+    let total = (env_steps / GA_STEPS_PER_UPDATE).max(1);
+    let updates = (total / (2 * GA_POPULATION)).clamp(1, GA_MAX_UPDATES);
+    let robots = (total / updates).max(2);
+    (GA_POPULATION.min(robots), robots, updates)
+}
+
 /// What a step runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StepKind {
@@ -176,8 +195,11 @@ pub struct Step {
     pub task: String,
     /// Tasks it trains on.
     pub tasks: Vec<String>,
-    /// Iterations (0 for evaluations).
+    /// Iterations in the method's own count (MeCo: outer steps, GA:
+    /// robots; 0 for evaluations).
     pub iterations: usize,
+    /// Environment steps it trains for (0 for evaluations).
+    pub env_steps: usize,
     /// Where it is reported: (table, column), e.g. (One, "PreCo-FT").
     pub columns: Vec<(Table, String)>,
     /// `preco train --algo` value it needs.
@@ -337,9 +359,6 @@ impl Plan {
                     continue;
                 }
                 let mut extra = Vec::new();
-                if let Some(a) = m.algo() {
-                    extra.extend(lit(["--algo", a]));
-                }
                 if m == Method::PrecoSep {
                     extra.extend(lit(["--variant", "separate"]));
                 }
@@ -380,6 +399,7 @@ impl Plan {
                             task: t.clone(),
                             tasks: vec![t.clone()],
                             iterations: 0,
+                            env_steps: 0,
                             columns: vec![(Table::ZeroShot, column.into())],
                             algo: None,
                             resume_args: args.clone(),
@@ -397,6 +417,7 @@ impl Plan {
                         task: t.clone(),
                         tasks: vec![t.clone()],
                         iterations: 0,
+                        env_steps: 0,
                         columns: vec![(Table::ZeroShot, "Random".into())],
                         algo: None,
                         args: vec![],
@@ -443,9 +464,9 @@ impl Plan {
                             "ga",
                             &t,
                             &t,
-                            b.finetune_iterations,
+                            b.scratch_long_iterations.unwrap_or(b.finetune_iterations),
                             Some("ga"),
-                            lit(["--algo", "ga"]),
+                            vec![],
                             cols,
                         );
                     }
@@ -501,8 +522,19 @@ impl Plan {
         self.steps.push(step);
     }
 
-    fn budget_args(&self, seed: u64, iterations: usize, network: bool) -> Vec<Arg> {
+    fn budget_args(
+        &self,
+        seed: u64,
+        iterations: usize,
+        network: bool,
+        every_iteration: bool,
+    ) -> Vec<Arg> {
         let b = &self.options.budget;
+        let (eval, ckpt) = if every_iteration {
+            (1, 1)
+        } else {
+            (b.eval_interval, b.checkpoint_interval)
+        };
         let mut a = lit(["--preset", b.preset]);
         if network {
             a.extend(lit([
@@ -522,9 +554,9 @@ impl Plan {
             "--iterations".into(),
             iterations.to_string(),
             "--eval-interval".into(),
-            b.eval_interval.to_string(),
+            eval.to_string(),
             "--checkpoint-interval".into(),
-            b.checkpoint_interval.to_string(),
+            ckpt.to_string(),
             "--seed".into(),
             seed.to_string(),
             "--quiet".into(),
@@ -532,6 +564,9 @@ impl Plan {
         a
     }
 
+    /// A `preco train` step; `iterations` is the budget in PreCo
+    /// iterations, which the baselines translate into their own counters
+    /// at equal environment steps (decisions D32).
     #[allow(clippy::too_many_arguments)]
     fn push_train(
         &mut self,
@@ -544,23 +579,74 @@ impl Plan {
         extra: Vec<Arg>,
         columns: Vec<(Table, String)>,
     ) {
+        let b = self.options.budget.clone();
         let id = format!("seed{seed}/{method}/{task}");
+        let n_tasks = tasks.split(',').count();
+        let out = [Arg::Lit("--out".into()), Arg::Out(PathBuf::from(&id))];
         let mut args = lit(["train"]);
         let mut resume_args = lit(["train"]);
         if let Some(a) = algo {
+            args.extend(lit(["--algo", a]));
             resume_args.extend(lit(["--algo", a]));
         }
         args.extend(extra);
         args.extend(lit(["--tasks", tasks]));
-        args.extend(self.budget_args(seed, iterations, true));
-        args.extend([Arg::Lit("--out".into()), Arg::Out(PathBuf::from(&id))]);
-        resume_args.extend([Arg::Lit("--out".into()), Arg::Out(PathBuf::from(&id))]);
-        resume_args.extend(lit([
-            "--resume".to_string(),
-            "--iterations".into(),
-            iterations.to_string(),
-            "--quiet".into(),
-        ]));
+        resume_args.extend(out.clone());
+        let (counted, env_steps) = match algo {
+            // MeCo (D31): --iterations counts outer steps of I inner
+            // iterations on each of the K tasks; as many outer steps as
+            // give PreCo's environment steps (I·K·T per outer step).
+            Some("meco") => {
+                let inner = iterations.clamp(1, MECO_INNER_ITERATIONS);
+                let outer = iterations.div_ceil(inner);
+                args.extend(lit(["--inner-iterations".to_string(), inner.to_string()]));
+                args.extend(self.budget_args(seed, outer, true, true));
+                resume_args.extend(lit([
+                    "--resume".to_string(),
+                    "--iterations".into(),
+                    outer.to_string(),
+                    "--quiet".into(),
+                ]));
+                (outer, outer * inner * b.steps_per_task * n_tasks)
+            }
+            // CuCo (D30): --iterations split over its stages; its own
+            // controller (1 layer, d 64) unless the budget's is smaller;
+            // a resumed CuCo run takes no --iterations.
+            Some("cuco") => {
+                args.extend(self.budget_args(seed, iterations, b.d_model < 64, false));
+                resume_args.extend(lit(["--resume", "--quiet"]));
+                (iterations, b.env_steps(iterations, n_tasks))
+            }
+            // GA (D29): robots of U PPO updates of 512 steps each; as many
+            // robots as give the same environment steps.
+            Some("ga") => {
+                let (population, robots, updates) = ga_budget(b.env_steps(iterations, 1));
+                args.extend(lit([
+                    "--population".to_string(),
+                    population.to_string(),
+                    "--max-evaluations".into(),
+                    robots.to_string(),
+                    "--inner-iterations".into(),
+                    updates.to_string(),
+                    "--seed".into(),
+                    seed.to_string(),
+                    "--quiet".into(),
+                ]));
+                resume_args.extend(lit(["--resume", "--quiet"]));
+                (robots, robots * updates * GA_STEPS_PER_UPDATE)
+            }
+            _ => {
+                args.extend(self.budget_args(seed, iterations, true, false));
+                resume_args.extend(lit([
+                    "--resume".to_string(),
+                    "--iterations".into(),
+                    iterations.to_string(),
+                    "--quiet".into(),
+                ]));
+                (iterations, b.env_steps(iterations, n_tasks))
+            }
+        };
+        args.extend(out);
         self.push(Step {
             id,
             kind: StepKind::Train,
@@ -568,7 +654,8 @@ impl Plan {
             method: method.into(),
             task: task.into(),
             tasks: tasks.split(',').map(String::from).collect(),
-            iterations,
+            iterations: counted,
+            env_steps,
             columns,
             algo,
             args,
@@ -597,7 +684,7 @@ impl Plan {
             a
         };
         let mut args = head(false);
-        args.extend(self.budget_args(seed, iterations, false));
+        args.extend(self.budget_args(seed, iterations, false, false));
         let resume_args = head(true);
         self.push(Step {
             id,
@@ -607,6 +694,7 @@ impl Plan {
             task: task.into(),
             tasks: vec![task.into()],
             iterations,
+            env_steps: self.options.budget.env_steps(iterations, 1),
             columns: vec![(Table::One, m.table1_column().into())],
             algo: m.algo(),
             args,
@@ -703,6 +791,34 @@ mod tests {
             .starts_with("train --variant separate --tasks Walker-v0,"));
         let meco = &p.steps[2];
         assert_eq!(meco.algo, Some("meco"));
+        // MeCo at PreCo's environment steps: 8 outer steps of 20 inner
+        // iterations on each of the 4 tasks (≥ 150 iterations' steps).
+        assert_eq!(
+            Step::render(&meco.args, out).join(" "),
+            "train --algo meco --tasks Walker-v0,PlatformJumper-v0,UpStepper-v0,ObstacleTraverser-v0 --inner-iterations 20 --preset small --layers 1 --d-model 64 --d-ff 128 --steps-per-task 2048 --envs-per-task 8 --iterations 8 --eval-interval 1 --checkpoint-interval 1 --seed 1 --quiet --out runs/x/seed1/meco/pretrain"
+        );
+        assert_eq!((meco.iterations, meco.env_steps), (8, 8 * 20 * 2048 * 4));
+        let cuco = &p.steps[3];
+        assert_eq!(
+            Step::render(&cuco.args, out).join(" "),
+            "train --algo cuco --tasks Walker-v0,PlatformJumper-v0,UpStepper-v0,ObstacleTraverser-v0 --preset small --steps-per-task 2048 --envs-per-task 8 --iterations 150 --eval-interval 10 --checkpoint-interval 10 --seed 1 --quiet --out runs/x/seed1/cuco/pretrain"
+        );
+        assert_eq!(
+            Step::render(&cuco.resume_args, out).join(" "),
+            "train --algo cuco --out runs/x/seed1/cuco/pretrain --resume --quiet"
+        );
+        // GA at Scratch's environment steps: 60 × 2048 = 240 updates of 512,
+        // 24 robots of 10 updates.
+        let ga = p
+            .steps
+            .iter()
+            .find(|s| s.id == "seed1/ga/Hurdler-v0")
+            .unwrap();
+        assert_eq!(
+            Step::render(&ga.args, out).join(" "),
+            "train --algo ga --tasks Hurdler-v0 --population 12 --max-evaluations 24 --inner-iterations 10 --seed 1 --quiet --out runs/x/seed1/ga/Hurdler-v0"
+        );
+        assert_eq!(ga.env_steps, 60 * 2048);
         assert!(Step::render(&meco.resume_args, out)
             .join(" ")
             .starts_with("train --algo meco --out"));

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 /// Stream ids of the random baseline: this bit plus the task's index in
 /// [`TaskId::ALL`]; the episode number is the stream's iteration.
-pub const RANDOM_BASELINE_STREAM: u64 = 3 << 32;
+pub const RANDOM_BASELINE_STREAM: u64 = 5 << 32;
 
 /// Uniform weights over the five buildable materials.
 const UNIFORM: [f64; 5] = [1.0; 5];
