@@ -712,15 +712,29 @@ impl Plan {
                 _ => format!("preco {}", Step::render(&step.args, out).join(" ")),
             };
             let budget = match step.kind {
-                StepKind::Train | StepKind::Finetune => format!(
-                    "{} it × {} steps × {} task(s) = {} env steps",
-                    step.iterations,
-                    self.options.budget.steps_per_task,
-                    step.tasks.len(),
-                    self.options
-                        .budget
-                        .env_steps(step.iterations, step.tasks.len())
-                ),
+                StepKind::Train | StepKind::Finetune => match (step.kind, step.algo) {
+                    (StepKind::Train, Some("meco")) => format!(
+                        "{} outer steps of {} inner iterations × {} steps on each of {} tasks = {} env steps",
+                        step.iterations,
+                        step.env_steps / (step.iterations * self.options.budget.steps_per_task * step.tasks.len()).max(1),
+                        self.options.budget.steps_per_task,
+                        step.tasks.len(),
+                        step.env_steps
+                    ),
+                    (StepKind::Train, Some("ga")) => format!(
+                        "{} robots of {} updates × {GA_STEPS_PER_UPDATE} steps = {} env steps",
+                        step.iterations,
+                        step.env_steps / (step.iterations * GA_STEPS_PER_UPDATE).max(1),
+                        step.env_steps
+                    ),
+                    _ => format!(
+                        "{} it × {} steps × {} task(s) = {} env steps",
+                        step.iterations,
+                        self.options.budget.steps_per_task,
+                        step.tasks.len(),
+                        step.env_steps
+                    ),
+                },
                 StepKind::ZeroShot => "1 deterministic episode".into(),
                 StepKind::Random => format!("{} episodes", step.episodes),
             };
@@ -819,6 +833,9 @@ mod tests {
             "train --algo ga --tasks Hurdler-v0 --population 12 --max-evaluations 24 --inner-iterations 10 --seed 1 --quiet --out runs/x/seed1/ga/Hurdler-v0"
         );
         assert_eq!(ga.env_steps, 60 * 2048);
+        let text = p.describe(out);
+        assert!(text.contains("seed1/ga/Hurdler-v0  (24 robots of 10 updates × 512 steps = 122880 env steps; needs preco train --algo ga)"), "{text}");
+        assert!(text.contains("seed1/meco/pretrain  (8 outer steps of 20 inner iterations × 2048 steps on each of 4 tasks = 1310720 env steps; needs preco train --algo meco)"), "{text}");
         assert!(Step::render(&meco.resume_args, out)
             .join(" ")
             .starts_with("train --algo meco --out"));

@@ -528,10 +528,13 @@ pub fn write_results(plan: &Plan, out: &Path, algos: &BTreeSet<String>) -> Resul
                 b.network(), b.random_episodes
             ),
             Table::One => {
+                let ga_steps = b.env_steps(b.scratch_long_iterations.unwrap_or(b.finetune_iterations), 1);
+                let (pop, robots, updates) = crate::plan::ga_budget(ga_steps);
                 let mut s = format!(
-                    "Budget: FT columns: {pre_budget}, then {} fine-tune iterations × {} steps = {} environment steps per target; PreCo-Scratch and GA: {} iterations × {} steps = {} environment steps per target (equal environment steps); network {}; seeds {seeds}. The paper: pre-training not stated, FT 300 iterations, Scratch and GA 2000 iterations of 5120 steps.",
+                    "Budget: FT columns: {pre_budget} (MeCo: as many environment steps in outer steps of 20 inner iterations per task; CuCo: the same iterations over its 3×3 and 5×5 stages), then {} fine-tune iterations × {} steps = {} environment steps per target; PreCo-Scratch: {} iterations × {} steps = {} environment steps per target (equal environment steps); GA: {robots} robots (population {pop}) of {updates} PPO updates × 512 steps = {} environment steps per target; network {}; seeds {seeds}. The paper: pre-training not stated, FT 300 iterations, Scratch and GA 2000 iterations of 5120 steps.",
                     b.finetune_iterations, b.steps_per_task, b.env_steps(b.finetune_iterations, 1),
-                    b.finetune_iterations, b.steps_per_task, b.env_steps(b.finetune_iterations, 1), b.network()
+                    b.finetune_iterations, b.steps_per_task, b.env_steps(b.finetune_iterations, 1),
+                    robots * updates * 512, b.network()
                 );
                 if let Some(n) = b.scratch_long_iterations {
                     let _ = write!(s, " PreCo-Scratch ({n} it): the paper's longer from-scratch run, {n} iterations × {} steps = {} environment steps.", b.steps_per_task, b.env_steps(n, 1));
