@@ -903,3 +903,134 @@ fn finetune_continues_a_pretrained_run_on_a_new_task_resumes_and_refuses_bad_inp
     assert!(stderr(&o).contains("NoSuchTask-v9"), "{}", stderr(&o));
     assert!(!bad.join("checkpoint.safetensors").exists());
 }
+
+#[test]
+fn train_algo_meco_runs_resumes_as_meco_and_its_checkpoint_evaluates() {
+    let tmp = TempDir::new("meco");
+    let out = tmp.0.join("run");
+    let out_s = out.to_str().unwrap();
+    // MeCo settings without --algo meco are refused, by name.
+    let mut args = vec!["train", "--out", out_s, "--inner-iterations", "2"];
+    args.extend(SMALL_RUN);
+    let o = preco(&args);
+    assert_code(&o, 2, "--inner-iterations without --algo meco");
+    assert!(stderr(&o).contains("--algo meco"), "{}", stderr(&o));
+    args.extend(["--algo", "meco", "--meta-lr", "0.5"]);
+    assert_code(&preco(&args), 0, "a MeCo run");
+    let metrics = out.join("metrics.csv");
+    assert_eq!(csv_column(&metrics, "iteration"), ["0"]);
+    assert_eq!(csv_column(&metrics, "timesteps"), ["128"]);
+    assert_eq!(csv_column(&metrics, "policy_iterations"), ["2"]);
+    assert!(csv_column(&metrics, "eval_score")[0].parse::<f64>().is_ok());
+    assert!(out.join("best_design.json").exists() && out.join("policy.safetensors").exists());
+    // --resume continues it as MeCo without --algo, keeping its settings.
+    let o = preco([
+        "train",
+        "--out",
+        out_s,
+        "--resume",
+        "--meta-lr",
+        "0.1",
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "resume changing the meta-lr");
+    assert!(stderr(&o).contains("--meta-lr"), "{}", stderr(&o));
+    let o = preco([
+        "train",
+        "--out",
+        out_s,
+        "--resume",
+        "--iterations",
+        "2",
+        "--quiet",
+    ]);
+    assert_code(&o, 0, "resume a MeCo run");
+    assert!(stdout(&o).contains("MeCo"), "{}", stdout(&o));
+    assert_eq!(csv_column(&metrics, "policy_iterations"), ["2", "4"]);
+    // The checkpoint is a trained policy for `preco eval`.
+    let ckpt = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval of a MeCo checkpoint");
+    let v: Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(v["iteration"], 2);
+    assert_eq!(v["results"][0]["statistics"], "own");
+}
+
+#[test]
+fn train_algo_cuco_runs_its_curriculum_resumes_and_evaluates() {
+    let tmp = TempDir::new("cuco");
+    let out = tmp.path("run");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["train"];
+        args.extend(SMALL_RUN);
+        args.extend(["--algo", "cuco", "--out", out.to_str().unwrap()]);
+        args.extend(extra);
+        preco(args)
+    };
+    // One stage too many, and a CuCo flag without CuCo: errors naming them.
+    let o = run(&["--stage-iterations", "1,2,3"]);
+    assert_code(&o, 2, "three stage lengths");
+    assert!(
+        stderr(&o).contains("stage_iterations has 3 values"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco(["train", "--stage-iterations", "1", "--out", "unused"]);
+    assert_code(&o, 2, "--stage-iterations without cuco");
+    assert!(stderr(&o).contains("--algo cuco"), "{}", stderr(&o));
+    let o = run(&["--stage-iterations", "1"]);
+    assert_code(&o, 0, "cuco run");
+    for f in [
+        "cuco.json",
+        "stage-3x3/checkpoint.safetensors",
+        "stage-5x5/checkpoint.safetensors",
+        "checkpoint.safetensors",
+        "policy.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let m = out.join("metrics.csv");
+    assert_eq!(csv_column(&m, "iteration"), ["0", "1"]);
+    assert_eq!(csv_column(&m, "stage"), ["0", "1"]);
+    assert_eq!(csv_column(&m, "timesteps"), ["64", "128"]);
+    let best = read_json(&out.join("best_design.json"));
+    assert_eq!(best["width"], 5, "{best}");
+    // A finished run resumes to nothing more; its plan cannot change.
+    let o = preco([
+        "train",
+        "--resume",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "resume of a finished cuco run");
+    let o = preco([
+        "train",
+        "--resume",
+        "--iterations",
+        "9",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "resume with new iterations");
+    // The final checkpoint evaluates: a 5×5 NCA design.
+    let checkpoint = out.join("checkpoint.safetensors");
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval");
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["results"][0]["body"].as_array().unwrap().len(), 5, "{v}");
+}
