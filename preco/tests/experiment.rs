@@ -247,3 +247,53 @@ fn the_dry_run_prints_every_step_with_its_command_line_and_budget() {
     assert!(!e.status.success());
     assert!(String::from_utf8_lossy(&e.stderr).contains("--budget \"huge\""));
 }
+
+#[test]
+fn the_baselines_this_build_has_run_through_the_plan_and_the_others_are_marked_not_available() {
+    let help = preco().args(["train", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&help.stdout).into_owned();
+    let has = |algo: &str| {
+        help.contains(&format!("- {algo}:"))
+            || help.contains(&format!(" {algo},"))
+            || help.contains(&format!(" {algo}]"))
+    };
+    let out = out_dir("baselines");
+    let stdout = run(
+        &[
+            "--table",
+            "1",
+            "--budget",
+            "tiny",
+            "--seeds",
+            "1",
+            "--methods",
+            "meco,cuco,ga",
+            "--targets",
+            "Hurdler-v0",
+        ],
+        &out,
+    );
+    assert!(stdout.contains("results:"), "{stdout}");
+    let md = String::from_utf8(read(&out.join("results.md"))).unwrap();
+    let csv = String::from_utf8(read(&out.join("results.csv"))).unwrap();
+    for (algo, column) in [("meco", "MeCo-FT"), ("cuco", "CuCo-FT"), ("ga", "GA")] {
+        let row = format!("1,{column},Hurdler-v0,mean,");
+        let line = csv
+            .lines()
+            .find(|l| l.starts_with(&row))
+            .unwrap_or_else(|| panic!("{row} missing:\n{csv}"));
+        if has(algo) {
+            assert!(line.ends_with(",ok"), "{line}");
+            assert!(out
+                .join(format!("seed1/{algo}/Hurdler-v0/done.json"))
+                .exists());
+        } else {
+            assert!(line.ends_with(",not available in this build"), "{line}");
+            assert!(
+                md.contains(&format!("**{column}: not available in this build**")),
+                "{md}"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+}
