@@ -498,7 +498,7 @@ fn train_rejects_bad_input_and_resumes_a_run() {
         h > 0.0 && h <= 25.0 * 5f64.ln() + 1e-6,
         "design_entropy {h}"
     );
-    let mut args = vec!["train", "--out", out_c.to_str().unwrap()];
+    let mut args = vec!["train", "--out", out_j.to_str().unwrap()];
     args.extend(small);
     args.extend(["--control-ratio", "sideways"]);
     let o = preco(&args);
@@ -795,10 +795,18 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
 #[test]
 fn finetune_continues_a_pretrained_run_on_a_new_task_resumes_and_refuses_bad_input() {
     let tmp = TempDir::new("finetune");
+    // Pre-training on UpStepper-v0 too gives the network a task vector wide
+    // enough for BridgeWalker-v0's 3 values (Walker-v0 alone has 2).
     let pre = tmp.path("pre");
+    let mut small = SMALL_RUN;
+    small[1] = "Walker-v0,UpStepper-v0";
     let mut args = vec!["train", "--out", pre.to_str().unwrap()];
-    args.extend(SMALL_RUN);
+    args.extend(small);
     assert_code(&preco(&args), 0, "pre-training");
+    let narrow = tmp.path("narrow");
+    let mut args = vec!["train", "--out", narrow.to_str().unwrap()];
+    args.extend(SMALL_RUN);
+    assert_code(&preco(&args), 0, "pre-training on Walker-v0 alone");
     let budget = ["--steps-per-task", "64", "--envs-per-task", "2", "--quiet"];
     let finetune = |out: &Path, extra: &[&str]| {
         let mut args = vec![
@@ -903,6 +911,17 @@ fn finetune_continues_a_pretrained_run_on_a_new_task_resumes_and_refuses_bad_inp
     ]);
     assert_code(&o, 2, "unknown task");
     assert!(stderr(&o).contains("NoSuchTask-v9"), "{}", stderr(&o));
+    let o = preco([
+        "finetune",
+        "--from",
+        narrow.to_str().unwrap(),
+        "--task",
+        "BridgeWalker-v0",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "a task vector wider than the network's");
+    assert!(stderr(&o).contains("3-wide task vector"), "{}", stderr(&o));
     assert!(!bad.join("checkpoint.safetensors").exists());
 }
 
