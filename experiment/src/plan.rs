@@ -148,11 +148,12 @@ pub const GA_MAX_UPDATES: usize = 100;
 
 /// The GA's (population, robots, updates per robot) for `env_steps`
 /// environment steps: at least two populations' worth of robots, each
-/// with at most 100 updates.
+/// with at most 100 updates, and at least 3 robots (the GA's smallest
+/// population that breeds children, D29).
 pub fn ga_budget(env_steps: usize) -> (usize, usize, usize) {
     let total = (env_steps / GA_STEPS_PER_UPDATE).max(1);
     let updates = (total / (2 * GA_POPULATION)).clamp(1, GA_MAX_UPDATES);
-    let robots = (total / updates).max(2);
+    let robots = (total / updates).max(3);
     (GA_POPULATION.min(robots), robots, updates)
 }
 
