@@ -599,30 +599,7 @@ impl MecoTrainer {
     /// first task's deterministic body, its connections, the outer step and
     /// every task's evaluation.
     fn save_best(&self, results: &[EvalResult], iteration: usize) -> Result<(), TrainError> {
-        let Some(first) = results.first() else {
-            return Ok(());
-        };
-        let json = serde_json::json!({
-            "body": first.design.to_codes(),
-            "connections": self.config.fixed_connections,
-            "iteration": iteration,
-            "eval": results.iter().map(|r| serde_json::json!({
-                "task": r.task, "return": r.total_return, "steps": r.steps,
-                "design_success": r.design_success,
-            })).collect::<Vec<_>>(),
-        });
-        let path = self.out_dir.join("best_design.json");
-        let text =
-            serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
-        preco_fsio::write_atomic_creating_dirs(&path, &text)?;
-        if first.design.voxel_count() > 0 {
-            preco_render::write_design_png(
-                &first.design,
-                self.out_dir.join("best_design.png"),
-                32,
-            )?;
-        }
-        Ok(())
+        crate::train::write_best_design(&self.out_dir, results, iteration, &self.config)
     }
 
     /// Writes the run's state at an outer-step boundary atomically, in the

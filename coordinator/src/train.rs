@@ -1080,32 +1080,7 @@ impl Trainer {
     }
 
     fn save_best(&self, results: &[EvalResult], iteration: usize) -> Result<(), TrainError> {
-        let Some(first) = results.first() else {
-            return Ok(());
-        };
-        // A robot file (`preco train --robot` reads it back): a fixed
-        // robot keeps its connections, a designed one is fully connected.
-        let json = serde_json::json!({
-            "body": first.design.to_codes(),
-            "connections": self.config.fixed_connections,
-            "iteration": iteration,
-            "eval": results.iter().map(|r| serde_json::json!({
-                "task": r.task, "return": r.total_return, "steps": r.steps,
-                "design_success": r.design_success,
-            })).collect::<Vec<_>>(),
-        });
-        let path = self.out_dir.join("best_design.json");
-        let text =
-            serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
-        preco_fsio::write_atomic_creating_dirs(&path, &text)?;
-        if first.design.voxel_count() > 0 {
-            preco_render::write_design_png(
-                &first.design,
-                self.out_dir.join("best_design.png"),
-                32,
-            )?;
-        }
-        Ok(())
+        write_best_design(&self.out_dir, results, iteration, &self.config)
     }
 
     /// Writes everything needed to continue exactly (weights, optimiser,
@@ -1137,4 +1112,36 @@ impl Trainer {
         tracing::debug!(path = %path.display(), iteration = self.iteration, "checkpoint written");
         Ok(())
     }
+}
+
+/// Writes `best_design.json` (a robot file, `preco train --robot` reads it
+/// back: a fixed robot keeps its connections, a designed one is fully
+/// connected; with every task's evaluation) and `best_design.png` into
+/// `out_dir`, atomically: the first task's deterministic body at
+/// `iteration`.
+pub(crate) fn write_best_design(
+    out_dir: &Path,
+    results: &[EvalResult],
+    iteration: usize,
+    config: &TrainConfig,
+) -> Result<(), TrainError> {
+    let Some(first) = results.first() else {
+        return Ok(());
+    };
+    let json = serde_json::json!({
+        "body": first.design.to_codes(),
+        "connections": config.fixed_connections,
+        "iteration": iteration,
+        "eval": results.iter().map(|r| serde_json::json!({
+            "task": r.task, "return": r.total_return, "steps": r.steps,
+            "design_success": r.design_success,
+        })).collect::<Vec<_>>(),
+    });
+    let path = out_dir.join("best_design.json");
+    let text = serde_json::to_vec_pretty(&json).map_err(|e| TrainError::Config(e.to_string()))?;
+    preco_fsio::write_atomic_creating_dirs(&path, &text)?;
+    if first.design.voxel_count() > 0 {
+        preco_render::write_design_png(&first.design, out_dir.join("best_design.png"), 32)?;
+    }
+    Ok(())
 }

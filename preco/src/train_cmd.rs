@@ -409,18 +409,7 @@ fn run_with_progress(mut trainer: Trainer, quiet: bool) -> Result<ExitCode> {
         out = %out.display(),
         "training"
     );
-    let bar = if quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::new(c.iterations as u64);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} it  {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        b.set_position(trainer.iteration() as u64);
-        b
-    };
+    let bar = progress_bar(quiet, c.iterations as u64, trainer.iteration() as u64, "it");
     let mut last_eval = f64::NAN;
     trainer.run(|r| {
         if let Some(e) = r.eval_score {
@@ -453,6 +442,23 @@ fn run_with_progress(mut trainer: Trainer, quiet: bool) -> Result<ExitCode> {
         out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// A progress bar of `len` units (`it`, `robots`, ...) at `pos`, hidden
+/// when `quiet`.
+pub(crate) fn progress_bar(quiet: bool, len: u64, pos: u64, unit: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(len);
+    let template = format!("{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {unit}  {{msg}}");
+    b.set_style(
+        ProgressStyle::with_template(&template)
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    b.set_position(pos);
+    b
 }
 
 /// `preco finetune` options: the run flags give the budget (preset,
@@ -621,18 +627,12 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
         out = %a.out.display(),
         "training cuco"
     );
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::new(c.train.iterations as u64);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} it  {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        b.set_position(run.iteration() as u64);
-        b
-    };
+    let bar = progress_bar(
+        a.quiet,
+        c.train.iterations as u64,
+        run.iteration() as u64,
+        "it",
+    );
     let mut last_eval = f64::NAN;
     run.run(|r| {
         if let Some(e) = r.report.eval_score {

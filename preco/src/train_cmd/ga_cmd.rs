@@ -1,9 +1,9 @@
 //! `preco train --algo ga`: Evolution Gym's GA baseline (decisions D29).
 
+use super::progress_bar;
 use super::{split_tasks, PresetArg, TrainArgs, PRETRAIN_TASKS};
 use anyhow::{bail, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use preco_ga::{GaConfig, GaRun, CHECKPOINT_FILE};
 use std::process::ExitCode;
 
@@ -179,18 +179,12 @@ pub fn train(a: &TrainArgs) -> Result<ExitCode> {
         out = %a.out.display(),
         "GA training"
     );
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::new(c.max_evaluations as u64);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} robots  {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        b.set_position(run.state().trained as u64);
-        b
-    };
+    let bar = progress_bar(
+        a.quiet,
+        c.max_evaluations as u64,
+        run.state().trained as u64,
+        "robots",
+    );
     run.run_to_end(|r| {
         bar.set_position(r.robot as u64 + 1);
         bar.set_message(format!(

@@ -1,9 +1,9 @@
 //! `preco train --algo meco`: the MeCo baseline, Reptile over per-task PPO
 //! inner loops (decisions D31).
 
+use super::progress_bar;
 use super::{build_config, fmt_score, refuse_settings_on_resume, train_settings_given, TrainArgs};
 use anyhow::{bail, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::meco::{MecoSettings, MecoTrainer};
 use preco_coordinator::{fmt_lr, CHECKPOINT_FILE};
 use std::process::ExitCode;
@@ -98,18 +98,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         out = %a.out.display(),
         "training"
     );
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        let b = ProgressBar::new(c.iterations as u64);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} outer  {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        b.set_position(t.iteration() as u64);
-        b
-    };
+    let bar = progress_bar(a.quiet, c.iterations as u64, t.iteration() as u64, "outer");
     let mut last_eval = f64::NAN;
     t.run(|r| {
         let it = &r.report;
