@@ -269,12 +269,18 @@ impl TargetCheck {
     }
 }
 
-/// Counts the tasks where `ours`' mean final score is above `theirs`'.
+/// The targets the "≥ 3 of 5" checks count: the paper's 5.
+pub const CHECKED_TARGETS: usize = 5;
+
+/// Counts the tasks where `ours`' mean final score is above `theirs`'. An
+/// experiment restricted to fewer than the paper's 5 targets leaves the
+/// others missing, so its verdict waits (`INCOMPLETE`) rather than fails
+/// unless the tasks run already decide it.
 pub fn compare(ours: &[Vec<f64>], theirs: &[Vec<f64>], needed: usize) -> TargetCheck {
     let mut check = TargetCheck {
         wins: 0,
         compared: 0,
-        planned: ours.len(),
+        planned: ours.len().max(CHECKED_TARGETS),
         needed,
     };
     for (a, b) in ours.iter().zip(theirs) {
@@ -844,6 +850,10 @@ mod tests {
             3,
         );
         assert_eq!((c.wins, c.compared, c.verdict()), (2, 3, "INCOMPLETE"));
+        // Two targets run (`--targets`), both lost: the other three could
+        // still decide it.
+        let c = compare(&[v(0.0), v(0.0)], &[v(1.0), v(1.0)], 3);
+        assert_eq!((c.wins, c.compared, c.verdict()), (0, 2, "INCOMPLETE"));
         // Equal is not a win.
         assert_eq!(compare(&[v(1.0)], &[v(1.0)], 1).wins, 0);
     }
