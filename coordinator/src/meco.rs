@@ -577,22 +577,14 @@ impl MecoTrainer {
     }
 
     fn record(&mut self, r: &MecoReport) -> Result<(), TrainError> {
-        if self.metrics.is_none() {
-            let cols = MecoReport::metric_columns(&self.tasks);
-            let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
-            // A resumed run drops the rows written after its checkpoint.
-            self.metrics = Some(MetricsSink::resume_at(
-                &self.out_dir,
-                &refs,
-                self.resumed_at as i64,
-            )?);
-        }
-        let values = r.metrics();
-        let refs: Vec<(&str, f64)> = values.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-        if let Some(m) = self.metrics.as_mut() {
-            m.record(r.report.iteration as i64, &refs)?;
-        }
-        Ok(())
+        crate::train::record_metrics(
+            &mut self.metrics,
+            &self.out_dir,
+            || MecoReport::metric_columns(&self.tasks),
+            self.resumed_at,
+            r.report.iteration,
+            &r.metrics(),
+        )
     }
 
     /// `best_design.json` (and `.png`) in the schema `Trainer` writes: the

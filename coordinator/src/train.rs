@@ -1061,22 +1061,14 @@ impl Trainer {
     }
 
     fn record(&mut self, r: &IterationReport) -> Result<(), TrainError> {
-        if self.metrics.is_none() {
-            let cols = IterationReport::metric_columns(&self.tasks);
-            let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
-            // A resumed run drops the rows written after its checkpoint.
-            self.metrics = Some(MetricsSink::resume_at(
-                &self.out_dir,
-                &refs,
-                self.resumed_at as i64,
-            )?);
-        }
-        let values = r.metrics();
-        let refs: Vec<(&str, f64)> = values.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-        if let Some(m) = self.metrics.as_mut() {
-            m.record(r.iteration as i64, &refs)?;
-        }
-        Ok(())
+        record_metrics(
+            &mut self.metrics,
+            &self.out_dir,
+            || IterationReport::metric_columns(&self.tasks),
+            self.resumed_at,
+            r.iteration,
+            &r.metrics(),
+        )
     }
 
     fn save_best(&self, results: &[EvalResult], iteration: usize) -> Result<(), TrainError> {
@@ -1142,6 +1134,29 @@ pub(crate) fn write_best_design(
     preco_fsio::write_atomic_creating_dirs(&path, &text)?;
     if first.design.voxel_count() > 0 {
         preco_render::write_design_png(&first.design, out_dir.join("best_design.png"), 32)?;
+    }
+    Ok(())
+}
+
+/// Appends one row to a run's metrics, opening `sink` on first use; the
+/// opening drops the rows a crashed run wrote after its checkpoint at
+/// `resumed_at` (D19).
+pub(crate) fn record_metrics(
+    sink: &mut Option<MetricsSink>,
+    out_dir: &Path,
+    columns: impl FnOnce() -> Vec<String>,
+    resumed_at: usize,
+    iteration: usize,
+    values: &[(String, f64)],
+) -> Result<(), TrainError> {
+    if sink.is_none() {
+        let cols = columns();
+        let refs: Vec<&str> = cols.iter().map(String::as_str).collect();
+        *sink = Some(MetricsSink::resume_at(out_dir, &refs, resumed_at as i64)?);
+    }
+    let refs: Vec<(&str, f64)> = values.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+    if let Some(m) = sink.as_mut() {
+        m.record(iteration as i64, &refs)?;
     }
     Ok(())
 }

@@ -2,6 +2,8 @@
 //! that learns, determinism, and resuming mid-stage and across the stage
 //! boundary to the same bytes.
 
+mod common;
+use common::metrics_without_timings;
 use preco_coordinator::cuco::{hand_over, CucoConfig, CucoRun, CUCO_FILE};
 use preco_coordinator::{TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::{curriculum_canvas, TaskId};
@@ -46,28 +48,6 @@ fn copy_dir(from: &Path, to: &Path) {
             std::fs::copy(e.path(), target).unwrap();
         }
     }
-}
-
-/// A metrics file without its timing columns.
-fn metrics_without_timings(path: &Path) -> Vec<Vec<String>> {
-    let csv = std::fs::read_to_string(path).unwrap();
-    let rows: Vec<Vec<String>> = csv
-        .lines()
-        .map(|l| l.split(',').map(String::from).collect())
-        .collect();
-    let keep: Vec<bool> = rows[0]
-        .iter()
-        .map(|h| !(h.ends_with("seconds") || h.ends_with("per_second")))
-        .collect();
-    rows.iter()
-        .map(|r| {
-            r.iter()
-                .zip(&keep)
-                .filter(|(_, &k)| k)
-                .map(|(v, _)| v.clone())
-                .collect()
-        })
-        .collect()
 }
 
 /// The files two equal runs must agree on, byte for byte.

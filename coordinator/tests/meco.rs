@@ -2,6 +2,8 @@
 //! resumed run equals the uninterrupted one, one task at meta-lr 1 is plain
 //! PPO, and the checkpoint loads as a trained policy.
 
+mod common;
+use common::metrics_without_timings;
 use preco_coordinator::meco::{MecoReport, MecoSettings, MecoTrainer, MECO_META};
 use preco_coordinator::{TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::TaskId;
@@ -42,28 +44,6 @@ fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("preco-meco-{name}-{}", std::process::id()));
     std::fs::remove_dir_all(&d).ok();
     d
-}
-
-/// A metrics file without its timing columns (`*_seconds`, steps/s).
-fn metrics_without_timings(dir: &Path) -> Vec<Vec<String>> {
-    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let rows: Vec<Vec<String>> = csv
-        .lines()
-        .map(|l| l.split(',').map(String::from).collect())
-        .collect();
-    let keep: Vec<bool> = rows[0]
-        .iter()
-        .map(|h| !(h.ends_with("seconds") || h.ends_with("per_second")))
-        .collect();
-    rows.iter()
-        .map(|r| {
-            r.iter()
-                .zip(&keep)
-                .filter(|(_, &k)| k)
-                .map(|(v, _)| v.clone())
-                .collect()
-        })
-        .collect()
 }
 
 /// Asserts that `files` have the same bytes in both run folders, naming the
@@ -121,7 +101,10 @@ fn a_seeded_meco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
         "best_design.json",
     ];
     assert_same_bytes(&a, &b, &files);
-    assert_eq!(metrics_without_timings(&a), metrics_without_timings(&b));
+    assert_eq!(
+        metrics_without_timings(&a.join("metrics.csv")),
+        metrics_without_timings(&b.join("metrics.csv"))
+    );
     // Timesteps count every inner iteration of every task: 2 tasks × 2
     // inner iterations × 96 steps per outer step.
     let steps: Vec<u64> = reports.iter().map(|r| r.report.timesteps).collect();
@@ -144,7 +127,10 @@ fn a_seeded_meco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
     second.run(|_| {}).unwrap();
     assert!(tw.policy().values().unwrap() == second.policy().values().unwrap());
     assert_same_bytes(&w, &h, &files);
-    assert_eq!(metrics_without_timings(&w), metrics_without_timings(&h));
+    assert_eq!(
+        metrics_without_timings(&w.join("metrics.csv")),
+        metrics_without_timings(&h.join("metrics.csv"))
+    );
     // Another seed is another run.
     let mut other = tiny(&TASKS, 1);
     other.seed = 1;

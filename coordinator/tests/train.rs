@@ -1,6 +1,8 @@
 //! Training runs: resuming equals an uninterrupted run, bit for bit; a short
 //! run lowers the loss and writes its outputs; bad configs are rejected.
 
+mod common;
+use common::metrics_without_timings;
 use preco_coordinator::{timing_path, TrainConfig, Trainer, CHECKPOINT_FILE};
 use preco_policy::store::TensorFile;
 use preco_policy::PolicyConfig;
@@ -74,28 +76,6 @@ fn assert_same_bytes(a: &Path, b: &Path, files: &[&str]) {
     }
 }
 
-/// A metrics file without its timing columns (`*_seconds`, steps/s).
-fn metrics_without_timings(dir: &Path) -> Vec<Vec<String>> {
-    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    let rows: Vec<Vec<String>> = csv
-        .lines()
-        .map(|l| l.split(',').map(String::from).collect())
-        .collect();
-    let keep: Vec<bool> = rows[0]
-        .iter()
-        .map(|h| !(h.ends_with("seconds") || h.ends_with("per_second")))
-        .collect();
-    rows.iter()
-        .map(|r| {
-            r.iter()
-                .zip(&keep)
-                .filter(|(_, &k)| k)
-                .map(|(v, _)| v.clone())
-                .collect()
-        })
-        .collect()
-}
-
 #[test]
 fn two_halves_equal_one_whole_run() {
     let tasks = ["Walker-v0", "UpStepper-v0"];
@@ -149,13 +129,13 @@ fn two_halves_equal_one_whole_run() {
         ],
     );
     assert_eq!(
-        metrics_without_timings(&whole_dir),
-        metrics_without_timings(&half_dir)
+        metrics_without_timings(&whole_dir.join("metrics.csv")),
+        metrics_without_timings(&half_dir.join("metrics.csv"))
     );
     let f = TensorFile::load(&whole_dir.join(CHECKPOINT_FILE)).unwrap();
     assert_eq!(f.meta("learner/version", &whole_dir).unwrap(), "4");
     // The wall clock went on from the first half's.
-    let csv = metrics_without_timings(&half_dir);
+    let csv = metrics_without_timings(&half_dir.join("metrics.csv"));
     assert_eq!(csv.len(), 5);
     let wall: Vec<f64> = {
         let text = std::fs::read_to_string(half_dir.join("metrics.csv")).unwrap();
