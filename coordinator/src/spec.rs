@@ -81,6 +81,9 @@ pub struct RunSpec {
     pub design_ratio: Option<ActionRatio>,
     /// PPO ratio of control steps.
     pub control_ratio: Option<ActionRatio>,
+    /// Weight of design rows in the PPO loss (D33).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_weight: Option<f64>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -129,6 +132,7 @@ impl RunSpec {
         set!(c.lr_horizon, self.lr_horizon.map(Some));
         set!(c.ppo.design_ratio, self.design_ratio);
         set!(c.ppo.control_ratio, self.control_ratio);
+        set!(c.ppo.design_weight, self.design_weight);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

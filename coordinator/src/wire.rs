@@ -118,6 +118,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             lr_horizon: opt(s.lr_horizon),
             design_ratio: ratio("spec.design_ratio", &s.design_ratio)?,
             control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
+            design_weight: s.design_weight,
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
             fixed_connections: None,
@@ -157,6 +158,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         lr_horizon: u(spec.lr_horizon),
         design_ratio: ratio_name(spec.design_ratio),
         control_ratio: ratio_name(spec.control_ratio),
+        design_weight: spec.design_weight,
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

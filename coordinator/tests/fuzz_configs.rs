@@ -71,7 +71,10 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
         (
             pick(&["", "small", "paper"]),
             (wild_count(), wild_count(), wild_count(), wild_count()),
-            prop::option::weighted(0.5, wild_f64()),
+            (
+                prop::option::weighted(0.5, wild_f64()),
+                prop::option::weighted(0.3, wild_f64()),
+            ),
             wild_count(),
             pick(&["", "joint", "per-cell"]),
             pick(&["", "joint", "per-cell"]),
@@ -88,8 +91,16 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 from_job,
                 shards,
             ) = a;
-            let (preset, (eval, ckpt, epochs, minibatches), lr, lr_horizon, dr, cr, variant, lag) =
-                b;
+            let (
+                preset,
+                (eval, ckpt, epochs, minibatches),
+                (lr, design_weight),
+                lr_horizon,
+                dr,
+                cr,
+                variant,
+                lag,
+            ) = b;
             v1::JobSpec {
                 kind,
                 tasks,
@@ -111,6 +122,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 lr_horizon,
                 design_ratio: dr,
                 control_ratio: cr,
+                design_weight,
                 variant,
                 max_policy_lag: lag,
             }
@@ -477,7 +489,10 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
         (
             opt(count()),
             opt(count()),
-            prop::option::weighted(0.3, wild_f64()),
+            (
+                prop::option::weighted(0.3, wild_f64()),
+                prop::option::weighted(0.2, wild_f64()),
+            ),
             opt(count()),
             ratio.clone(),
             ratio,
@@ -492,7 +507,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             let (
                 epochs,
                 minibatches,
-                lr,
+                (lr, design_weight),
                 lr_horizon,
                 design_ratio,
                 control_ratio,
@@ -519,6 +534,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 lr_horizon,
                 design_ratio,
                 control_ratio,
+                design_weight,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files
@@ -541,7 +557,7 @@ fn run_specs_resolve_or_refuse() {
         let text = serde_json::to_string(&spec).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let back: RunSpec =
             serde_json::from_str(&text).map_err(|e| TestCaseError::fail(format!("{e}: {text}")))?;
-        if spec.lr.is_none_or(f64::is_finite) {
+        if spec.lr.is_none_or(f64::is_finite) && spec.design_weight.is_none_or(f64::is_finite) {
             prop_assert_eq!(&back, &spec);
         }
         check_resolve(spec.to_config(base.map(|k| bases[k].clone())))
@@ -556,7 +572,7 @@ fn ppo_settings_are_checked() {
     let strategy = (
         (wild_f64(), wild_f64(), wild_f64(), wild_f64()),
         (wild_f64(), wild_f64(), wild_f64(), wild_f64()),
-        (count.clone(), count.clone(), count),
+        (count.clone(), count.clone(), count, wild_f64()),
     );
     SUITE.run("PPO settings", 4000, strategy, |(a, b, c)| {
         let p = PpoConfig {
@@ -571,6 +587,7 @@ fn ppo_settings_are_checked() {
             epochs: c.0,
             minibatches: c.1,
             chunk_rows: c.2,
+            design_weight: c.3,
             ..PpoConfig::default()
         };
         // The rules, in the order they are checked.
@@ -589,6 +606,7 @@ fn ppo_settings_are_checked() {
         let non_negative = [
             ("value_coef", p.value_coef),
             ("entropy_coef", p.entropy_coef),
+            ("design_weight", p.design_weight),
         ];
         let first_bad = counts
             .iter()

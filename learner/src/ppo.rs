@@ -55,6 +55,12 @@ pub struct PpoConfig {
     /// actuators (the reference, default) or one ratio per actuator (D20).
     #[serde(default)]
     pub control_ratio: ActionRatio,
+    /// Weight of a design row's surrogate and entropy terms against a
+    /// control row's (1, the reference: every row counts the same). An
+    /// iteration holds one design row per episode against hundreds of
+    /// control rows, so the body distribution barely moves at 1 (D33).
+    #[serde(default = "default_design_weight")]
+    pub design_weight: f64,
 }
 
 /// The PPO ratio of a step whose action has one component per cell (a
@@ -77,6 +83,10 @@ fn default_chunk_rows() -> usize {
     64
 }
 
+fn default_design_weight() -> f64 {
+    1.0
+}
+
 impl Default for PpoConfig {
     fn default() -> Self {
         PpoConfig {
@@ -93,6 +103,7 @@ impl Default for PpoConfig {
             chunk_rows: default_chunk_rows(),
             design_ratio: ActionRatio::Joint,
             control_ratio: ActionRatio::Joint,
+            design_weight: default_design_weight(),
         }
     }
 }
@@ -135,6 +146,7 @@ impl PpoConfig {
         for (field, v) in [
             ("value_coef", self.value_coef),
             ("entropy_coef", self.entropy_coef),
+            ("design_weight", self.design_weight),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, v.to_string(), "must be a number ≥ 0");
@@ -349,15 +361,39 @@ pub fn ppo_loss(
         (ActionRatio::Joint, ActionRatio::Joint) => surrogate,
         _ => Tensor::cat(&parts, 0)?,
     };
-    let policy_loss = surrogate.mean_all()?.neg()?;
+    // Design rows weighted against control rows (D33); at weight 1 the
+    // reference's plain means, untouched.
+    let row_weights = (cfg.design_weight != 1.0 && nd > 0)
+        .then(|| {
+            let w: Vec<f32> = (0..b)
+                .map(|i| {
+                    if i < nd {
+                        cfg.design_weight as f32
+                    } else {
+                        1.0
+                    }
+                })
+                .collect();
+            Tensor::from_slice(&w, b, dev)
+        })
+        .transpose()?;
+    let weighted_mean = |x: &Tensor| match &row_weights {
+        Some(w) => (x * w)?.mean_all(),
+        None => x.mean_all(),
+    };
+    let policy_loss = weighted_mean(&surrogate)?.neg()?;
     let v = &ev.values;
     let v_clip = (&old_v + (v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
     let l1 = (v - &ret)?.sqr()?;
     let l2 = (v_clip - &ret)?.sqr()?;
     let value_loss = (l1.maximum(&l2)?.mean_all()? * 0.5)?;
     let entropy = ev.entropy.mean_all()?;
+    let entropy_bonus = match &row_weights {
+        Some(_) => weighted_mean(&ev.entropy)?,
+        None => entropy.clone(),
+    };
     let loss =
-        (((&value_loss * cfg.value_coef)? + &policy_loss)? - (&entropy * cfg.entropy_coef)?)?;
+        (((&value_loss * cfg.value_coef)? + &policy_loss)? - (&entropy_bonus * cfg.entropy_coef)?)?;
     let lr: Vec<f32> = log_ratio.to_vec1()?;
     let approx_kl = lr
         .iter()

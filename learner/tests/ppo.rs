@@ -93,6 +93,103 @@ fn ppo_loss_gradients_match_finite_differences() {
         ..PpoConfig::default()
     };
     check_gradients(&policy, &cfg, &input, &per_cell);
+    // Design rows weighted 3× against control rows (D33).
+    let weighted = PpoConfig {
+        design_weight: 3.0,
+        ..cfg
+    };
+    check_gradients(&policy, &weighted, &input, &per_cell);
+}
+
+/// The loss is `control terms + w · design terms`: linear in the design
+/// weight, with the value loss untouched; at weight 1 it is the reference's
+/// plain mean over rows, bit for bit.
+#[test]
+fn the_design_weight_scales_only_the_design_rows_policy_and_entropy_terms() {
+    let c = tiny(10, 4);
+    let policy = Policy::new(c.clone(), 3, &Device::Cpu).unwrap();
+    let mut rng = StdRng::seed_from_u64(7);
+    let mut obs = ObsBatch::new(&c);
+    for i in 0..8 {
+        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        obs.push(ObsRow {
+            design: i < 2,
+            tokens: &tokens,
+            other: &[0.2, -0.1],
+            pad: &[0; 4],
+            act_mask: &[1, 0, 1, 1],
+        })
+        .unwrap();
+    }
+    let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
+    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
+    let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+    let targets = Targets {
+        actions: input
+            .order
+            .iter()
+            .flat_map(|&i| acted.actions[i].clone())
+            .collect(),
+        old_log_probs: pick(&acted.log_probs).iter().map(|x| x + 0.02).collect(),
+        old_values: pick(&acted.values),
+        returns: (0..8).map(|i| i as f32 * 0.2 - 0.5).collect(),
+        advantages: vec![1.5, -0.8, 0.4, -0.3, 1.0, -1.2, 0.6, 0.2],
+        old_design_cell_log_probs: None,
+        old_control_cell_log_probs: None,
+    };
+    let run = |w: f64| {
+        let cfg = PpoConfig {
+            design_weight: w,
+            ..PpoConfig::default()
+        };
+        let (loss, stats) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+        let grads: Vec<f32> = gradients(&loss, policy.vars())
+            .unwrap()
+            .into_iter()
+            .flatten()
+            .collect();
+        (f64::from(loss.to_scalar::<f32>().unwrap()), grads, stats)
+    };
+    let (l0, g0, s0) = run(0.0);
+    let (l1, g1, s1) = run(1.0);
+    let (l4, g4, s4) = run(4.0);
+    let (lr, gr, _) = {
+        let (loss, stats) = ppo_loss(&policy, &PpoConfig::default(), &input, &targets).unwrap();
+        let g: Vec<f32> = gradients(&loss, policy.vars())
+            .unwrap()
+            .into_iter()
+            .flatten()
+            .collect();
+        (f64::from(loss.to_scalar::<f32>().unwrap()), g, stats)
+    };
+    assert_eq!(
+        (l1.to_bits(), &g1),
+        (lr.to_bits(), &gr),
+        "weight 1 is the reference"
+    );
+    // Linear in w: L(4) − L(0) = 4·(L(1) − L(0)), gradients likewise.
+    let design_part = l1 - l0;
+    assert!(
+        design_part.abs() > 1e-3,
+        "design rows carry loss {design_part}"
+    );
+    assert!((l4 - l0 - 4.0 * design_part).abs() < 1e-5, "{l0} {l1} {l4}");
+    let norm = g1.iter().map(|g| g * g).sum::<f32>().sqrt();
+    let off = g0
+        .iter()
+        .zip(&g1)
+        .zip(&g4)
+        .map(|((a, b), c)| (c - a - 4.0 * (b - a)).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    assert!(
+        off <= 1e-5 * norm.max(1.0),
+        "gradients not linear in w: {off}"
+    );
+    // The value loss and the reported (unweighted) entropy do not move.
+    assert_eq!(s0.value_loss, s4.value_loss);
+    assert_eq!(s0.entropy, s1.entropy);
+    assert_eq!(s1.entropy, s4.entropy);
 }
 
 /// Backprop against central differences for the largest-gradient entry of

@@ -1,10 +1,14 @@
-//! The per-token decoder `Linear → tanh/ReLU → Linear` as one fused CPU op
-//! (one autograd node instead of five; see `encoder_layer.rs` for why), with
-//! a vectorisable tanh.
+//! The per-token decoders `Linear → tanh/ReLU → Linear` as one fused CPU op
+//! (see `encoder_layer.rs` for why): every head of a forward pass that reads
+//! one encoder output (the design and control heads on their rows, or the
+//! value head) in one autograd node, with the decoder input `[encoder out,
+//! task vector, raw token]` assembled inside instead of by a row split and a
+//! concatenation in the graph, whose backward passes allocate, zero and add
+//! full-size gradients. Also a vectorisable tanh.
 
 use crate::kernels::{f32_slice, vec_of};
 use crate::matmul::{add_column_sums, product, repeat_rows, Mat};
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
 /// The hidden activation.
@@ -38,22 +42,69 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     p / q
 }
 
-struct DecoderHeadOp {
-    act: HeadActivation,
-    hidden: usize,
-    out: usize,
-    /// Hidden activations `[M, hidden]`, from the forward to the backward pass.
-    cache: Mutex<Option<Vec<f32>>>,
+/// One decoder head on a block of consecutive rows of the encoder output.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct HeadRows {
+    /// First (sample · cell) row of the block.
+    pub start: usize,
+    /// Rows in the block.
+    pub rows: usize,
+    pub hidden: usize,
+    pub out: usize,
+    pub act: HeadActivation,
 }
 
-impl DecoderHeadOp {
-    /// Parameter layout: W1 `[hidden, k]`, b1, W2 `[out, hidden]`, b2.
-    fn total(&self, k: usize) -> usize {
+impl HeadRows {
+    /// Parameter count of the head: W1 `[hidden, k]`, b1, W2 `[out, hidden]`, b2.
+    fn params(&self, k: usize) -> usize {
         self.hidden * k + self.hidden + self.out * self.hidden + self.out
     }
+}
 
-    fn hidden_layer(&self, z: &[f32], p: &[f32], m: usize, k: usize) -> Vec<f32> {
-        let h = self.hidden;
+/// What the forward pass keeps for the backward one, per block: the decoder
+/// input `z` and the hidden activations.
+type Saved = Vec<(Vec<f32>, Vec<f32>)>;
+
+struct DecoderHeadsOp {
+    blocks: Vec<HeadRows>,
+    cache: Mutex<Option<Saved>>,
+}
+
+impl DecoderHeadsOp {
+    /// Checks the shapes; returns (encoder width d, context width c).
+    fn check(&self, enc: &Shape, params: usize, ctx: &Shape) -> Result<(usize, usize)> {
+        // The encoder output may keep its [samples, cells, d] shape.
+        let d = enc.dims().last().copied().unwrap_or(0);
+        let m = enc.elem_count() / d.max(1);
+        let (mc, c) = ctx.dims2()?;
+        let k = d + c;
+        let total: usize = self.blocks.iter().map(|b| b.params(k)).sum();
+        let fits = self.blocks.iter().all(|b| b.start + b.rows <= m);
+        if mc != m || params != total || !fits {
+            candle_core::bail!(
+                "decoder heads: encoder {enc:?}, context {ctx:?}, {params} parameter values \
+                 (expected {total}) do not fit the row blocks"
+            );
+        }
+        Ok((d, c))
+    }
+
+    /// The block's decoder input `[encoder out | context]`, its rows, and
+    /// the hidden activations.
+    fn hidden_layer(
+        b: &HeadRows,
+        enc: &[f32],
+        ctx: &[f32],
+        p: &[f32],
+        d: usize,
+        c: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (k, h, m) = (d + c, b.hidden, b.rows);
+        let mut z = Vec::with_capacity(m * k);
+        for r in b.start..b.start + m {
+            z.extend_from_slice(&enc[r * d..(r + 1) * d]);
+            z.extend_from_slice(&ctx[r * c..(r + 1) * c]);
+        }
         let (w1, b1) = (&p[..h * k], &p[h * k..h * k + h]);
         let mut a = repeat_rows(b1, m);
         product(
@@ -62,32 +113,21 @@ impl DecoderHeadOp {
             k,
             &mut a,
             h,
-            Mat::rows(z, k),
+            Mat::rows(&z, k),
             Mat::transposed(w1, k),
             true,
         );
-        match self.act {
+        match b.act {
             HeadActivation::Tanh => a.iter_mut().for_each(|v| *v = tanh_f32(*v)),
             HeadActivation::Relu => a.iter_mut().for_each(|v| *v = v.max(0.0)),
         }
-        a
-    }
-
-    fn check(&self, z: &Shape, p: usize) -> Result<(usize, usize)> {
-        let (m, k) = z.dims2()?;
-        if p != self.total(k) {
-            candle_core::bail!(
-                "decoder head: {p} parameter values, expected {}",
-                self.total(k)
-            );
-        }
-        Ok((m, k))
+        (z, a)
     }
 }
 
-impl CustomOp2 for DecoderHeadOp {
+impl CustomOp3 for DecoderHeadsOp {
     fn name(&self) -> &'static str {
-        "preco-decoder-head"
+        "preco-decoder-heads"
     }
 
     fn cpu_fwd(
@@ -96,130 +136,173 @@ impl CustomOp2 for DecoderHeadOp {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let z = f32_slice(s1, l1, "decoder input")?;
+        let enc = f32_slice(s1, l1, "decoder encoder output")?;
         let p = f32_slice(s2, l2, "decoder parameters")?;
-        let (m, k) = self.check(l1.shape(), p.len())?;
-        let (h, o) = (self.hidden, self.out);
-        let hdn = self.hidden_layer(z, p, m, k);
-        let w2 = &p[h * k + h..h * k + h + o * h];
-        let b2 = &p[h * k + h + o * h..];
-        let mut y = repeat_rows(b2, m);
-        product(
-            m,
-            o,
-            h,
-            &mut y,
-            o,
-            Mat::rows(&hdn, h),
-            Mat::transposed(w2, h),
-            true,
-        );
-        if let Ok(mut slot) = self.cache.lock() {
-            *slot = Some(hdn);
+        let ctx = f32_slice(s3, l3, "decoder context")?;
+        let (d, c) = self.check(l1.shape(), p.len(), l3.shape())?;
+        let k = d + c;
+        let mut y = Vec::with_capacity(self.blocks.iter().map(|b| b.rows * b.out).sum());
+        let mut saved = Vec::with_capacity(self.blocks.len());
+        let mut offset = 0;
+        for b in &self.blocks {
+            let pb = &p[offset..offset + b.params(k)];
+            offset += b.params(k);
+            let (h, o) = (b.hidden, b.out);
+            let (z, hdn) = Self::hidden_layer(b, enc, ctx, pb, d, c);
+            let (w2, b2) = (&pb[h * k + h..h * k + h + o * h], &pb[h * k + h + o * h..]);
+            let mut yb = repeat_rows(b2, b.rows);
+            product(
+                b.rows,
+                o,
+                h,
+                &mut yb,
+                o,
+                Mat::rows(&hdn, h),
+                Mat::transposed(w2, h),
+                true,
+            );
+            y.extend_from_slice(&yb);
+            saved.push((z, hdn));
         }
-        Ok((CpuStorage::F32(y), Shape::from((m, o))))
+        if let Ok(mut slot) = self.cache.lock() {
+            *slot = Some(saved);
+        }
+        let len = y.len();
+        Ok((CpuStorage::F32(y), Shape::from(len)))
     }
 
     fn bwd(
         &self,
-        z: &Tensor,
+        enc: &Tensor,
         params: &Tensor,
+        ctx: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (zv, pv, gy) = (vec_of(z)?, vec_of(params)?, vec_of(grad)?);
-        let (m, k) = self.check(z.shape(), pv.len())?;
-        let (h, o) = (self.hidden, self.out);
-        let cached = self.cache.lock().ok().and_then(|mut slot| slot.take());
-        let hdn = match cached {
-            Some(v) => v,
-            None => self.hidden_layer(&zv, &pv, m, k),
-        };
-        let (o_w1, o_b1, o_w2, o_b2) = (0, h * k, h * k + h, h * k + h + o * h);
-        let mut gp = vec![0.0f32; pv.len()];
-        product(
-            o,
-            h,
-            m,
-            &mut gp[o_w2..o_b2],
-            h,
-            Mat::transposed(&gy, o),
-            Mat::rows(&hdn, h),
-            false,
-        );
-        add_column_sums(&mut gp[o_b2..], &gy);
-        let mut ga = vec![0.0f32; m * h];
-        product(
-            m,
-            h,
-            o,
-            &mut ga,
-            h,
-            Mat::rows(&gy, o),
-            Mat::rows(&pv[o_w2..o_b2], h),
-            false,
-        );
-        match self.act {
-            HeadActivation::Tanh => {
-                for (g, &y) in ga.iter_mut().zip(&hdn) {
-                    *g *= 1.0 - y * y;
-                }
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (pv, gy) = (vec_of(params)?, vec_of(grad)?);
+        let (d, c) = self.check(enc.shape(), pv.len(), ctx.shape())?;
+        let k = d + c;
+        let saved = match self.cache.lock().ok().and_then(|mut slot| slot.take()) {
+            Some(s) => s,
+            None => {
+                let (ev, cv) = (vec_of(enc)?, vec_of(ctx)?);
+                let mut offset = 0;
+                self.blocks
+                    .iter()
+                    .map(|b| {
+                        let pb = &pv[offset..offset + b.params(k)];
+                        offset += b.params(k);
+                        Self::hidden_layer(b, &ev, &cv, pb, d, c)
+                    })
+                    .collect()
             }
-            HeadActivation::Relu => {
-                for (g, &y) in ga.iter_mut().zip(&hdn) {
-                    if y <= 0.0 {
-                        *g = 0.0;
+        };
+        let mut g_enc = vec![0.0f32; enc.elem_count()];
+        let mut gp = vec![0.0f32; pv.len()];
+        let (mut p_off, mut y_off) = (0, 0);
+        for (b, (z, hdn)) in self.blocks.iter().zip(&saved) {
+            let (m, h, o) = (b.rows, b.hidden, b.out);
+            let pb = &pv[p_off..p_off + b.params(k)];
+            let gpb = &mut gp[p_off..p_off + b.params(k)];
+            p_off += b.params(k);
+            let gyb = &gy[y_off..y_off + m * o];
+            y_off += m * o;
+            let (o_w1, o_b1, o_w2, o_b2) = (0, h * k, h * k + h, h * k + h + o * h);
+            product(
+                o,
+                h,
+                m,
+                &mut gpb[o_w2..o_b2],
+                h,
+                Mat::transposed(gyb, o),
+                Mat::rows(hdn, h),
+                false,
+            );
+            add_column_sums(&mut gpb[o_b2..], gyb);
+            let mut ga = vec![0.0f32; m * h];
+            product(
+                m,
+                h,
+                o,
+                &mut ga,
+                h,
+                Mat::rows(gyb, o),
+                Mat::rows(&pb[o_w2..o_b2], h),
+                false,
+            );
+            match b.act {
+                HeadActivation::Tanh => {
+                    for (g, &y) in ga.iter_mut().zip(hdn) {
+                        *g *= 1.0 - y * y;
+                    }
+                }
+                HeadActivation::Relu => {
+                    for (g, &y) in ga.iter_mut().zip(hdn) {
+                        if y <= 0.0 {
+                            *g = 0.0;
+                        }
                     }
                 }
             }
+            product(
+                h,
+                k,
+                m,
+                &mut gpb[o_w1..o_b1],
+                k,
+                Mat::transposed(&ga, h),
+                Mat::rows(z, k),
+                false,
+            );
+            add_column_sums(&mut gpb[o_b1..o_w2], &ga);
+            // Only the encoder columns of W1 carry a gradient back: the
+            // context (task vector, raw tokens) is input.
+            product(
+                m,
+                d,
+                h,
+                &mut g_enc[b.start * d..(b.start + m) * d],
+                d,
+                Mat::rows(&ga, h),
+                Mat {
+                    data: &pb[o_w1..o_b1],
+                    col_stride: 1,
+                    row_stride: k,
+                },
+                true,
+            );
         }
-        product(
-            h,
-            k,
-            m,
-            &mut gp[o_w1..o_b1],
-            k,
-            Mat::transposed(&ga, h),
-            Mat::rows(&zv, k),
-            false,
-        );
-        add_column_sums(&mut gp[o_b1..o_w2], &ga);
-        let mut gz = vec![0.0f32; m * k];
-        product(
-            m,
-            k,
-            h,
-            &mut gz,
-            k,
-            Mat::rows(&ga, h),
-            Mat::rows(&pv[o_w1..o_b1], k),
-            false,
-        );
-        let dev = z.device();
+        let dev = enc.device();
         Ok((
-            Some(Tensor::from_vec(gz, z.shape(), dev)?),
+            Some(Tensor::from_vec(g_enc, enc.shape(), dev)?),
             Some(Tensor::from_vec(gp, params.shape(), dev)?),
+            None,
         ))
     }
 }
 
-/// `act(z·W1ᵀ + b1)·W2ᵀ + b2` on the CPU: z `[M, K]`, `params` W1 `[hidden, K]`,
-/// b1, W2 `[out, hidden]`, b2 flattened and concatenated; the result is `[M, out]`.
-pub(crate) fn decoder_head(
-    z: &Tensor,
+/// Decoder heads `act(z·W1ᵀ + b1)·W2ᵀ + b2` on the CPU, each on its block of
+/// rows, with `z = [enc | ctx]` built inside (one autograd node for all of
+/// them; no concatenation or row split in the graph): `enc` `[M, d]` (the
+/// encoder output, the only input with a gradient), `ctx` `[M, c]`,
+/// `params` each block's W1 `[hidden, d + c]`, b1, W2 `[out, hidden]`, b2
+/// flattened and concatenated in block order. The result is flat: each
+/// block's `[rows, out]` in block order.
+pub(crate) fn decoder_heads(
+    enc: &Tensor,
     params: &Tensor,
-    hidden: usize,
-    out: usize,
-    act: HeadActivation,
+    ctx: &Tensor,
+    blocks: Vec<HeadRows>,
 ) -> Result<Tensor> {
-    let op = DecoderHeadOp {
-        act,
-        hidden,
-        out,
+    let op = DecoderHeadsOp {
+        blocks,
         cache: Mutex::new(None),
     };
-    z.contiguous()?.apply_op2(&params.contiguous()?, op)
+    enc.contiguous()?
+        .apply_op3(&params.contiguous()?, &ctx.contiguous()?, op)
 }
 
 #[cfg(test)]
@@ -244,42 +327,81 @@ mod tests {
         assert!((tanh_f32(50.0) - 1.0).abs() < 1e-6);
     }
 
-    /// Values and gradients match candle's autograd on the composite head.
+    /// Values and gradients match candle's autograd on the composite heads
+    /// (row split, concatenation with the context, two linear layers), for
+    /// two blocks with different heads, activations and widths, and rows
+    /// that no head reads (their gradient is 0).
     #[test]
-    fn fused_head_matches_composite_ops() -> Result<()> {
+    fn fused_heads_match_composite_ops() -> Result<()> {
         let dev = Device::Cpu;
-        let (m, k, h, o) = (7, 6, 5, 3);
+        let (m, d, c) = (11, 6, 4);
+        let k = d + c;
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let mut rand_vec =
             |len: usize| -> Vec<f32> { (0..len).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
-        let weights = Tensor::from_vec(rand_vec(m * o), (m, o), &dev)?;
-        for act in [HeadActivation::Tanh, HeadActivation::Relu] {
-            let z = Var::from_vec(rand_vec(m * k), (m, k), &dev)?;
-            let total = h * k + h + o * h + o;
-            let p = Var::from_vec(rand_vec(total), total, &dev)?;
-            let fused = decoder_head(z.as_tensor(), p.as_tensor(), h, o, act)?;
-            let pt = p.as_tensor();
-            let w1 = pt.narrow(0, 0, h * k)?.reshape((h, k))?;
-            let b1 = pt.narrow(0, h * k, h)?;
-            let w2 = pt.narrow(0, h * k + h, o * h)?.reshape((o, h))?;
-            let b2 = pt.narrow(0, h * k + h + o * h, o)?;
-            let a = z.as_tensor().matmul(&w1.t()?)?.broadcast_add(&b1)?;
-            let a = match act {
+        let blocks = vec![
+            HeadRows {
+                start: 0,
+                rows: 4,
+                hidden: 5,
+                out: 3,
+                act: HeadActivation::Tanh,
+            },
+            HeadRows {
+                start: 5,
+                rows: 6,
+                hidden: 7,
+                out: 1,
+                act: HeadActivation::Relu,
+            },
+        ];
+        let enc = Var::from_vec(rand_vec(m * d), (m, d), &dev)?;
+        let ctx = Tensor::from_vec(rand_vec(m * c), (m, c), &dev)?;
+        let total: usize = blocks.iter().map(|b| b.params(k)).sum();
+        let p = Var::from_vec(rand_vec(total), total, &dev)?;
+        let fused = decoder_heads(enc.as_tensor(), p.as_tensor(), &ctx, blocks.clone())?;
+        let pt = p.as_tensor();
+        let mut outs = Vec::new();
+        let mut off = 0;
+        for b in &blocks {
+            let (h, o) = (b.hidden, b.out);
+            let piece = |at: usize, len: usize| pt.narrow(0, off + at, len);
+            let w1 = piece(0, h * k)?.reshape((h, k))?;
+            let b1 = piece(h * k, h)?;
+            let w2 = piece(h * k + h, o * h)?.reshape((o, h))?;
+            let b2 = piece(h * k + h + o * h, o)?;
+            off += b.params(k);
+            let z = Tensor::cat(
+                &[
+                    enc.as_tensor().narrow(0, b.start, b.rows)?,
+                    ctx.narrow(0, b.start, b.rows)?,
+                ],
+                1,
+            )?;
+            let a = z.matmul(&w1.t()?)?.broadcast_add(&b1)?;
+            let a = match b.act {
                 HeadActivation::Tanh => a.tanh()?,
                 HeadActivation::Relu => a.relu()?,
             };
-            let reference = a.matmul(&w2.t()?)?.broadcast_add(&b2)?;
-            let diff = |x: &Tensor, y: &Tensor| -> Result<f32> {
-                (x - y)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
-            };
-            assert!(diff(&fused, &reference)? < 1e-5, "{act:?} forward");
-            let gf = (&fused * &weights)?.sum_all()?.backward()?;
-            let gr = (&reference * &weights)?.sum_all()?.backward()?;
-            for v in [z.as_tensor(), p.as_tensor()] {
-                let d = diff(gf.get(v).unwrap(), gr.get(v).unwrap())?;
-                assert!(d < 1e-5, "{act:?} gradient differs by {d}");
-            }
+            outs.push(a.matmul(&w2.t()?)?.broadcast_add(&b2)?.flatten_all()?);
         }
+        let reference = Tensor::cat(&outs, 0)?;
+        let diff = |x: &Tensor, y: &Tensor| -> Result<f32> {
+            (x - y)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+        };
+        assert_eq!(fused.dims(), reference.dims());
+        assert!(diff(&fused, &reference)? < 1e-5, "forward");
+        let weights = Tensor::from_vec(rand_vec(fused.elem_count()), fused.dims(), &dev)?;
+        let gf = (&fused * &weights)?.sum_all()?.backward()?;
+        let gr = (&reference * &weights)?.sum_all()?.backward()?;
+        for v in [enc.as_tensor(), p.as_tensor()] {
+            let d = diff(gf.get(v).unwrap(), gr.get(v).unwrap())?;
+            assert!(d < 1e-5, "gradient differs by {d}");
+        }
+        // Row 4 is in no block.
+        let g_enc = gf.get(enc.as_tensor()).unwrap().to_vec2::<f32>()?;
+        assert!(g_enc[4].iter().all(|&g| g == 0.0));
+        assert!(g_enc[3].iter().any(|&g| g != 0.0));
         Ok(())
     }
 }

@@ -18,7 +18,7 @@
 //! Parameters arrive as one flat tensor in the model's order (see
 //! [`LayerShape::offsets`]), so the op has three inputs: x, parameters, bias.
 
-use crate::kernels::{f32_slice, vec_of};
+use crate::kernels::{f32_slice, vec_of, with_values};
 use crate::matmul::{add_column_sums, add_rows, product, repeat_rows, Mat};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
@@ -109,17 +109,55 @@ struct EncoderLayerOp {
     cache: Mutex<Option<Cache>>,
 }
 
-/// LayerNorm of every `d`-wide row; returns the output and (mean, 1/σ) per row.
+/// Σ a·b in 8 interleaved partial sums (then summed pairwise), so that the
+/// loop vectorises; a fixed order, so results do not depend on the machine.
+#[inline(always)]
+fn dot8(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    for (l, (x, y)) in ar.iter().zip(br).enumerate() {
+        acc[l] += x * y;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// Σ a, as [`dot8`].
+#[inline(always)]
+fn sum8(a: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = a.chunks_exact(8);
+    for (l, x) in chunks.remainder().iter().enumerate() {
+        acc[l] += x;
+    }
+    for x in chunks {
+        for l in 0..8 {
+            acc[l] += x[l];
+        }
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// LayerNorm over rows of width `g.len()`: the output and each row's
+/// (mean, 1/std). Row sums run in 8 lanes ([`sum8`]), so the loops vectorise.
 fn layer_norm(x: &[f32], g: &[f32], b: &[f32], eps: f32) -> (Vec<f32>, Vec<(f32, f32)>) {
     let d = g.len();
     let mut y = vec![0.0f32; x.len()];
     let mut stats = Vec::with_capacity(x.len() / d);
     for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-        let mean = xr.iter().sum::<f32>() / d as f32;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let mean = sum8(xr) / d as f32;
+        for (c, &v) in yr.iter_mut().zip(xr) {
+            *c = v - mean;
+        }
+        let var = dot8(yr, yr) / d as f32;
         let rstd = 1.0 / (var + eps).sqrt();
-        for i in 0..d {
-            yr[i] = (xr[i] - mean) * rstd * g[i] + b[i];
+        for ((c, &gi), &bi) in yr.iter_mut().zip(g).zip(b) {
+            *c = *c * rstd * gi + bi;
         }
         stats.push((mean, rstd));
     }
@@ -137,25 +175,22 @@ fn layer_norm_backward(
     db: &mut [f32],
 ) {
     let d = g.len();
-    let mut xhat = vec![0.0f32; d];
+    let (mut xhat, mut t) = (vec![0.0f32; d], vec![0.0f32; d]);
     for (((xr, gr), dxr), &(mean, rstd)) in x
         .chunks_exact(d)
         .zip(gy.chunks_exact(d))
         .zip(dx.chunks_exact_mut(d))
         .zip(stats)
     {
-        let (mut s1, mut s2) = (0.0f32, 0.0f32);
         for i in 0..d {
             xhat[i] = (xr[i] - mean) * rstd;
-            let t = gr[i] * g[i];
-            s1 += t;
-            s2 += t * xhat[i];
+            t[i] = gr[i] * g[i];
+        }
+        let (m1, m2) = (sum8(&t) / d as f32, dot8(&t, &xhat) / d as f32);
+        for i in 0..d {
             dg[i] += gr[i] * xhat[i];
             db[i] += gr[i];
-        }
-        let (m1, m2) = (s1 / d as f32, s2 / d as f32);
-        for i in 0..d {
-            dxr[i] += rstd * (gr[i] * g[i] - m1 - xhat[i] * m2);
+            dxr[i] += rstd * (t[i] - m1 - xhat[i] * m2);
         }
     }
 }
@@ -197,12 +232,10 @@ impl EncoderLayerOp {
                         *v = *v * scale + bias;
                         max = max.max(*v);
                     }
-                    let mut sum = 0.0f32;
                     for v in row.iter_mut() {
                         *v = (*v - max).exp();
-                        sum += *v;
                     }
-                    let inv = 1.0 / sum;
+                    let inv = 1.0 / sum8(row);
                     for v in row.iter_mut() {
                         *v *= inv;
                     }
@@ -386,7 +419,7 @@ impl EncoderLayerOp {
                 );
                 // Softmax backward, with the score scale folded in.
                 for (gr, ar) in ga.chunks_exact_mut(n).zip(a.chunks_exact(n)) {
-                    let dot: f32 = gr.iter().zip(ar).map(|(g, p)| g * p).sum();
+                    let dot = dot8(gr, ar);
                     for (g, &pv) in gr.iter_mut().zip(ar) {
                         *g = scale * pv * (*g - dot);
                     }
@@ -519,15 +552,20 @@ impl CustomOp3 for EncoderLayerOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (xv, pv, gy) = (vec_of(x)?, vec_of(params)?, vec_of(grad)?);
-        let (b, n) = self.check(x.shape(), pv.len(), key_bias.elem_count())?;
-        let cached = self.cache.lock().ok().and_then(|mut slot| slot.take());
-        let cache = match cached {
-            Some(c) => c,
-            // Only if backward runs twice on one graph: recompute.
-            None => self.forward(&xv, &pv, &vec_of(key_bias)?, b, n),
-        };
-        let (gx, gp) = self.backward(&cache, &xv, &pv, &gy, b, n);
+        let (gx, gp) = with_values(x, |xv| {
+            with_values(params, |pv| {
+                with_values(grad, |gy| {
+                    let (b, n) = self.check(x.shape(), pv.len(), key_bias.elem_count())?;
+                    let cached = self.cache.lock().ok().and_then(|mut slot| slot.take());
+                    let cache = match cached {
+                        Some(c) => c,
+                        // Only if backward runs twice on one graph: recompute.
+                        None => self.forward(xv, pv, &vec_of(key_bias)?, b, n),
+                    };
+                    Ok(self.backward(&cache, xv, pv, gy, b, n))
+                })
+            })
+        })?;
         let dev = x.device();
         Ok((
             Some(Tensor::from_vec(gx, x.shape(), dev)?),

@@ -1,7 +1,8 @@
 //! Fused CPU kernels outside the encoder layers and decoder heads (which are
 //! fused whole, `encoder_layer.rs`, `decoder_head.rs`), as candle custom ops
 //! with hand-written backward passes: the linear layer (product and bias in
-//! one node) and row-broadcast addition (the position embedding); plus the
+//! one node), row-broadcast addition, and the token embedding with its
+//! scale and position embedding in one node; plus the
 //! composite LayerNorm and masked softmax that the encoder uses on other
 //! devices. candle composes these from many small broadcast operations, each
 //! allocating and walking strided indices. On other devices the composite
@@ -23,6 +24,19 @@ pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result
 
 pub(crate) fn vec_of(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Runs `f` on `t`'s values, borrowed from its CPU storage where `t` is
+/// contiguous (a copy otherwise): a backward pass reads its inputs and the
+/// incoming gradient without copying them.
+pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (Storage::Cpu(s), Some(_)) = (&*storage, layout.contiguous_offsets()) {
+            return f(f32_slice(s, layout, "tensor")?);
+        }
+    }
+    f(&vec_of(t)?)
 }
 
 /// `x + r` where `r` repeats along `x`'s flat storage (`x.len % r.len == 0`):
@@ -67,6 +81,111 @@ impl CustomOp2 for AddRepeated {
             Some(Tensor::from_vec(dr, r.shape(), r.device())?),
         ))
     }
+}
+
+/// The token embedding `(x·Wᵀ + b)·scale + position` (position repeated
+/// over samples) as one node: x `[M, F]` (input, no gradient), params W
+/// `[d, F]`, b `[d]`, position `[N, d]` flattened and concatenated. The
+/// same f32 operations in the same order as the linear layer, the scale and
+/// the row-broadcast addition it replaces, without the input gradient they
+/// computed and dropped.
+struct Embed {
+    d: usize,
+    scale: f64,
+}
+
+impl Embed {
+    /// (rows M, features F, position values) of the inputs, checked.
+    fn check(&self, x: &Shape, params: usize) -> Result<(usize, usize, usize)> {
+        let (m, f) = x.dims2()?;
+        let pos = params.saturating_sub(self.d * f + self.d);
+        if pos == 0 || !pos.is_multiple_of(self.d) || !(m * self.d).is_multiple_of(pos) {
+            candle_core::bail!(
+                "embedding: input {x:?} and {params} parameter values do not fit width {}",
+                self.d
+            );
+        }
+        Ok((m, f, pos))
+    }
+}
+
+impl CustomOp2 for Embed {
+    fn name(&self) -> &'static str {
+        "preco-embed"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "embedding input")?;
+        let p = f32_slice(s2, l2, "embedding parameters")?;
+        let (m, f, _) = self.check(l1.shape(), p.len())?;
+        let d = self.d;
+        let (w, b, pos) = (&p[..d * f], &p[d * f..d * f + d], &p[d * f + d..]);
+        let mut y = repeat_rows(b, m);
+        product(
+            m,
+            d,
+            f,
+            &mut y,
+            d,
+            Mat::rows(x, f),
+            Mat::transposed(w, f),
+            true,
+        );
+        let scale = self.scale as f32;
+        y.iter_mut().for_each(|v| *v = *v * scale + 0.0);
+        add_rows(&mut y, pos);
+        let n = pos.len() / d;
+        Ok((CpuStorage::F32(y), Shape::from((m / n, n, d))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (m, f, pos) = self.check(x.shape(), params.elem_count())?;
+        let d = self.d;
+        let mut gp = vec![0.0f32; d * f + d + pos];
+        let scale = self.scale as f32;
+        let g: Vec<f32> = with_values(grad, |g| {
+            add_column_sums(&mut gp[d * f + d..], g);
+            Ok(g.iter().map(|v| v * scale + 0.0).collect())
+        })?;
+        with_values(x, |xv| {
+            product(
+                d,
+                f,
+                m,
+                &mut gp[..d * f],
+                f,
+                Mat::transposed(&g, d),
+                Mat::rows(xv, f),
+                false,
+            );
+            Ok(())
+        })?;
+        add_column_sums(&mut gp[d * f..d * f + d], &g);
+        Ok((
+            None,
+            Some(Tensor::from_vec(gp, params.shape(), params.device())?),
+        ))
+    }
+}
+
+/// `(x·wᵀ + b)·scale + position` on the CPU (one node; `params` = w `[d,
+/// F]`, b `[d]`, position `[N, d]` flattened and concatenated): x `[M, F]`
+/// with M a multiple of N; the result is `[M / N, N, d]`.
+pub fn embed(x: &Tensor, params: &Tensor, d: usize, scale: f64) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op2(&params.contiguous()?, Embed { d, scale })
 }
 
 /// LayerNorm over the last dimension with weight and bias (composite ops; on
@@ -204,4 +323,52 @@ pub fn add_repeated(x: &Tensor, r: &Tensor) -> Result<Tensor> {
 /// the encoder layer is fused instead).
 pub fn masked_softmax(scores: &Tensor, key_bias: &Tensor, scale: f64) -> Result<Tensor> {
     candle_nn::ops::softmax(&(scores * scale)?.broadcast_add(key_bias)?, D::Minus1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::{Rng, SeedableRng};
+
+    /// The fused embedding gives the bits of the nodes it replaces (linear,
+    /// scale, row-broadcast position) forward and backward, and no input
+    /// gradient.
+    #[test]
+    fn fused_embedding_matches_the_linear_scale_and_position_nodes_bit_for_bit() -> Result<()> {
+        let dev = Device::Cpu;
+        let (samples, n, f, d) = (3, 4, 5, 6);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let mut rand_vec =
+            |len: usize| -> Vec<f32> { (0..len).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
+        let x = Var::from_vec(rand_vec(samples * n * f), (samples * n, f), &dev)?;
+        let w = Var::from_vec(rand_vec(d * f), (d, f), &dev)?;
+        let b = Var::from_vec(rand_vec(d), d, &dev)?;
+        let pos = Var::from_vec(rand_vec(n * d), (n, d), &dev)?;
+        let scale = (d as f64).sqrt();
+        let params = Tensor::cat(
+            &[
+                w.as_tensor().flatten_all()?,
+                b.as_tensor().clone(),
+                pos.as_tensor().flatten_all()?,
+            ],
+            0,
+        )?;
+        let fused = embed(x.as_tensor(), &params, d, scale)?;
+        assert_eq!(fused.dims(), [samples, n, d]);
+        let reference = (linear(x.as_tensor(), w.as_tensor(), b.as_tensor())? * scale)?
+            .reshape((samples, n, d))?;
+        let reference = add_repeated(&reference, pos.as_tensor())?;
+        assert_eq!(vec_of(&fused)?, vec_of(&reference)?);
+        let weights = Tensor::from_vec(rand_vec(samples * n * d), (samples, n, d), &dev)?;
+        let gf = (&fused * &weights)?.sum_all()?.backward()?;
+        let gr = (&reference * &weights)?.sum_all()?.backward()?;
+        for v in [w.as_tensor(), b.as_tensor(), pos.as_tensor()] {
+            assert_eq!(vec_of(gf.get(v).unwrap())?, vec_of(gr.get(v).unwrap())?);
+        }
+        assert!(gf.get(x.as_tensor()).is_none(), "the input has no gradient");
+        // Parameters that do not fit the width are an error, not a panic.
+        assert!(embed(x.as_tensor(), &params.narrow(0, 0, d * f + d)?, d, scale).is_err());
+        Ok(())
+    }
 }

@@ -6,7 +6,7 @@
 //! flat, named list.
 
 use crate::config::{PolicyConfig, Variant, MODULAR_DIM, NCA_HIDDEN, N_MATERIALS, RAW_DESIGN_DIM};
-use crate::decoder_head::{decoder_head, HeadActivation};
+use crate::decoder_head::{decoder_heads, HeadActivation, HeadRows};
 use crate::encoder_layer;
 use crate::input::PolicyInput;
 use crate::kernels;
@@ -449,11 +449,14 @@ impl Policy {
         let (nd, nc) = (x.n_design, x.n_control());
         let (b, n) = (x.len(), c.n_cells);
 
+        // What every decoder reads beside the encoder output: the task
+        // vector and the raw token of each cell (an input, no gradient).
+        let ctx = head_context(&x.other, &x.tokens)?;
         // Critic and actor are independent: run them side by side (candle's
         // CPU kernels are single-threaded, decisions D18).
         let critic = || -> candle_core::Result<Tensor> {
             let critic = encode(p, &l.critic, c, &x.tokens, &x.key_bias)?;
-            let v = head(p, &l.value_head, &critic, &x.other, &x.tokens, Act::Relu)?;
+            let v = heads(p, &critic, &ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
             let mut v = v.reshape((b, n))?;
             if c.critic_output_relu {
                 v = v.relu()?;
@@ -461,57 +464,47 @@ impl Policy {
             (v * &x.keep)?.sum(1)? / x.keep.sum(1)?
         };
         // Actor: the shared encoder once for all rows (PreCo), or one encoder
-        // per kind of row (PreCo-Sep).
+        // per kind of row (PreCo-Sep); then the design head on the design
+        // rows and the control head on the control rows.
         let actor = || -> candle_core::Result<(Tensor, Tensor)> {
-            match &l.control {
+            let mut out = match &l.control {
                 None => {
                     let e = encode(p, &l.actor, c, &x.tokens, &x.key_bias)?;
-                    Ok((e.narrow(0, 0, nd)?, e.narrow(0, nd, nc)?))
+                    heads(
+                        p,
+                        &e,
+                        &ctx,
+                        &[
+                            (design_head, 0, nd, Act::Tanh),
+                            (l.control_head, nd, nc, Act::Tanh),
+                        ],
+                    )?
                 }
                 Some(control) => {
                     // Each encoder sees only its own rows (none is fine).
-                    let part = |enc: &Encoder, start: usize, len: usize| {
+                    let part = |enc: &Encoder, hd: Head, start: usize, len: usize| {
                         if len == 0 {
-                            return Tensor::zeros((0, n, c.d_model), DType::F32, &self.device);
+                            let out = p[hd.out.b].elem_count();
+                            return Tensor::zeros((0, out), DType::F32, &self.device);
                         }
                         let t = x.tokens.narrow(0, start, len)?;
                         let bias = x.key_bias.narrow(0, start, len)?;
-                        encode(p, enc, c, &t, &bias)
+                        let e = encode(p, enc, c, &t, &bias)?;
+                        let ctx = ctx.narrow(0, start * n, len * n)?;
+                        Ok(heads(p, &e, &ctx, &[(hd, 0, len, Act::Tanh)])?.remove(0))
                     };
-                    Ok((part(&l.actor, 0, nd)?, part(control, nd, nc)?))
+                    vec![
+                        part(&l.actor, design_head, 0, nd)?,
+                        part(control, l.control_head, nd, nc)?,
+                    ]
                 }
-            }
+            };
+            let control = out.remove(1).tanh()?.reshape((nc, n))?;
+            Ok((out.remove(0).reshape((nd, n, N_MATERIALS))?, control))
         };
         let (values, actor) = rayon::join(critic, actor);
         let values = values?;
-        let (design_enc, control_enc) = actor?;
-        let design_logits = if nd > 0 {
-            head(
-                p,
-                &design_head,
-                &design_enc,
-                &x.other.narrow(0, 0, nd)?,
-                &x.tokens.narrow(0, 0, nd)?,
-                Act::Tanh,
-            )?
-            .reshape((nd, n, N_MATERIALS))?
-        } else {
-            Tensor::zeros((0, n, N_MATERIALS), DType::F32, &self.device)?
-        };
-        let control_mean = if nc > 0 {
-            head(
-                p,
-                &l.control_head,
-                &control_enc,
-                &x.other.narrow(0, nd, nc)?,
-                &x.tokens.narrow(0, nd, nc)?,
-                Act::Tanh,
-            )?
-            .tanh()?
-            .reshape((nc, n))?
-        } else {
-            Tensor::zeros((0, n), DType::F32, &self.device)?
-        };
+        let (design_logits, control_mean) = actor?;
         Ok(PolicyOutput {
             design_logits,
             control_mean,
@@ -548,7 +541,8 @@ impl Policy {
             let zeros = Tensor::zeros((nd, c.other_dim), DType::F32, dev)?;
             let other = Tensor::cat(&[&zeros, &control_other], 0)?;
             let enc = encode(p, &l.critic, c, &tokens, &x.key_bias)?;
-            let v = head(p, &l.value_head, &enc, &other, &tokens, Act::Relu)?;
+            let ctx = head_context(&other, &tokens)?;
+            let v = heads(p, &enc, &ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
             let mut v = v.reshape((b, n))?;
             if c.critic_output_relu {
                 v = v.relu()?;
@@ -567,16 +561,11 @@ impl Policy {
             let mean = if nc > 0 {
                 let bias = x.key_bias.narrow(0, nd, nc)?.contiguous()?;
                 let enc = encode(p, &l.actor, c, &control, &bias)?;
-                head(
-                    p,
-                    &l.control_head,
-                    &enc,
-                    &control_other,
-                    &control,
-                    Act::Tanh,
-                )?
-                .tanh()?
-                .reshape((nc, n))?
+                let ctx = head_context(&control_other, &control)?;
+                heads(p, &enc, &ctx, &[(l.control_head, 0, nc, Act::Tanh)])?
+                    .remove(0)
+                    .tanh()?
+                    .reshape((nc, n))?
             } else {
                 Tensor::zeros((0, n), DType::F32, dev)?
             };
@@ -661,11 +650,13 @@ fn encode(
     let d = c.d_model;
     let h = c.heads;
     let dh = d / h;
-    let x = linear(p, e.input, &tokens.reshape((b * n, f))?)?;
-    let x = (x * (d as f64).sqrt())?.reshape((b, n, d))?;
-    let mut x = kernels::add_repeated(&x, &p[e.position])?;
-    if x.device().is_cpu() {
-        // One fused node per layer (`encoder_layer.rs`); same maths as below.
+    let scale = (d as f64).sqrt();
+    let tokens = tokens.reshape((b * n, f))?;
+    if tokens.device().is_cpu() {
+        // The embedding as one fused node (`kernels::embed`), then one fused
+        // node per layer (`encoder_layer.rs`); same maths as below.
+        let params = flat_params(p, &[e.input.w, e.input.b, e.position])?;
+        let mut x = kernels::embed(&tokens, &params, d, scale)?;
         let bias = key_bias.reshape((b, n))?;
         for layer in &e.layers {
             x = encoder_layer::encoder_layer(
@@ -679,6 +670,8 @@ fn encode(
         }
         return Ok(x);
     }
+    let x = (linear(p, e.input, &tokens)? * scale)?.reshape((b, n, d))?;
+    let mut x = kernels::add_repeated(&x, &p[e.position])?;
     let scale = 1.0 / (dh as f64).sqrt();
     for layer in &e.layers {
         let hdn = layer_norm(p, layer.ln1, &x)?.reshape((b * n, d))?;
@@ -722,6 +715,11 @@ fn layer_params(p: &[Tensor], l: &EncoderLayer) -> candle_core::Result<Tensor> {
         l.ff2.w,
         l.ff2.b,
     ];
+    flat_params(p, &ids)
+}
+
+/// The parameters `ids` flattened and concatenated: one input of a fused op.
+fn flat_params(p: &[Tensor], ids: &[usize]) -> candle_core::Result<Tensor> {
     let flat = ids
         .iter()
         .map(|&i| p[i].flatten_all())
@@ -729,37 +727,77 @@ fn layer_params(p: &[Tensor], l: &EncoderLayer) -> candle_core::Result<Tensor> {
     Tensor::cat(&flat, 0)
 }
 
-/// Per-token decoder on `[encoder out, task vector, raw token]`: `[B·N, out]`.
-fn head(
-    p: &[Tensor],
-    hd: &Head,
-    enc: &Tensor,
-    other: &Tensor,
-    tokens: &Tensor,
-    act: Act,
-) -> candle_core::Result<Tensor> {
-    let (b, n, d) = enc.dims3()?;
+/// What a decoder reads beside the encoder output, per (sample, cell) row:
+/// `[task vector, raw token]`, `[B·N, K + F]` (an input: no gradient).
+fn head_context(other: &Tensor, tokens: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, n, f) = tokens.dims3()?;
     let k = other.dim(1)?;
-    let f = tokens.dim(2)?;
     let g = other.unsqueeze(1)?.broadcast_as((b, n, k))?;
-    let z = Tensor::cat(&[enc, &g, tokens], 2)?.reshape((b * n, d + k + f))?;
-    if z.device().is_cpu() {
-        // One fused node (`decoder_head.rs`); same maths as below.
-        let flat = [hd.hidden.w, hd.hidden.b, hd.out.w, hd.out.b]
+    Tensor::cat(&[&g, tokens], 2)?.reshape((b * n, k + f))
+}
+
+/// Per-token decoders on `[encoder out, head context]`: each `(head,
+/// start, len, activation)` on samples `start..start + len` of `enc`
+/// `[B, N, d]`, with `ctx` the head context of the same B samples; each
+/// result is `[len·N, out]`.
+fn heads(
+    p: &[Tensor],
+    enc: &Tensor,
+    ctx: &Tensor,
+    uses: &[(Head, usize, usize, Act)],
+) -> candle_core::Result<Vec<Tensor>> {
+    let (_, n, d) = enc.dims3()?;
+    let out = |hd: &Head| p[hd.out.b].elem_count();
+    if enc.device().is_cpu() {
+        // One fused node for all of them (`decoder_head.rs`); same maths as
+        // below. Empty blocks are left out of it.
+        let live: Vec<&(Head, usize, usize, Act)> = uses.iter().filter(|u| u.2 > 0).collect();
+        let ids: Vec<usize> = live
             .iter()
-            .map(|&i| p[i].flatten_all())
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let act = match act {
-            Act::Tanh => HeadActivation::Tanh,
-            Act::Relu => HeadActivation::Relu,
+            .flat_map(|(hd, ..)| [hd.hidden.w, hd.hidden.b, hd.out.w, hd.out.b])
+            .collect();
+        let blocks = live
+            .iter()
+            .map(|&&(hd, start, len, act)| HeadRows {
+                start: start * n,
+                rows: len * n,
+                hidden: p[hd.hidden.b].elem_count(),
+                out: out(&hd),
+                act: match act {
+                    Act::Tanh => HeadActivation::Tanh,
+                    Act::Relu => HeadActivation::Relu,
+                },
+            })
+            .collect();
+        let y = if live.is_empty() {
+            None
+        } else {
+            Some(decoder_heads(enc, &flat_params(p, &ids)?, ctx, blocks)?)
         };
-        let (hidden, out) = (p[hd.hidden.b].elem_count(), p[hd.out.b].elem_count());
-        return decoder_head(&z, &Tensor::cat(&flat, 0)?, hidden, out, act);
+        let mut at = 0;
+        return uses
+            .iter()
+            .map(|(hd, _, len, _)| {
+                let size = len * n * out(hd);
+                let part = match &y {
+                    Some(y) if size > 0 => y.narrow(0, at, size)?,
+                    _ => Tensor::zeros(0, DType::F32, enc.device())?,
+                };
+                at += size;
+                part.reshape((len * n, out(hd)))
+            })
+            .collect();
     }
-    let hdn = linear(p, hd.hidden, &z)?;
-    let hdn = match act {
-        Act::Tanh => hdn.tanh()?,
-        Act::Relu => hdn.relu()?,
-    };
-    linear(p, hd.out, &hdn)
+    uses.iter()
+        .map(|&(hd, start, len, act)| {
+            let e = enc.narrow(0, start, len)?.reshape((len * n, d))?;
+            let z = Tensor::cat(&[&e, &ctx.narrow(0, start * n, len * n)?], 1)?;
+            let hdn = linear(p, hd.hidden, &z)?;
+            let hdn = match act {
+                Act::Tanh => hdn.tanh()?,
+                Act::Relu => hdn.relu()?,
+            };
+            linear(p, hd.out, &hdn)
+        })
+        .collect()
 }

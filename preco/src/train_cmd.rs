@@ -150,6 +150,10 @@ pub struct RunFlags {
     /// `joint` (the reference; the paper preset's default).
     #[arg(long, value_enum)]
     control_ratio: Option<RatioArg>,
+    /// Weight of a design row's surrogate and entropy terms against a
+    /// control row's in the PPO loss: 1 is the reference (decisions D33).
+    #[arg(long)]
+    design_weight: Option<f64>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -237,6 +241,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         lr_horizon: a.lr_horizon,
         design_ratio: a.design_ratio.map(ActionRatio::from),
         control_ratio: a.control_ratio.map(ActionRatio::from),
+        design_weight: a.design_weight,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -312,6 +317,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ("--lr-horizon", r.lr_horizon.is_some()),
         ("--design-ratio", r.design_ratio.is_some()),
         ("--control-ratio", r.control_ratio.is_some()),
+        ("--design-weight", r.design_weight.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()

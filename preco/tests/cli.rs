@@ -590,6 +590,32 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
 }
 
 #[test]
+fn train_with_a_negative_or_nan_design_weight_is_an_error_naming_the_setting() {
+    let tmp = TempDir::new("train-design-weight");
+    let out = tmp.path("run");
+    for (arg, shown) in [("--design-weight=-1", "-1"), ("--design-weight=nan", "NaN")] {
+        let o = preco([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            arg,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert_code(&o, 2, arg);
+        let e = stderr(&o);
+        assert!(
+            e.contains(&format!(
+                "ppo.design_weight = {shown}: must be a number ≥ 0"
+            )) && !e.contains("panicked"),
+            "{e}"
+        );
+        assert!(!out.join("metrics.csv").exists(), "{arg} started a run");
+    }
+}
+
+#[test]
 fn train_with_a_zero_network_size_is_an_error_naming_the_flag_or_the_file() {
     let tmp = TempDir::new("train-zero");
     let out = tmp.path("run");

@@ -64,6 +64,7 @@ fn refuse_preco_flags(a: &TrainArgs) -> Result<()> {
         ("--lr-horizon", r.lr_horizon.is_some()),
         ("--design-ratio", r.design_ratio.is_some()),
         ("--control-ratio", r.control_ratio.is_some()),
+        ("--design-weight", r.design_weight.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
         ("--robot", a.robot.is_some()),
         ("--config", a.config.is_some()),
