@@ -131,6 +131,9 @@ pub struct NcaDesign {
     pub initial_designs: std::collections::BTreeMap<String, Vec<Vec<i64>>>,
 }
 
+/// The small preset's weight of design rows in the PPO loss (decisions D33).
+pub const SMALL_DESIGN_WEIGHT: f64 = 32.0;
+
 impl TrainConfig {
     /// The paper's configuration on these tasks: 5×5, 3-layer d = 128
     /// network, 5120 steps per task per iteration, 2000 iterations.
@@ -157,9 +160,10 @@ impl TrainConfig {
     }
 
     /// A small budget that finishes in minutes on a laptop: 1-layer d = 64
-    /// network, 1024 steps per task per iteration, 20 iterations, and
-    /// per-cell PPO ratios for both kinds of step (preco's default learner;
-    /// the `paper` preset keeps the reference's joint ratios; decisions D28).
+    /// network, 1024 steps per task per iteration, 20 iterations, per-cell
+    /// PPO ratios for both kinds of step and design rows weighted 32× (preco's
+    /// default learner; the `paper` preset keeps the reference's joint ratios
+    /// and plain means; decisions D28, D33).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
         TrainConfig {
             iterations: 20,
@@ -169,6 +173,7 @@ impl TrainConfig {
             ppo: PpoConfig {
                 design_ratio: ActionRatio::PerCell,
                 control_ratio: ActionRatio::PerCell,
+                design_weight: SMALL_DESIGN_WEIGHT,
                 ..PpoConfig::default()
             },
             eval_interval: 5,

@@ -26,8 +26,11 @@ fn tiny(token_dim: usize, n_cells: usize) -> PolicyConfig {
     }
 }
 
-#[test]
-fn ppo_loss_gradients_match_finite_differences() {
+/// A policy and an 8-row minibatch of its own sampled actions (3 design
+/// rows; padding and actuators varying by row), with old log-probs and values
+/// offset from the current ones so that ratios and values are inside their
+/// clip ranges but away from the kinks.
+fn sampled_minibatch() -> (Policy, PolicyInput, Targets) {
     let c = tiny(10, 4);
     let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
     let mut rng = StdRng::seed_from_u64(5);
@@ -48,8 +51,6 @@ fn ppo_loss_gradients_match_finite_differences() {
     let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
     let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
     let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
-    // Old log-probs and values offset from the current ones so the ratio and
-    // value are inside their clip ranges but away from the kinks.
     let old_lp: Vec<f32> = pick(&acted.log_probs).iter().map(|x| x + 0.03).collect();
     let old_v: Vec<f32> = pick(&acted.values).iter().map(|x| x - 0.02).collect();
     let targets = Targets {
@@ -67,6 +68,12 @@ fn ppo_loss_gradients_match_finite_differences() {
         old_design_cell_log_probs: None,
         old_control_cell_log_probs: None,
     };
+    (policy, input, targets)
+}
+
+#[test]
+fn ppo_loss_gradients_match_finite_differences() {
+    let (policy, input, targets) = sampled_minibatch();
     check_gradients(&policy, &PpoConfig::default(), &input, &targets);
     // Per-cell ratios, design and control, with each live cell's old
     // log-probability offset by its share of the joint offset (4 design
@@ -106,37 +113,7 @@ fn ppo_loss_gradients_match_finite_differences() {
 /// plain mean over rows, bit for bit.
 #[test]
 fn the_design_weight_scales_only_the_design_rows_policy_and_entropy_terms() {
-    let c = tiny(10, 4);
-    let policy = Policy::new(c.clone(), 3, &Device::Cpu).unwrap();
-    let mut rng = StdRng::seed_from_u64(7);
-    let mut obs = ObsBatch::new(&c);
-    for i in 0..8 {
-        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        obs.push(ObsRow {
-            design: i < 2,
-            tokens: &tokens,
-            other: &[0.2, -0.1],
-            pad: &[0; 4],
-            act_mask: &[1, 0, 1, 1],
-        })
-        .unwrap();
-    }
-    let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
-    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
-    let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
-    let targets = Targets {
-        actions: input
-            .order
-            .iter()
-            .flat_map(|&i| acted.actions[i].clone())
-            .collect(),
-        old_log_probs: pick(&acted.log_probs).iter().map(|x| x + 0.02).collect(),
-        old_values: pick(&acted.values),
-        returns: (0..8).map(|i| i as f32 * 0.2 - 0.5).collect(),
-        advantages: vec![1.5, -0.8, 0.4, -0.3, 1.0, -1.2, 0.6, 0.2],
-        old_design_cell_log_probs: None,
-        old_control_cell_log_probs: None,
-    };
+    let (policy, input, targets) = sampled_minibatch();
     let run = |w: f64| {
         let cfg = PpoConfig {
             design_weight: w,
