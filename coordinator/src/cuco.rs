@@ -99,6 +99,10 @@ impl CucoConfig {
             ));
         }
         train.iterations = stage_iterations.iter().sum();
+        // CuCo's loss is its reference's plain mean over rows: the design
+        // weight is PreCo's remedy for one design row per episode, and the
+        // NCA takes 10 design steps in each (decisions D33).
+        train.ppo.design_weight = 1.0;
         let p = &train.policy;
         train.policy = PolicyConfig {
             layers: p.layers,

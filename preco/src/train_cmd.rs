@@ -621,6 +621,12 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
                 "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
             );
         }
+        if a.run.design_weight.is_some() {
+            bail!(
+                "--design-weight does not apply to --algo cuco (its loss is the reference's plain \
+                 mean, decisions D33)"
+            );
+        }
         let cuco = CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")?;
         CucoRun::new_on(cuco, a.out.clone(), &device)?
     };

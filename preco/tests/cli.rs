@@ -613,6 +613,25 @@ fn train_with_a_negative_or_nan_design_weight_is_an_error_naming_the_setting() {
         );
         assert!(!out.join("metrics.csv").exists(), "{arg} started a run");
     }
+    // CuCo keeps its reference's loss: the flag is refused by name.
+    let o = preco([
+        "train",
+        "--algo",
+        "cuco",
+        "--tasks",
+        "Walker-v0",
+        "--design-weight",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_ne!(o.status.code(), Some(0));
+    let e = stderr(&o);
+    assert!(
+        e.contains("--design-weight does not apply to --algo cuco") && !e.contains("panicked"),
+        "{e}"
+    );
 }
 
 #[test]
