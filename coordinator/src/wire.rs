@@ -81,6 +81,14 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             ));
         }
     }
+    if let Some(w) = s.design_weight {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(WireError::new(
+                "spec.design_weight",
+                format!("{w} is not a number ≥ 0"),
+            ));
+        }
+    }
     // Network sizes (layers, d_model, d_ff) are checked with the rest of the
     // network configuration when the job is submitted (`PolicyConfig::validate`).
     for (field, v) in [
