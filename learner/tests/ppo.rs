@@ -114,12 +114,8 @@ fn ppo_loss_gradients_match_finite_differences() {
 #[test]
 fn the_design_weight_scales_only_the_design_rows_policy_and_entropy_terms() {
     let (policy, input, targets) = sampled_minibatch();
-    let run = |w: f64| {
-        let cfg = PpoConfig {
-            design_weight: w,
-            ..PpoConfig::default()
-        };
-        let (loss, stats) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+    let run = |cfg: &PpoConfig| {
+        let (loss, stats) = ppo_loss(&policy, cfg, &input, &targets).unwrap();
         let grads: Vec<f32> = gradients(&loss, policy.vars())
             .unwrap()
             .into_iter()
@@ -127,18 +123,16 @@ fn the_design_weight_scales_only_the_design_rows_policy_and_entropy_terms() {
             .collect();
         (f64::from(loss.to_scalar::<f32>().unwrap()), grads, stats)
     };
-    let (l0, g0, s0) = run(0.0);
-    let (l1, g1, s1) = run(1.0);
-    let (l4, g4, s4) = run(4.0);
-    let (lr, gr, _) = {
-        let (loss, stats) = ppo_loss(&policy, &PpoConfig::default(), &input, &targets).unwrap();
-        let g: Vec<f32> = gradients(&loss, policy.vars())
-            .unwrap()
-            .into_iter()
-            .flatten()
-            .collect();
-        (f64::from(loss.to_scalar::<f32>().unwrap()), g, stats)
+    let weighted = |w: f64| {
+        run(&PpoConfig {
+            design_weight: w,
+            ..PpoConfig::default()
+        })
     };
+    let (l0, g0, s0) = weighted(0.0);
+    let (l1, g1, s1) = weighted(1.0);
+    let (l4, g4, s4) = weighted(4.0);
+    let (lr, gr, _) = run(&PpoConfig::default());
     assert_eq!(
         (l1.to_bits(), &g1),
         (lr.to_bits(), &gr),
