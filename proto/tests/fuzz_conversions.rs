@@ -811,7 +811,7 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
         })
 }
 
-const ASSIGNMENT_FIELDS: [&str; 14] = [
+const ASSIGNMENT_FIELDS: [&str; 15] = [
     "slot",
     "slot.job_id",
     "slot.task_index",
@@ -824,6 +824,7 @@ const ASSIGNMENT_FIELDS: [&str; 14] = [
     "height",
     "gamma",
     "fixed_body",
+    "fixed_connections",
     "policy_config_json",
     "other_dim",
 ];
