@@ -7,8 +7,10 @@ use crate::random::random_baseline;
 use crate::{io, write_file, ExperimentError, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
+use std::panic::{self, AssertUnwindSafe};
 use std::path::Path;
 use std::process::{Command, Stdio};
+use std::sync::mpsc;
 use std::time::Instant;
 
 /// The marker of a finished step, written after its child exited 0.
@@ -115,28 +117,101 @@ pub fn read_done(step: &Step, out: &Path) -> Result<Option<DoneMarker>> {
     }
 }
 
-/// Runs `plan` under `out` with the `preco` binary `exe`. `observe(k, n,
-/// step, outcome)` is called before each step (`None`) and after it.
-/// Stops at the first failing step, naming it; rerunning continues there.
+/// Runs `plan` under `out` with the `preco` binary `exe`, up to `jobs`
+/// steps at a time: a step starts once the steps it needs
+/// ([`Plan::needs`]) are done, in plan order otherwise. `observe(k, n,
+/// step, outcome)` is called (on this thread) when step `k` starts (`None`)
+/// and when it finishes. The first failing step stops new starts; the
+/// running ones finish, and the error names the failed step. Rerunning
+/// continues where it stopped. Each step is its own seeded process, so the
+/// results do not depend on `jobs`.
 pub fn run_plan(
     plan: &Plan,
     out: &Path,
     exe: &Path,
     algos: &BTreeSet<String>,
+    jobs: usize,
     mut observe: impl FnMut(usize, usize, &Step, Option<&StepOutcome>),
 ) -> Result<Vec<StepOutcome>> {
     let n = plan.steps.len();
-    let mut outcomes = Vec::with_capacity(n);
-    for (k, step) in plan.steps.iter().enumerate() {
-        observe(k, n, step, None);
-        let outcome = run_step(step, out, exe, algos)?;
-        observe(k, n, step, Some(&outcome));
-        outcomes.push(outcome);
+    let jobs = jobs.max(1);
+    let needs: Vec<Vec<usize>> = (0..n).map(|i| plan.needs(i)).collect();
+    let threads = child_threads(jobs);
+    let mut outcomes: Vec<Option<StepOutcome>> = vec![None; n];
+    let mut started = vec![false; n];
+    let mut failure: Option<ExperimentError> = None;
+    std::thread::scope(|scope| {
+        let (done_tx, done_rx) = mpsc::channel::<(usize, Result<StepOutcome>)>();
+        let mut running = 0;
+        loop {
+            if failure.is_none() {
+                for i in 0..n {
+                    if running == jobs {
+                        break;
+                    }
+                    if started[i] || needs[i].iter().any(|&d| outcomes[d].is_none()) {
+                        continue;
+                    }
+                    started[i] = true;
+                    running += 1;
+                    let step = &plan.steps[i];
+                    observe(i, n, step, None);
+                    let tx = done_tx.clone();
+                    scope.spawn(move || {
+                        let r = panic::catch_unwind(AssertUnwindSafe(|| {
+                            run_step(step, out, exe, algos, threads)
+                        }))
+                        .unwrap_or_else(|_| {
+                            Err(ExperimentError::StepPanicked {
+                                step: step.id.clone(),
+                            })
+                        });
+                        // The receiver outlives every step thread.
+                        let _ = tx.send((i, r));
+                    });
+                }
+            }
+            if running == 0 {
+                break;
+            }
+            // Every running step sends exactly once (panics included).
+            let Ok((i, r)) = done_rx.recv() else { break };
+            running -= 1;
+            match r {
+                Ok(o) => {
+                    observe(i, n, &plan.steps[i], Some(&o));
+                    outcomes[i] = Some(o);
+                }
+                Err(e) => {
+                    failure.get_or_insert(e);
+                }
+            }
+        }
+    });
+    if let Some(e) = failure {
+        return Err(e);
     }
-    Ok(outcomes)
+    Ok(outcomes.into_iter().flatten().collect())
 }
 
-fn run_step(step: &Step, out: &Path, exe: &Path, algos: &BTreeSet<String>) -> Result<StepOutcome> {
+/// `RAYON_NUM_THREADS` for each child when `jobs` steps share the machine:
+/// the cores divided among them (none set for one job, or when the caller
+/// set it).
+fn child_threads(jobs: usize) -> Option<usize> {
+    if jobs == 1 || std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return None;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    Some((cores / jobs).max(1))
+}
+
+fn run_step(
+    step: &Step,
+    out: &Path,
+    exe: &Path,
+    algos: &BTreeSet<String>,
+    threads: Option<usize>,
+) -> Result<StepOutcome> {
     let span = tracing::info_span!("step", step = %step.id, task = %step.task);
     let _g = span.enter();
     let dir = step.dir(out);
@@ -191,7 +266,7 @@ fn run_step(step: &Step, out: &Path, exe: &Path, algos: &BTreeSet<String>) -> Re
                 },
                 out,
             );
-            run_child(step, exe, &args, &dir)?;
+            run_child(step, exe, &args, &dir, threads)?;
             format!("preco {}", args.join(" "))
         }
     };
@@ -212,7 +287,13 @@ fn run_step(step: &Step, out: &Path, exe: &Path, algos: &BTreeSet<String>) -> Re
     Ok(StepOutcome::Ran { resumed, seconds })
 }
 
-fn run_child(step: &Step, exe: &Path, args: &[String], dir: &Path) -> Result<()> {
+fn run_child(
+    step: &Step,
+    exe: &Path,
+    args: &[String],
+    dir: &Path,
+    threads: Option<usize>,
+) -> Result<()> {
     let log_path = dir.join(STEP_LOG);
     let log = std::fs::OpenOptions::new()
         .create(true)
@@ -223,6 +304,9 @@ fn run_child(step: &Step, exe: &Path, args: &[String], dir: &Path) -> Result<()>
     tracing::info!(command = %format!("preco {}", args.join(" ")), "running");
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stderr(err_log);
+    if let Some(t) = threads {
+        cmd.env("RAYON_NUM_THREADS", t.to_string());
+    }
     if step.kind == StepKind::ZeroShot {
         let output = cmd
             .stdout(Stdio::piped())
@@ -260,6 +344,7 @@ mod tests {
     use super::*;
     use crate::budget::Budget;
     use crate::plan::{Method, PlanOptions, Table};
+    use std::path::PathBuf;
 
     fn scratch_plan() -> Plan {
         Plan::new(PlanOptions {
@@ -283,6 +368,7 @@ mod tests {
             &out,
             Path::new("/bin/false"),
             &BTreeSet::new(),
+            1,
             |k, _, s, o| seen.push((k, s.id.clone(), o.cloned())),
         )
         .unwrap_err();
@@ -322,6 +408,7 @@ mod tests {
             &out,
             Path::new("/bin/false"),
             &BTreeSet::new(),
+            1,
             |_, _, _, _| {},
         )
         .unwrap_err();
@@ -342,6 +429,7 @@ mod tests {
             &out,
             Path::new("/bin/false"),
             &BTreeSet::new(),
+            1,
             |_, _, _, _| {},
         )
         .unwrap();
@@ -350,6 +438,85 @@ mod tests {
             vec![StepOutcome::Skipped, StepOutcome::Unavailable("ga")]
         );
         std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    /// A stand-in `preco` that logs `start DIR` and `end DIR` (its `--out`)
+    /// around a half-second sleep.
+    fn logging_exe(dir: &Path) -> (PathBuf, PathBuf) {
+        use std::os::unix::fs::PermissionsExt;
+        let log = dir.join("calls.log");
+        let exe = dir.join("fake-preco");
+        let script = format!(
+            "#!/bin/sh\nout=\"\"; prev=\"\"\nfor a in \"$@\"; do [ \"$prev\" = --out ] && out=\"$a\"; prev=\"$a\"; done\n\
+             echo \"start $out\" >> '{0}'\nsleep 0.5\necho \"end $out\" >> '{0}'\n",
+            log.display()
+        );
+        std::fs::write(&exe, script).unwrap();
+        std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).unwrap();
+        (exe, log)
+    }
+
+    #[test]
+    fn two_jobs_overlap_independent_steps_and_start_a_fine_tune_only_after_its_pre_training() {
+        let root = std::env::temp_dir().join(format!("preco-exp-jobs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let (exe, log) = logging_exe(&root);
+        let plan = Plan::new(PlanOptions {
+            tables: vec![Table::One],
+            budget: Budget::Tiny.spec(),
+            seeds: vec![1],
+            methods: vec![Method::Preco, Method::Scratch],
+            extended: false,
+            targets: Some(vec!["Hurdler-v0".into()]),
+        });
+        let ids: Vec<&str> = plan.steps.iter().map(|s| s.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "seed1/preco/pretrain",
+                "seed1/preco/Hurdler-v0",
+                "seed1/scratch/Hurdler-v0"
+            ]
+        );
+        let out = root.join("out");
+        let order = |jobs: usize| {
+            let _ = std::fs::remove_dir_all(&out);
+            let _ = std::fs::remove_file(&log);
+            let o = run_plan(&plan, &out, &exe, &BTreeSet::new(), jobs, |_, _, _, _| {}).unwrap();
+            assert_eq!(o.len(), 3);
+            assert!(o
+                .iter()
+                .all(|x| matches!(x, StepOutcome::Ran { resumed: false, .. })));
+            assert!(plan
+                .steps
+                .iter()
+                .all(|s| s.dir(&out).join(DONE_FILE).exists()));
+            let text = std::fs::read_to_string(&log).unwrap();
+            let rel = format!("{}/", out.display());
+            text.lines()
+                .map(|l| l.replace(&rel, ""))
+                .collect::<Vec<_>>()
+        };
+        let at = |lines: &[String], l: &str| lines.iter().position(|x| x == l).unwrap();
+        let two = order(2);
+        // The scratch run needs nothing: it runs beside the pre-training.
+        assert!(
+            at(&two, "start seed1/scratch/Hurdler-v0") < at(&two, "end seed1/preco/pretrain"),
+            "{two:?}"
+        );
+        assert!(
+            at(&two, "start seed1/preco/Hurdler-v0") > at(&two, "end seed1/preco/pretrain"),
+            "{two:?}"
+        );
+        // One job: plan order, one step at a time.
+        let one = order(1);
+        let sequential: Vec<String> = ids
+            .iter()
+            .flat_map(|id| [format!("start {id}"), format!("end {id}")])
+            .collect();
+        assert_eq!(one, sequential);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]

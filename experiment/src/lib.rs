@@ -88,6 +88,12 @@ pub enum ExperimentError {
         /// The planned command line.
         planned: String,
     },
+    /// A step's thread panicked (a bug); rerunning continues it.
+    #[error("step {step} panicked; rerun the same command to continue")]
+    StepPanicked {
+        /// The step's id.
+        step: String,
+    },
     /// The random baseline's simulation failed.
     #[error("random baseline on {task}: {message}")]
     Env {

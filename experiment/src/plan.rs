@@ -704,6 +704,31 @@ impl Plan {
         });
     }
 
+    /// The earlier steps step `i` reads from: those whose directory one of
+    /// its arguments names (a fine-tune's `--from OUT/seedS/preco/pretrain`,
+    /// a zero-shot's checkpoint), other than its own `--out`. A plan lists a
+    /// step after everything it needs, so `--jobs` can start a step as soon
+    /// as these are done.
+    pub fn needs(&self, i: usize) -> Vec<usize> {
+        let step = &self.steps[i];
+        let own = Path::new(&step.id);
+        let paths: Vec<&Path> = step
+            .args
+            .iter()
+            .chain(&step.resume_args)
+            .filter_map(|a| match a {
+                Arg::Out(p) if !p.starts_with(own) => Some(p.as_path()),
+                _ => None,
+            })
+            .collect();
+        (0..i)
+            .filter(|&j| {
+                let dir = Path::new(&self.steps[j].id);
+                paths.iter().any(|p| p.starts_with(dir))
+            })
+            .collect()
+    }
+
     /// The plan as text: one line per step with its command line (`--dry-run`).
     pub fn describe(&self, out: &Path) -> String {
         let mut s = String::new();
@@ -923,6 +948,25 @@ mod tests {
         assert_eq!((pre, ft), (4, 20));
         // 4 pre-trainings + 5 scratch + GA 5 + long scratch 10 (5 shared) + sep 10.
         assert_eq!(train, 4 + 5 + 5 + 10 + 10);
+    }
+
+    #[test]
+    fn fine_tunes_and_zero_shots_need_their_pre_training_and_scratch_runs_need_nothing() {
+        let p = Plan::new(options("all", Budget::Reduced, &[1]));
+        let id = |j: usize| p.steps[j].id.as_str();
+        for (i, s) in p.steps.iter().enumerate() {
+            let needs: Vec<&str> = p.needs(i).into_iter().map(id).collect();
+            match s.kind {
+                StepKind::Finetune | StepKind::ZeroShot => {
+                    let method = s.id.split('/').nth(1).unwrap();
+                    assert_eq!(needs, [format!("seed1/{method}/pretrain")], "{}", s.id)
+                }
+                StepKind::Train | StepKind::Random => {
+                    assert!(needs.is_empty(), "{}: {needs:?}", s.id)
+                }
+            }
+        }
+        assert!(p.steps.iter().any(|s| s.kind == StepKind::Finetune));
     }
 
     #[test]

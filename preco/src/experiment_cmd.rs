@@ -49,6 +49,12 @@ pub struct ExperimentArgs {
     /// Only these targets and Table 3 tasks (tests).
     #[arg(long, hide = true)]
     targets: Option<String>,
+    /// Steps run at once (each a `preco` process with the cores divided
+    /// among them: one thread each on 2 cores); a fine-tune or zero-shot
+    /// starts once its pre-training is done. Default: one per core. The
+    /// results do not depend on it.
+    #[arg(long)]
+    jobs: Option<usize>,
     /// No progress bar (log lines only).
     #[arg(long)]
     quiet: bool,
@@ -104,19 +110,24 @@ pub fn experiment(a: ExperimentArgs) -> Result<ExitCode> {
             );
             b
         };
+        let jobs = match a.jobs {
+            Some(0) => anyhow::bail!("--jobs 0: must be at least 1"),
+            Some(j) => j,
+            None => std::thread::available_parallelism().map_or(1, |c| c.get()),
+        };
         let result = run_plan(
             &plan,
             &a.out,
             &exe,
             &algos,
+            jobs,
             |k, n, step, outcome| match outcome {
                 None => {
-                    bar.set_position(k as u64);
                     bar.set_message(step.id.clone());
                     tracing::info!(step = %step.id, k = k + 1, n, "step");
                 }
                 Some(o) => {
-                    bar.set_position(k as u64 + 1);
+                    bar.inc(1);
                     if let StepOutcome::Ran { resumed, seconds } = o {
                         tracing::info!(step = %step.id, resumed, seconds, "step finished");
                     }

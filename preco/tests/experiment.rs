@@ -50,7 +50,9 @@ const TINY: [&str; 8] = [
 #[test]
 fn a_tiny_experiment_runs_end_to_end_writes_results_and_pictures_and_a_rerun_skips_every_step() {
     let out = out_dir("e2e");
-    let mut args = vec!["--table", "all"];
+    // Two steps at a time: the scratch run and the random baseline beside
+    // the pre-training, the fine-tune and zero-shot after it.
+    let mut args = vec!["--table", "all", "--jobs", "2"];
     args.extend(TINY);
     let stdout = run(&args, &out);
     assert!(
@@ -133,6 +135,20 @@ fn a_tiny_experiment_runs_end_to_end_writes_results_and_pictures_and_a_rerun_ski
         &out,
     );
     assert_eq!(read(&out.join("results.csv")), csv);
+    // One step at a time gives the same bytes: every checkpoint, the results.
+    let sequential = out_dir("e2e-one-job");
+    let mut one_job = vec!["--table", "all", "--jobs", "1"];
+    one_job.extend(TINY);
+    run(&one_job, &sequential);
+    for s in [steps[0], steps[3], steps[4]] {
+        let f = Path::new(s).join("checkpoint.safetensors");
+        assert!(
+            read(&out.join(&f)) == read(&sequential.join(&f)),
+            "{s}: --jobs 1 and --jobs 2 trained different weights"
+        );
+    }
+    assert_eq!(read(&sequential.join("results.csv")), csv);
+    std::fs::remove_dir_all(&sequential).unwrap();
     std::fs::remove_dir_all(&out).unwrap();
 }
 
