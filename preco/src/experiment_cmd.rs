@@ -54,7 +54,7 @@ pub struct ExperimentArgs {
     /// starts once its pre-training is done. Default: one per core. The
     /// results do not depend on it.
     #[arg(long)]
-    jobs: Option<usize>,
+    jobs: Option<std::num::NonZeroUsize>,
     /// No progress bar (log lines only).
     #[arg(long)]
     quiet: bool,
@@ -110,11 +110,10 @@ pub fn experiment(a: ExperimentArgs) -> Result<ExitCode> {
             );
             b
         };
-        let jobs = match a.jobs {
-            Some(0) => anyhow::bail!("--jobs 0: must be at least 1"),
-            Some(j) => j,
-            None => std::thread::available_parallelism().map_or(1, |c| c.get()),
-        };
+        let jobs = a
+            .jobs
+            .or_else(|| std::thread::available_parallelism().ok())
+            .map_or(1, |j| j.get());
         let result = run_plan(
             &plan,
             &a.out,
