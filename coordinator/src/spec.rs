@@ -3,6 +3,10 @@
 //! the same words give the same [`TrainConfig`] embedded and as a job.
 
 use crate::train::TrainConfig;
+
+/// The small preset's learning-rate horizon when a run keeps its iterations
+/// (decisions D34).
+pub const SMALL_LR_HORIZON: usize = 150;
 use preco_learner::ActionRatio;
 use preco_policy::Variant;
 use serde::{Deserialize, Serialize};
@@ -11,8 +15,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Preset {
-    /// 1 layer, d = 64, 1024 steps per task per iteration, 20 iterations:
-    /// minutes on a laptop.
+    /// 1 layer, d = 64, 2048 steps per task per iteration, 60 iterations
+    /// with the learning rate decaying over 150 (decisions D34): the main
+    /// job, half an hour on 2 cores.
     #[default]
     Small,
     /// The paper: 3 layers, d = 128, 5120 steps per task, 2000 iterations.
@@ -26,6 +31,17 @@ impl Preset {
             "small" => Some(Preset::Small),
             "paper" => Some(Preset::Paper),
             _ => None,
+        }
+    }
+
+    /// The learning-rate horizon of a run on the preset's own iterations:
+    /// the small preset's 60 iterations are the first 60 of the reduced
+    /// pre-training's 150-iteration decay (decisions D34); `None` decays
+    /// over the run's iterations, as the reference does.
+    pub fn lr_horizon(self) -> Option<usize> {
+        match self {
+            Preset::Small => Some(SMALL_LR_HORIZON),
+            Preset::Paper => None,
         }
     }
 
@@ -99,6 +115,7 @@ impl RunSpec {
     /// The configuration: `base` (a config file) or the preset on the
     /// spec's tasks, then every override that is set.
     pub fn to_config(&self, base: Option<TrainConfig>) -> TrainConfig {
+        let from_preset = base.is_none();
         let mut c = match base {
             Some(mut c) => {
                 if !self.tasks.is_empty() {
@@ -114,6 +131,12 @@ impl RunSpec {
                     $field = v;
                 }
             };
+        }
+        // D34: the preset's horizon goes with the preset's iterations; a run
+        // that names its iterations decays over them unless it names a
+        // horizon too.
+        if from_preset && self.iterations.is_none() {
+            c.lr_horizon = self.preset.lr_horizon();
         }
         set!(c.iterations, self.iterations);
         set!(c.steps_per_task, self.steps_per_task);

@@ -159,15 +159,17 @@ impl TrainConfig {
         }
     }
 
-    /// A small budget that finishes in minutes on a laptop: 1-layer d = 64
-    /// network, 1024 steps per task per iteration, 20 iterations, per-cell
+    /// A small budget, the main job (half an hour on 2 cores): 1-layer d = 64
+    /// network, 2048 steps per task per iteration, 60 iterations (a preset
+    /// run without `--iterations` decays its learning rate over 150, see
+    /// [`crate::Preset::lr_horizon`]; decisions D34), per-cell
     /// PPO ratios for both kinds of step and design rows weighted 32× (preco's
     /// default learner; the `paper` preset keeps the reference's joint ratios
     /// and plain means; decisions D28, D33).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
         TrainConfig {
-            iterations: 20,
-            steps_per_task: 1024,
+            iterations: 60,
+            steps_per_task: 2048,
             envs_per_task: 8,
             policy: PolicyConfig::reference_small(25, 0),
             ppo: PpoConfig {
@@ -925,7 +927,9 @@ impl Trainer {
             format!("constant {} (--lr-horizon 0)", fmt_lr(c.ppo.lr))
         } else {
             let why = match (c.lr_horizon, self.planned_before) {
-                (Some(_), _) => "--lr-horizon".to_string(),
+                (Some(_), _) => {
+                    "a fixed horizon: --lr-horizon, or the main job's (D34)".to_string()
+                }
                 (None, Some(before)) if before < c.iterations => {
                     format!("horizon extended from {before} by --iterations on resume")
                 }

@@ -25,8 +25,9 @@ pub const PRETRAIN_TASKS: &str = "Walker-v0,PlatformJumper-v0,UpStepper-v0,Obsta
 /// Budget presets.
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum PresetArg {
-    /// 1 layer, d = 64, 1024 steps per task per iteration, 20 iterations:
-    /// minutes on a laptop.
+    /// 1 layer, d = 64, 2048 steps per task per iteration, 60 iterations,
+    /// the learning rate decaying over 150 unless --iterations is given
+    /// (decisions D34): half an hour on 2 cores.
     Small,
     /// The paper: 3 layers, d = 128, 5120 steps per task, 2000 iterations.
     Paper,
@@ -135,7 +136,8 @@ pub struct RunFlags {
     /// Iterations over which the learning rate decays linearly to 0
     /// (default: `--iterations`, also the new one of `--resume
     /// --iterations N`; an explicit horizon is kept on resume; decisions
-    /// D27). Give the planned length of a longer run to reproduce its first
+    /// D27; the small preset's run without `--iterations` decays over 150,
+    /// D34). Give the planned length of a longer run to reproduce its first
     /// iterations, e.g. 2000 for the first 1M steps of the paper's
     /// from-scratch run.
     #[arg(long)]
@@ -609,6 +611,11 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
             );
         }
         let mut config = build_config(&a)?;
+        // D34: the preset's horizon counts PreCo iterations; each CuCo stage
+        // decays over its own unless --lr-horizon says.
+        if a.config.is_none() {
+            config.lr_horizon = a.run.lr_horizon;
+        }
         // CuCo's controller and critic are the reference-small transformer
         // (1 layer, d 64, feed-forward 128) whatever the preset, unless the
         // flags say otherwise (decisions D30).

@@ -827,7 +827,8 @@ fn extending_a_run_on_resume_extends_its_learning_rate_decay_and_logs_the_schedu
     assert_code(&o, 0, "resume to 3 iterations");
     assert!(
         stderr(&o).contains(
-            "lr schedule: linear 2.5e-4 → 0 over 2 iterations (--lr-horizon); resuming at \
+            "lr schedule: linear 2.5e-4 → 0 over 2 iterations (a fixed horizon: --lr-horizon, or the main job's \
+             (D34)); resuming at \
              iteration 1 with lr 1.25e-4; iteration 2 runs at lr 0"
         ),
         "{}",

@@ -66,6 +66,9 @@ fn start(a: &TrainArgs) -> Result<MecoTrainer> {
     if a.config.is_none() {
         if a.run.iterations.is_none() {
             config.iterations = settings.outer_steps_for(config.iterations, config.tasks.len());
+            // D34: the preset's horizon counts PreCo iterations; MeCo's
+            // decays over its own outer steps unless --lr-horizon says.
+            config.lr_horizon = a.run.lr_horizon;
         }
         if a.run.eval_interval.is_none() {
             config.eval_interval = 1;

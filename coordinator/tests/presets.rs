@@ -1,0 +1,63 @@
+//! The presets' learning-rate schedules (decisions D34): the small preset's
+//! main job is the first 60 iterations of a 150-iteration decay; a run that
+//! names its iterations decays over them, as the reference does.
+
+use preco_coordinator::{Preset, RunSpec, TrainConfig, SMALL_LR_HORIZON};
+
+fn spec(preset: Preset) -> RunSpec {
+    RunSpec {
+        tasks: vec!["Walker-v0".into()],
+        preset,
+        ..RunSpec::default()
+    }
+}
+
+#[test]
+fn the_main_job_runs_60_iterations_of_a_150_iteration_decay() {
+    let c = spec(Preset::Small).to_config(None);
+    assert_eq!((c.iterations, c.steps_per_task), (60, 2048));
+    assert_eq!(c.lr_horizon, Some(SMALL_LR_HORIZON));
+    assert_eq!(SMALL_LR_HORIZON, 150);
+    // At the last iteration the rate is still 61 % of its start.
+    let last = c.lr_at(c.iterations - 1) / c.ppo.lr;
+    assert!((last - (1.0 - 59.0 / 150.0)).abs() < 1e-12, "{last}");
+}
+
+#[test]
+fn a_preset_run_that_names_its_iterations_decays_over_them() {
+    let mut s = spec(Preset::Small);
+    s.iterations = Some(300);
+    let c = s.to_config(None);
+    assert_eq!(c.lr_horizon, None);
+    assert_eq!(c.lr_decay_horizon(), 300);
+    s.iterations = Some(60);
+    assert_eq!(s.to_config(None).lr_decay_horizon(), 60);
+}
+
+#[test]
+fn a_named_horizon_wins_with_or_without_iterations() {
+    let mut s = spec(Preset::Small);
+    s.lr_horizon = Some(7);
+    assert_eq!(s.to_config(None).lr_horizon, Some(7));
+    s.iterations = Some(3);
+    assert_eq!(s.to_config(None).lr_horizon, Some(7));
+}
+
+#[test]
+fn the_paper_preset_decays_over_its_iterations() {
+    let c = spec(Preset::Paper).to_config(None);
+    assert_eq!(c.lr_horizon, None);
+    assert_eq!(c.lr_decay_horizon(), 2000);
+}
+
+#[test]
+fn a_config_file_keeps_its_own_horizon() {
+    let mut base = TrainConfig::small(vec!["Walker-v0".into()]);
+    base.lr_horizon = None;
+    let c = spec(Preset::Small).to_config(Some(base.clone()));
+    assert_eq!(c.lr_horizon, None);
+    base.lr_horizon = Some(9);
+    let mut s = spec(Preset::Small);
+    s.iterations = Some(4);
+    assert_eq!(s.to_config(Some(base)).lr_horizon, Some(9));
+}
