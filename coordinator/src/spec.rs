@@ -3,13 +3,13 @@
 //! the same words give the same [`TrainConfig`] embedded and as a job.
 
 use crate::train::TrainConfig;
+use preco_learner::ActionRatio;
+use preco_policy::Variant;
+use serde::{Deserialize, Serialize};
 
 /// The small preset's learning-rate horizon when a run keeps its iterations
 /// (decisions D34).
 pub const SMALL_LR_HORIZON: usize = 150;
-use preco_learner::ActionRatio;
-use preco_policy::Variant;
-use serde::{Deserialize, Serialize};
 
 /// Budget presets.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
