@@ -1,5 +1,6 @@
-//! The GA loop of `examples/ga/run.py`, one trained robot at a time, with
-//! a checkpoint after each (D29).
+//! The GA loop of `examples/ga/run.py`: the untrained robots of a generation
+//! train in parallel, and are recorded one at a time in population order,
+//! with a checkpoint after each (D29, D35).
 
 use crate::evolve::{body_key, mutate, sample_body, survival_percent, survivor_count};
 use crate::mlp::PARAM_NAMES;
@@ -9,6 +10,7 @@ use preco_policy::store::{ArrayData, TensorFile};
 use preco_sim::Body;
 use preco_streams::stream;
 use preco_telemetry::MetricsSink;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -206,6 +208,12 @@ pub struct GaRun {
     seen: HashSet<String>,
     out: PathBuf,
     metrics: Option<MetricsSink>,
+    /// Robots trained at once (D35); does not change any result.
+    robots_at_once: usize,
+    /// Robots trained ahead of their turn to be recorded: (robot index,
+    /// training). Not checkpointed: a resumed run retrains them, with the
+    /// same streams, so the same bytes.
+    trained_ahead: Vec<(usize, RobotTraining)>,
 }
 
 fn to_body(codes: &[Vec<i64>]) -> Body {
@@ -259,6 +267,8 @@ impl GaRun {
             seen,
             out,
             metrics: None,
+            robots_at_once: rayon::current_num_threads(),
+            trained_ahead: Vec::new(),
         };
         run.save_checkpoint()?;
         Ok(run)
@@ -291,7 +301,17 @@ impl GaRun {
             seen,
             out,
             metrics: None,
+            robots_at_once: rayon::current_num_threads(),
+            trained_ahead: Vec::new(),
         })
+    }
+
+    /// Trains up to `n` robots of a generation at once (default: the
+    /// thread pool's size). Every robot has its own streams and results are
+    /// recorded in population order, so any `n` gives the same bytes (D35).
+    pub fn with_robots_at_once(mut self, n: std::num::NonZeroUsize) -> GaRun {
+        self.robots_at_once = n.get();
+        self
     }
 
     /// The settings.
@@ -323,7 +343,9 @@ impl GaRun {
         Ok(())
     }
 
-    /// Trains the next untrained robot, or breeds the next generation, or
+    /// Records the next untrained robot (training it, with up to
+    /// `robots_at_once − 1` of the generation's later untrained robots, if
+    /// it has not been trained ahead), or breeds the next generation, or
     /// says the run is finished; each step ends with a checkpoint.
     pub fn step(&mut self) -> Result<Progress, GaError> {
         if self.state.finished {
@@ -351,10 +373,41 @@ impl GaRun {
         }
     }
 
+    /// Trains member `k` and the next untrained members after it, up to
+    /// `robots_at_once` in all, in parallel.
+    fn train_ahead(&mut self, k: usize) -> Result<(), GaError> {
+        let batch: Vec<(usize, Body)> = self.state.population[k..]
+            .iter()
+            .filter(|m| m.fitness.is_none())
+            .take(self.robots_at_once)
+            .map(|m| (m.robot, to_body(&m.body)))
+            .collect();
+        let (inner, seed) = (&self.config.inner, self.config.seed);
+        // Pool threads do not inherit the caller's span (job, task).
+        let span = tracing::Span::current();
+        let trained = batch
+            .par_iter()
+            .map(|(robot, body)| {
+                let t = span.in_scope(|| train_robot(inner, body, seed, *robot))?;
+                Ok((*robot, t))
+            })
+            .collect::<Result<Vec<_>, GaError>>()?;
+        self.trained_ahead.extend(trained);
+        Ok(())
+    }
+
     fn train_member(&mut self, k: usize) -> Result<RobotReport, GaError> {
         let m = self.state.population[k].clone();
         let body = to_body(&m.body);
-        let trained = train_robot(&self.config.inner, &body, self.config.seed, m.robot)?;
+        if !self.trained_ahead.iter().any(|(r, _)| *r == m.robot) {
+            self.train_ahead(k)?;
+        }
+        let at = self
+            .trained_ahead
+            .iter()
+            .position(|(r, _)| *r == m.robot)
+            .expect("train_ahead trains member k first");
+        let (_, trained) = self.trained_ahead.remove(at);
         self.state.population[k].fitness = Some(trained.fitness);
         self.state.trained += 1;
         self.state.timesteps += self.config.inner.steps_per_robot();

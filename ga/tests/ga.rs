@@ -4,6 +4,7 @@
 use preco_ga::ppo::train_robot;
 use preco_ga::{GaConfig, GaRun, InnerConfig, PpoConfig, Progress, CHECKPOINT_FILE};
 use preco_sim::Body;
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 fn tmp(name: &str) -> PathBuf {
@@ -186,7 +187,11 @@ fn a_resumed_ga_run_gives_the_same_bytes_as_an_uninterrupted_one() {
         .run_to_end(|_| {})
         .unwrap();
     {
-        let mut run = GaRun::create(tiny_config(), parts.clone()).unwrap();
+        // All four of generation 0 train at once: the crash also drops
+        // robot 3, trained ahead but not yet recorded.
+        let mut run = GaRun::create(tiny_config(), parts.clone())
+            .unwrap()
+            .with_robots_at_once(NonZeroUsize::new(4).unwrap());
         let mut trained = 0;
         while trained < 3 {
             if let Progress::Trained(_) = run.step().unwrap() {
@@ -207,6 +212,32 @@ fn a_resumed_ga_run_gives_the_same_bytes_as_an_uninterrupted_one() {
     let mut again = GaRun::resume(parts.clone()).unwrap();
     assert_eq!(again.step().unwrap(), Progress::Finished);
     for d in [whole, parts] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+#[test]
+fn robots_trained_in_parallel_give_the_same_bytes_as_one_at_a_time() {
+    let dirs: Vec<PathBuf> = [1, 3, 4]
+        .iter()
+        .map(|&n| {
+            let dir = tmp(&format!("at-once-{n}"));
+            let mut reports = Vec::new();
+            GaRun::create(tiny_config(), dir.clone())
+                .unwrap()
+                .with_robots_at_once(NonZeroUsize::new(n).unwrap())
+                .run_to_end(|r| reports.push(r.robot))
+                .unwrap();
+            // Recorded in population order whatever the batch.
+            assert_eq!(reports, [0, 1, 2, 3, 4, 5], "{n} at once");
+            dir
+        })
+        .collect();
+    let one = outputs(&dirs[0]);
+    for d in &dirs[1..] {
+        assert_eq!(outputs(d), one, "{}", d.display());
+    }
+    for d in dirs {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
