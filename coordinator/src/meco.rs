@@ -683,7 +683,10 @@ fn inner_loop(
         out.rollout_seconds += t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let mut rng = stream(config.seed, g, UPDATE_STREAM);
-        let stats = learner.update(&batches, lr, &mut rng)?;
+        // The design weight's schedule counts a task's inner iterations,
+        // each one PreCo iteration's steps per task, as the lr does (D31, D36).
+        let w = config.ppo.design_weight_at(outer * n + i);
+        let stats = learner.update_weighted(&batches, lr, w, &mut rng)?;
         out.update_seconds += t1.elapsed().as_secs_f64();
         for b in &batches {
             out.finished += b.episodes.len();

@@ -38,12 +38,14 @@ pub trait RolloutSide: Send {
 
 /// What the loop asks of the side that learns.
 pub trait UpdateSide: Send {
-    /// One update on an iteration's batches at learning rate `lr`, with
-    /// `rng` for the minibatch permutations; the version counts up by one.
+    /// One update on an iteration's batches at learning rate `lr`, design
+    /// rows weighted `design_weight` (D33, D36), with `rng` for the
+    /// minibatch permutations; the version counts up by one.
     fn update(
         &mut self,
         batches: &[TrajectoryBatch],
         lr: f64,
+        design_weight: f64,
         rng: &mut StdRng,
     ) -> Result<UpdateStats, TrainError>;
 
@@ -63,9 +65,16 @@ impl UpdateSide for Learner {
         &mut self,
         batches: &[TrajectoryBatch],
         lr: f64,
+        design_weight: f64,
         rng: &mut StdRng,
     ) -> Result<UpdateStats, TrainError> {
-        Ok(Learner::update(self, batches, lr, rng)?)
+        Ok(Learner::update_weighted(
+            self,
+            batches,
+            lr,
+            design_weight,
+            rng,
+        )?)
     }
 
     fn policy(&self) -> &Policy {

@@ -100,6 +100,9 @@ pub struct RunSpec {
     /// Weight of design rows in the PPO loss (D33).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_weight: Option<f64>,
+    /// Iterations the design weight holds for (D36).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_weight_iterations: Option<usize>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -156,6 +159,10 @@ impl RunSpec {
         set!(c.ppo.design_ratio, self.design_ratio);
         set!(c.ppo.control_ratio, self.control_ratio);
         set!(c.ppo.design_weight, self.design_weight);
+        set!(
+            c.ppo.design_weight_iterations,
+            self.design_weight_iterations.map(Some)
+        );
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

@@ -134,6 +134,11 @@ pub struct NcaDesign {
 /// The small preset's weight of design rows in the PPO loss (decisions D33).
 pub const SMALL_DESIGN_WEIGHT: f64 = 32.0;
 
+/// The iterations the small preset's design weight holds for: the main
+/// job's length, so the main job keeps it throughout and a longer run
+/// returns to the reference's plain mean after it (decisions D36).
+pub const SMALL_DESIGN_WEIGHT_ITERATIONS: usize = 60;
+
 impl TrainConfig {
     /// The paper's configuration on these tasks: 5×5, 3-layer d = 128
     /// network, 5120 steps per task per iteration, 2000 iterations.
@@ -163,9 +168,10 @@ impl TrainConfig {
     /// network, 2048 steps per task per iteration, 60 iterations (a preset
     /// run without `--iterations` decays its learning rate over 150, see
     /// [`crate::Preset::lr_horizon`]; decisions D34), per-cell
-    /// PPO ratios for both kinds of step and design rows weighted 32× (preco's
-    /// default learner; the `paper` preset keeps the reference's joint ratios
-    /// and plain means; decisions D28, D33).
+    /// PPO ratios for both kinds of step and design rows weighted 32× for
+    /// the first 60 iterations (preco's default learner; the `paper` preset
+    /// keeps the reference's joint ratios and plain means; decisions D28,
+    /// D33, D36).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
         TrainConfig {
             iterations: 60,
@@ -176,6 +182,7 @@ impl TrainConfig {
                 design_ratio: ActionRatio::PerCell,
                 control_ratio: ActionRatio::PerCell,
                 design_weight: SMALL_DESIGN_WEIGHT,
+                design_weight_iterations: Some(SMALL_DESIGN_WEIGHT_ITERATIONS),
                 ..PpoConfig::default()
             },
             eval_interval: 5,
@@ -972,7 +979,8 @@ impl Trainer {
         let rollout_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let mut rng = stream(self.config.seed, j, UPDATE_STREAM);
-        let update = self.updates.update(&batches, lr, &mut rng)?;
+        let design_weight = self.config.ppo.design_weight_at(j);
+        let update = self.updates.update(&batches, lr, design_weight, &mut rng)?;
         let update_seconds = t1.elapsed().as_secs_f64();
         let finished: Vec<_> = batches.iter().flat_map(|b| b.episodes.iter()).collect();
         let design_success_rate = if finished.is_empty() {
@@ -1031,6 +1039,20 @@ impl Trainer {
             tracing::warn!("lr schedule: {}", self.lr_schedule());
         } else {
             tracing::info!("lr schedule: {}", self.lr_schedule());
+        }
+        let p = &self.config.ppo;
+        match p.design_weight_iterations {
+            Some(0) => {}
+            _ if p.design_weight == 1.0 => {}
+            Some(n) if n < self.config.iterations => tracing::info!(
+                "design rows weighted {} for iterations 0–{}, then 1 (decisions D33, D36)",
+                p.design_weight,
+                n - 1
+            ),
+            _ => tracing::info!(
+                "design rows weighted {} throughout (decisions D33)",
+                p.design_weight
+            ),
         }
         while self.iteration < self.config.iterations {
             let mut report = self.step()?;

@@ -127,6 +127,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_ratio: ratio("spec.design_ratio", &s.design_ratio)?,
             control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
             design_weight: s.design_weight,
+            design_weight_iterations: opt(s.design_weight_iterations),
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
             fixed_connections: None,
@@ -167,6 +168,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_ratio: ratio_name(spec.design_ratio),
         control_ratio: ratio_name(spec.control_ratio),
         design_weight: spec.design_weight,
+        design_weight_iterations: u(spec.design_weight_iterations),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

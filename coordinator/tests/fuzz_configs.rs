@@ -74,6 +74,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             (
                 prop::option::weighted(0.5, wild_f64()),
                 prop::option::weighted(0.3, wild_f64()),
+                wild_count(),
             ),
             wild_count(),
             pick(&["", "joint", "per-cell"]),
@@ -94,7 +95,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             let (
                 preset,
                 (eval, ckpt, epochs, minibatches),
-                (lr, design_weight),
+                (lr, design_weight, design_weight_iterations),
                 lr_horizon,
                 dr,
                 cr,
@@ -123,6 +124,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_ratio: dr,
                 control_ratio: cr,
                 design_weight,
+                design_weight_iterations,
                 variant,
                 max_policy_lag: lag,
             }
@@ -492,6 +494,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             (
                 prop::option::weighted(0.3, wild_f64()),
                 prop::option::weighted(0.2, wild_f64()),
+                opt(count()),
             ),
             opt(count()),
             ratio.clone(),
@@ -507,7 +510,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             let (
                 epochs,
                 minibatches,
-                (lr, design_weight),
+                (lr, design_weight, design_weight_iterations),
                 lr_horizon,
                 design_ratio,
                 control_ratio,
@@ -535,6 +538,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_ratio,
                 control_ratio,
                 design_weight,
+                design_weight_iterations,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files

@@ -155,6 +155,60 @@ fn two_halves_equal_one_whole_run() {
     std::fs::remove_dir_all(&half_dir).ok();
 }
 
+#[test]
+fn the_design_weight_holds_for_its_iterations_then_design_rows_count_as_control_rows() {
+    // Thrower-v0's episodes last 300 steps: with 320 steps per environment
+    // every iteration starts new episodes, so every update has design rows.
+    let tasks = ["Thrower-v0"];
+    let config = |iterations| {
+        let mut c = tiny(&tasks, iterations);
+        c.steps_per_task = 960;
+        c
+    };
+    let weights = |name: &str, iterations: usize, w: f64, held: Option<usize>| {
+        let mut c = config(iterations);
+        c.lr_horizon = Some(3);
+        c.ppo.design_weight = w;
+        c.ppo.design_weight_iterations = held;
+        let d = dir(name);
+        let mut t = Trainer::new(c, d.clone()).unwrap();
+        t.run(|_| {}).unwrap();
+        let v = t.policy().values().unwrap();
+        std::fs::remove_dir_all(&d).ok();
+        v
+    };
+    let held_throughout = weights("dw-all", 3, 32.0, None);
+    assert_eq!(weights("dw-long", 3, 32.0, Some(3)), held_throughout);
+    let reference = weights("dw-one", 3, 1.0, None);
+    assert_ne!(reference, held_throughout);
+    assert_eq!(weights("dw-none", 3, 32.0, Some(0)), reference);
+    let held_two = weights("dw-two", 3, 32.0, Some(2));
+    assert_ne!(
+        held_two, held_throughout,
+        "iteration 2 should weight design rows 1"
+    );
+    assert_ne!(held_two, reference);
+
+    // The schedule is part of the run: it resumes as planned.
+    let planned = |iterations| {
+        let mut c = config(iterations);
+        c.lr_horizon = Some(3);
+        c.eval_interval = 1;
+        c.ppo.design_weight = 32.0;
+        c.ppo.design_weight_iterations = Some(2);
+        c
+    };
+    let half = dir("dw-half");
+    Trainer::new(planned(2), half.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    let mut rest = Trainer::resume(&half.join(CHECKPOINT_FILE), half.clone(), Some(3)).unwrap();
+    rest.run(|_| {}).unwrap();
+    assert_eq!(rest.policy().values().unwrap(), held_two);
+    std::fs::remove_dir_all(&half).ok();
+}
+
 /// A change that spoils a config.
 type Spoil = fn(&mut TrainConfig);
 

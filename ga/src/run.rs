@@ -396,18 +396,23 @@ impl GaRun {
         Ok(())
     }
 
+    /// Removes and returns robot `robot`'s training if `train_ahead` ran it.
+    fn take_trained_ahead(&mut self, robot: usize) -> Option<RobotTraining> {
+        let at = self.trained_ahead.iter().position(|(r, _)| *r == robot)?;
+        Some(self.trained_ahead.remove(at).1)
+    }
+
     fn train_member(&mut self, k: usize) -> Result<RobotReport, GaError> {
         let m = self.state.population[k].clone();
         let body = to_body(&m.body);
-        if !self.trained_ahead.iter().any(|(r, _)| *r == m.robot) {
-            self.train_ahead(k)?;
-        }
-        let at = self
-            .trained_ahead
-            .iter()
-            .position(|(r, _)| *r == m.robot)
-            .expect("train_ahead trains member k first");
-        let (_, trained) = self.trained_ahead.remove(at);
+        let trained = match self.take_trained_ahead(m.robot) {
+            Some(t) => t,
+            None => {
+                self.train_ahead(k)?;
+                self.take_trained_ahead(m.robot)
+                    .expect("train_ahead trains member k first")
+            }
+        };
         self.state.population[k].fitness = Some(trained.fitness);
         self.state.trained += 1;
         self.state.timesteps += self.config.inner.steps_per_robot();

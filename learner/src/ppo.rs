@@ -61,6 +61,13 @@ pub struct PpoConfig {
     /// control rows, so the body distribution barely moves at 1 (D33).
     #[serde(default = "default_design_weight")]
     pub design_weight: f64,
+    /// The iterations `design_weight` holds for; from this iteration on a
+    /// design row counts as much as a control row again (None: for the
+    /// whole run, as D33 first had it). The weight is a short run's remedy;
+    /// a long run that keeps it narrows its body on less evidence and learns
+    /// to move it more slowly (D36).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_weight_iterations: Option<usize>,
 }
 
 /// The PPO ratio of a step whose action has one component per cell (a
@@ -104,11 +111,21 @@ impl Default for PpoConfig {
             design_ratio: ActionRatio::Joint,
             control_ratio: ActionRatio::Joint,
             design_weight: default_design_weight(),
+            design_weight_iterations: None,
         }
     }
 }
 
 impl PpoConfig {
+    /// The weight of a design row at iteration `j` (decisions D33, D36):
+    /// `design_weight` for the first `design_weight_iterations`, then 1.
+    pub fn design_weight_at(&self, j: usize) -> f64 {
+        match self.design_weight_iterations {
+            Some(n) if j >= n => 1.0,
+            _ => self.design_weight,
+        }
+    }
+
     /// Checks every setting: counts at least 1, rates, clips and
     /// coefficients finite and in range; the error names the field and the
     /// value. (0 epochs or minibatches would do no update while the version
@@ -491,13 +508,32 @@ impl Learner {
 
     /// One PPO update on the trajectories of one iteration (any number of
     /// tasks), at learning rate `lr`; `rng` draws the minibatch permutations.
+    /// Design rows count the config's `design_weight`.
     pub fn update<R: Rng>(
         &mut self,
         batches: &[TrajectoryBatch],
         lr: f64,
         rng: &mut R,
     ) -> Result<UpdateStats, LearnerError> {
-        let cfg = self.config.clone();
+        let w = self.config.design_weight;
+        self.update_weighted(batches, lr, w, rng)
+    }
+
+    /// [`Learner::update`] with design rows weighted `design_weight` (this
+    /// iteration's value of the config's schedule,
+    /// [`PpoConfig::design_weight_at`]; decisions D36).
+    pub fn update_weighted<R: Rng>(
+        &mut self,
+        batches: &[TrajectoryBatch],
+        lr: f64,
+        design_weight: f64,
+        rng: &mut R,
+    ) -> Result<UpdateStats, LearnerError> {
+        let cfg = PpoConfig {
+            design_weight,
+            ..self.config.clone()
+        };
+        cfg.validate()?;
         let mut obs = ObsBatch::new(self.policy.config());
         let (mut actions, mut old_lp, mut old_v, mut returns) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());

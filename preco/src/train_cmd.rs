@@ -156,6 +156,11 @@ pub struct RunFlags {
     /// control row's in the PPO loss: 1 is the reference (decisions D33).
     #[arg(long)]
     design_weight: Option<f64>,
+    /// Iterations the design weight holds for; later iterations weight
+    /// design rows 1 (the small preset: 60, the main job's length; a
+    /// number ≥ --iterations keeps it throughout; decisions D36).
+    #[arg(long)]
+    design_weight_iterations: Option<usize>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -244,6 +249,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_ratio: a.design_ratio.map(ActionRatio::from),
         control_ratio: a.control_ratio.map(ActionRatio::from),
         design_weight: a.design_weight,
+        design_weight_iterations: a.design_weight_iterations,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -320,6 +326,10 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ("--design-ratio", r.design_ratio.is_some()),
         ("--control-ratio", r.control_ratio.is_some()),
         ("--design-weight", r.design_weight.is_some()),
+        (
+            "--design-weight-iterations",
+            r.design_weight_iterations.is_some(),
+        ),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()
@@ -628,9 +638,9 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
                 "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
             );
         }
-        if a.run.design_weight.is_some() {
+        if a.run.design_weight.is_some() || a.run.design_weight_iterations.is_some() {
             bail!(
-                "--design-weight does not apply to --algo cuco (its loss is the reference's plain \
+                "--design-weight and --design-weight-iterations do not apply to --algo cuco (its loss is the reference's plain \
                  mean, decisions D33)"
             );
         }

@@ -629,7 +629,8 @@ fn train_with_a_negative_or_nan_design_weight_is_an_error_naming_the_setting() {
     assert_ne!(o.status.code(), Some(0));
     let e = stderr(&o);
     assert!(
-        e.contains("--design-weight does not apply to --algo cuco") && !e.contains("panicked"),
+        e.contains("--design-weight and --design-weight-iterations do not apply to --algo cuco")
+            && !e.contains("panicked"),
         "{e}"
     );
 }

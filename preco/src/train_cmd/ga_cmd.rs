@@ -65,6 +65,10 @@ fn refuse_preco_flags(a: &TrainArgs) -> Result<()> {
         ("--design-ratio", r.design_ratio.is_some()),
         ("--control-ratio", r.control_ratio.is_some()),
         ("--design-weight", r.design_weight.is_some()),
+        (
+            "--design-weight-iterations",
+            r.design_weight_iterations.is_some(),
+        ),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
         ("--robot", a.robot.is_some()),
         ("--config", a.config.is_some()),
