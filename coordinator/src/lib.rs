@@ -32,5 +32,4 @@ pub use spec::{Preset, RunSpec, SMALL_LR_HORIZON};
 pub use train::{
     finetune_config, finetune_stats, fmt_lr, read_run, resume_config, timing_path, IterationReport,
     NcaDesign, RunProgress, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE, SMALL_DESIGN_WEIGHT,
-    SMALL_DESIGN_WEIGHT_ITERATIONS,
 };

@@ -134,11 +134,6 @@ pub struct NcaDesign {
 /// The small preset's weight of design rows in the PPO loss (decisions D33).
 pub const SMALL_DESIGN_WEIGHT: f64 = 32.0;
 
-/// The iterations the small preset's design weight holds for: the main
-/// job's length, so the main job keeps it throughout and a longer run
-/// returns to the reference's plain mean after it (decisions D36).
-pub const SMALL_DESIGN_WEIGHT_ITERATIONS: usize = 60;
-
 impl TrainConfig {
     /// The paper's configuration on these tasks: 5×5, 3-layer d = 128
     /// network, 5120 steps per task per iteration, 2000 iterations.
@@ -168,10 +163,10 @@ impl TrainConfig {
     /// network, 2048 steps per task per iteration, 60 iterations (a preset
     /// run without `--iterations` decays its learning rate over 150, see
     /// [`crate::Preset::lr_horizon`]; decisions D34), per-cell
-    /// PPO ratios for both kinds of step and design rows weighted 32× for
-    /// the first 60 iterations (preco's default learner; the `paper` preset
-    /// keeps the reference's joint ratios and plain means; decisions D28,
-    /// D33, D36).
+    /// PPO ratios for both kinds of step and design rows weighted 32×
+    /// throughout (preco's default learner; the `paper` preset keeps the
+    /// reference's joint ratios and plain means; decisions D28, D33; D36 is
+    /// the option to hold the weight for fewer iterations).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
         TrainConfig {
             iterations: 60,
@@ -182,7 +177,6 @@ impl TrainConfig {
                 design_ratio: ActionRatio::PerCell,
                 control_ratio: ActionRatio::PerCell,
                 design_weight: SMALL_DESIGN_WEIGHT,
-                design_weight_iterations: Some(SMALL_DESIGN_WEIGHT_ITERATIONS),
                 ..PpoConfig::default()
             },
             eval_interval: 5,

@@ -1,12 +1,10 @@
 //! The presets' learning-rate schedules (decisions D34): the small preset's
 //! main job is the first 60 iterations of a 150-iteration decay; a run that
 //! names its iterations decays over them, as the reference does. The small
-//! preset's design weight holds for the main job's iterations (D36).
+//! preset's design weight holds throughout unless a run says for how long
+//! (D33, D36).
 
-use preco_coordinator::{
-    Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_DESIGN_WEIGHT_ITERATIONS,
-    SMALL_LR_HORIZON,
-};
+use preco_coordinator::{Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON};
 
 fn spec(preset: Preset) -> RunSpec {
     RunSpec {
@@ -67,26 +65,18 @@ fn a_config_file_keeps_its_own_horizon() {
 }
 
 #[test]
-fn the_main_job_weights_design_rows_throughout_and_a_longer_run_returns_to_weight_1() {
-    let c = spec(Preset::Small).to_config(None);
-    assert_eq!(SMALL_DESIGN_WEIGHT_ITERATIONS, c.iterations);
-    assert_eq!(c.ppo.design_weight_at(0), SMALL_DESIGN_WEIGHT);
-    assert_eq!(
-        c.ppo.design_weight_at(c.iterations - 1),
-        SMALL_DESIGN_WEIGHT
-    );
+fn the_small_preset_weights_design_rows_throughout_unless_told_for_how_long() {
     let mut s = spec(Preset::Small);
     s.iterations = Some(200);
-    let long = s.to_config(None);
-    assert_eq!(long.ppo.design_weight_at(59), SMALL_DESIGN_WEIGHT);
-    assert_eq!(long.ppo.design_weight_at(60), 1.0);
-    assert_eq!(long.ppo.design_weight_at(199), 1.0);
-    // Named: held longer, or for none of the run.
-    s.design_weight_iterations = Some(1000);
-    assert_eq!(
-        s.to_config(None).ppo.design_weight_at(199),
-        SMALL_DESIGN_WEIGHT
-    );
+    let c = s.to_config(None);
+    assert_eq!(c.ppo.design_weight_iterations, None);
+    assert_eq!(c.ppo.design_weight_at(0), SMALL_DESIGN_WEIGHT);
+    assert_eq!(c.ppo.design_weight_at(199), SMALL_DESIGN_WEIGHT);
+    // Held for 60 (D36's measured option), or for none of the run.
+    s.design_weight_iterations = Some(60);
+    let held = s.to_config(None);
+    assert_eq!(held.ppo.design_weight_at(59), SMALL_DESIGN_WEIGHT);
+    assert_eq!(held.ppo.design_weight_at(60), 1.0);
     s.design_weight_iterations = Some(0);
     assert_eq!(s.to_config(None).ppo.design_weight_at(0), 1.0);
     // The paper preset keeps the reference's plain mean.

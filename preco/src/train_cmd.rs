@@ -157,8 +157,7 @@ pub struct RunFlags {
     #[arg(long)]
     design_weight: Option<f64>,
     /// Iterations the design weight holds for; later iterations weight
-    /// design rows 1 (the small preset: 60, the main job's length; a
-    /// number ≥ --iterations keeps it throughout; decisions D36).
+    /// design rows 1 (default: the whole run; decisions D36).
     #[arg(long)]
     design_weight_iterations: Option<usize>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
