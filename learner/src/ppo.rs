@@ -63,9 +63,9 @@ pub struct PpoConfig {
     pub design_weight: f64,
     /// The iterations `design_weight` holds for; from this iteration on a
     /// design row counts as much as a control row again (None: for the
-    /// whole run, as D33 first had it). The weight is a short run's remedy;
-    /// a long run that keeps it narrows its body on less evidence and learns
-    /// to move it more slowly (D36).
+    /// whole run, the default, as D33 has it). A named option: on Walker-v0
+    /// holding 32 for 60 iterations did no better than holding it
+    /// throughout (D36).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_weight_iterations: Option<usize>,
 }
