@@ -30,6 +30,7 @@ pub use eval::{StatsSource, TrainedPolicy};
 pub use sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 pub use spec::{Preset, RunSpec, SMALL_LR_HORIZON};
 pub use train::{
-    finetune_config, finetune_stats, fmt_lr, read_run, resume_config, timing_path, IterationReport,
-    NcaDesign, RunProgress, TrainConfig, TrainError, Trainer, CHECKPOINT_FILE, SMALL_DESIGN_WEIGHT,
+    finetune_config, finetune_stats, fmt_lr, read_run, resume_config, small_design_weight,
+    timing_path, IterationReport, NcaDesign, RunProgress, TrainConfig, TrainError, Trainer,
+    CHECKPOINT_FILE, SMALL_DESIGN_WEIGHT,
 };

@@ -131,8 +131,22 @@ pub struct NcaDesign {
     pub initial_designs: std::collections::BTreeMap<String, Vec<Vec<i64>>>,
 }
 
-/// The small preset's weight of design rows in the PPO loss (decisions D33).
+/// The small preset's weight of design rows in the PPO loss on several tasks
+/// (decisions D33).
 pub const SMALL_DESIGN_WEIGHT: f64 = 32.0;
+
+/// The small preset's design-row weight for a run on `tasks` tasks: 32 when
+/// several tasks share the one design distribution, the reference's plain
+/// mean (1) on one task. Why (D37): the 4-task main job moved on every seed
+/// at 32 and on one of three at 1, while Walker-v0 from scratch learned
+/// faster at 1.
+pub fn small_design_weight(tasks: usize) -> f64 {
+    if tasks > 1 {
+        SMALL_DESIGN_WEIGHT
+    } else {
+        1.0
+    }
+}
 
 impl TrainConfig {
     /// The paper's configuration on these tasks: 5×5, 3-layer d = 128
@@ -163,11 +177,13 @@ impl TrainConfig {
     /// network, 2048 steps per task per iteration, 60 iterations (a preset
     /// run without `--iterations` decays its learning rate over 150, see
     /// [`crate::Preset::lr_horizon`]; decisions D34), per-cell
-    /// PPO ratios for both kinds of step and design rows weighted 32×
-    /// throughout (preco's default learner; the `paper` preset keeps the
-    /// reference's joint ratios and plain means; decisions D28, D33; D36 is
-    /// the option to hold the weight for fewer iterations).
+    /// PPO ratios for both kinds of step, and design rows weighted by
+    /// [`small_design_weight`]: 32× throughout on several tasks, 1 on one
+    /// (preco's default learner; the `paper` preset keeps the reference's
+    /// joint ratios and plain means; decisions D28, D33, D37; D36 is the
+    /// option to hold the weight for fewer iterations).
     pub fn small(tasks: Vec<String>) -> TrainConfig {
+        let design_weight = small_design_weight(tasks.len());
         TrainConfig {
             iterations: 60,
             steps_per_task: 2048,
@@ -176,7 +192,7 @@ impl TrainConfig {
             ppo: PpoConfig {
                 design_ratio: ActionRatio::PerCell,
                 control_ratio: ActionRatio::PerCell,
-                design_weight: SMALL_DESIGN_WEIGHT,
+                design_weight,
                 ..PpoConfig::default()
             },
             eval_interval: 5,
@@ -1036,8 +1052,12 @@ impl Trainer {
         }
         let p = &self.config.ppo;
         match p.design_weight_iterations {
-            Some(0) => {}
-            _ if p.design_weight == 1.0 => {}
+            _ if p.design_weight == 1.0 => tracing::info!(
+                "design rows count as control rows (the reference's plain mean; decisions D33, D37)"
+            ),
+            Some(0) => tracing::info!(
+                "design rows count as control rows (--design-weight-iterations 0; decisions D36)"
+            ),
             Some(n) if n < self.config.iterations => tracing::info!(
                 "design rows weighted {} for iterations 0–{}, then 1 (decisions D33, D36)",
                 p.design_weight,

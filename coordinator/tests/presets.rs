@@ -1,10 +1,12 @@
 //! The presets' learning-rate schedules (decisions D34): the small preset's
 //! main job is the first 60 iterations of a 150-iteration decay; a run that
 //! names its iterations decays over them, as the reference does. The small
-//! preset's design weight holds throughout unless a run says for how long
-//! (D33, D36).
+//! preset weights design rows 32× on several tasks and 1× on one (D33, D37),
+//! throughout unless a run says for how long (D36).
 
-use preco_coordinator::{Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON};
+use preco_coordinator::{
+    small_design_weight, Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON,
+};
 
 fn spec(preset: Preset) -> RunSpec {
     RunSpec {
@@ -65,10 +67,20 @@ fn a_config_file_keeps_its_own_horizon() {
 }
 
 #[test]
-fn the_small_preset_weights_design_rows_throughout_unless_told_for_how_long() {
+fn the_small_preset_weights_design_rows_on_several_tasks_throughout_unless_told_for_how_long() {
     let mut s = spec(Preset::Small);
+    s.tasks = [
+        "Walker-v0",
+        "PlatformJumper-v0",
+        "UpStepper-v0",
+        "ObstacleTraverser-v0",
+    ]
+    .map(String::from)
+    .to_vec();
     s.iterations = Some(200);
     let c = s.to_config(None);
+    assert_eq!(SMALL_DESIGN_WEIGHT, 32.0);
+    assert_eq!(c.ppo.design_weight, SMALL_DESIGN_WEIGHT);
     assert_eq!(c.ppo.design_weight_iterations, None);
     assert_eq!(c.ppo.design_weight_at(0), SMALL_DESIGN_WEIGHT);
     assert_eq!(c.ppo.design_weight_at(199), SMALL_DESIGN_WEIGHT);
@@ -79,8 +91,31 @@ fn the_small_preset_weights_design_rows_throughout_unless_told_for_how_long() {
     assert_eq!(held.ppo.design_weight_at(60), 1.0);
     s.design_weight_iterations = Some(0);
     assert_eq!(s.to_config(None).ppo.design_weight_at(0), 1.0);
+    // Two tasks are several; a weight given by name wins.
+    s.tasks.truncate(2);
+    s.design_weight_iterations = None;
+    assert_eq!(s.to_config(None).ppo.design_weight, SMALL_DESIGN_WEIGHT);
+    s.design_weight = Some(4.0);
+    assert_eq!(s.to_config(None).ppo.design_weight, 4.0);
     // The paper preset keeps the reference's plain mean.
     let paper = spec(Preset::Paper).to_config(None);
     assert_eq!(paper.ppo.design_weight_at(0), 1.0);
     assert_eq!(paper.ppo.design_weight_iterations, None);
+}
+
+#[test]
+fn a_small_run_on_one_task_counts_design_rows_as_control_rows_unless_told() {
+    // From scratch and fine-tuning alike: one task (D37).
+    let mut s = spec(Preset::Small);
+    s.iterations = Some(200);
+    let c = s.to_config(None);
+    assert_eq!(c.ppo.design_weight, 1.0);
+    assert_eq!(c.ppo.design_weight_at(199), 1.0);
+    assert_eq!(small_design_weight(1), 1.0);
+    assert_eq!(small_design_weight(4), SMALL_DESIGN_WEIGHT);
+    s.design_weight = Some(SMALL_DESIGN_WEIGHT);
+    assert_eq!(
+        s.to_config(None).ppo.design_weight_at(0),
+        SMALL_DESIGN_WEIGHT
+    );
 }

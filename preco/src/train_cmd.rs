@@ -153,7 +153,8 @@ pub struct RunFlags {
     #[arg(long, value_enum)]
     control_ratio: Option<RatioArg>,
     /// Weight of a design row's surrogate and entropy terms against a
-    /// control row's in the PPO loss: 1 is the reference (decisions D33).
+    /// control row's in the PPO loss: 1 is the reference (decisions D33);
+    /// the small preset's default is 32 on several tasks, 1 on one (D37).
     #[arg(long)]
     design_weight: Option<f64>,
     /// Iterations the design weight holds for; later iterations weight
