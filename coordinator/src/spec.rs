@@ -103,6 +103,9 @@ pub struct RunSpec {
     /// Iterations the design weight holds for (D36).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_weight_iterations: Option<usize>,
+    /// Entropy coefficient of design rows (D38).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_entropy_coef: Option<f64>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -162,6 +165,10 @@ impl RunSpec {
         set!(
             c.ppo.design_weight_iterations,
             self.design_weight_iterations.map(Some)
+        );
+        set!(
+            c.ppo.design_entropy_coef,
+            self.design_entropy_coef.map(Some)
         );
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {

@@ -1068,6 +1068,12 @@ impl Trainer {
                 p.design_weight
             ),
         }
+        if let Some(c) = p.design_entropy_coef {
+            tracing::info!(
+                "design rows' entropy coefficient {c} (control rows' {}; decisions D38)",
+                p.entropy_coef
+            );
+        }
         while self.iteration < self.config.iterations {
             let mut report = self.step()?;
             let j = report.iteration;

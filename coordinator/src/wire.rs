@@ -81,12 +81,12 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             ));
         }
     }
-    if let Some(w) = s.design_weight {
-        if !(w.is_finite() && w >= 0.0) {
-            return Err(WireError::new(
-                "spec.design_weight",
-                format!("{w} is not a number ≥ 0"),
-            ));
+    for (field, v) in [
+        ("spec.design_weight", s.design_weight),
+        ("spec.design_entropy_coef", s.design_entropy_coef),
+    ] {
+        if let Some(w) = v.filter(|w| !(w.is_finite() && *w >= 0.0)) {
+            return Err(WireError::new(field, format!("{w} is not a number ≥ 0")));
         }
     }
     // Network sizes (layers, d_model, d_ff) are checked with the rest of the
@@ -128,6 +128,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             control_ratio: ratio("spec.control_ratio", &s.control_ratio)?,
             design_weight: s.design_weight,
             design_weight_iterations: opt(s.design_weight_iterations),
+            design_entropy_coef: s.design_entropy_coef,
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
             fixed_connections: None,
@@ -169,6 +170,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         control_ratio: ratio_name(spec.control_ratio),
         design_weight: spec.design_weight,
         design_weight_iterations: u(spec.design_weight_iterations),
+        design_entropy_coef: spec.design_entropy_coef,
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

@@ -75,6 +75,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 prop::option::weighted(0.5, wild_f64()),
                 prop::option::weighted(0.3, wild_f64()),
                 wild_count(),
+                prop::option::weighted(0.2, wild_f64()),
             ),
             wild_count(),
             pick(&["", "joint", "per-cell"]),
@@ -95,7 +96,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             let (
                 preset,
                 (eval, ckpt, epochs, minibatches),
-                (lr, design_weight, design_weight_iterations),
+                (lr, design_weight, design_weight_iterations, design_entropy_coef),
                 lr_horizon,
                 dr,
                 cr,
@@ -125,6 +126,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 control_ratio: cr,
                 design_weight,
                 design_weight_iterations,
+                design_entropy_coef,
                 variant,
                 max_policy_lag: lag,
             }
@@ -495,6 +497,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 prop::option::weighted(0.3, wild_f64()),
                 prop::option::weighted(0.2, wild_f64()),
                 opt(count()),
+                prop::option::weighted(0.2, wild_f64()),
             ),
             opt(count()),
             ratio.clone(),
@@ -510,7 +513,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             let (
                 epochs,
                 minibatches,
-                (lr, design_weight, design_weight_iterations),
+                (lr, design_weight, design_weight_iterations, design_entropy_coef),
                 lr_horizon,
                 design_ratio,
                 control_ratio,
@@ -539,6 +542,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 design_weight,
                 design_weight_iterations,
+                design_entropy_coef,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files
@@ -561,7 +565,10 @@ fn run_specs_resolve_or_refuse() {
         let text = serde_json::to_string(&spec).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let back: RunSpec =
             serde_json::from_str(&text).map_err(|e| TestCaseError::fail(format!("{e}: {text}")))?;
-        if spec.lr.is_none_or(f64::is_finite) && spec.design_weight.is_none_or(f64::is_finite) {
+        if [spec.lr, spec.design_weight, spec.design_entropy_coef]
+            .iter()
+            .all(|v| v.is_none_or(f64::is_finite))
+        {
             prop_assert_eq!(&back, &spec);
         }
         check_resolve(spec.to_config(base.map(|k| bases[k].clone())))
@@ -576,7 +583,13 @@ fn ppo_settings_are_checked() {
     let strategy = (
         (wild_f64(), wild_f64(), wild_f64(), wild_f64()),
         (wild_f64(), wild_f64(), wild_f64(), wild_f64()),
-        (count.clone(), count.clone(), count, wild_f64()),
+        (
+            count.clone(),
+            count.clone(),
+            count,
+            wild_f64(),
+            prop::option::of(wild_f64()),
+        ),
     );
     SUITE.run("PPO settings", 4000, strategy, |(a, b, c)| {
         let p = PpoConfig {
@@ -592,6 +605,7 @@ fn ppo_settings_are_checked() {
             minibatches: c.1,
             chunk_rows: c.2,
             design_weight: c.3,
+            design_entropy_coef: c.4,
             ..PpoConfig::default()
         };
         // The rules, in the order they are checked.
@@ -611,6 +625,7 @@ fn ppo_settings_are_checked() {
             ("value_coef", p.value_coef),
             ("entropy_coef", p.entropy_coef),
             ("design_weight", p.design_weight),
+            ("design_entropy_coef", p.design_entropy_coef.unwrap_or(0.0)),
         ];
         let first_bad = counts
             .iter()

@@ -119,3 +119,14 @@ fn a_small_run_on_one_task_counts_design_rows_as_control_rows_unless_told() {
         SMALL_DESIGN_WEIGHT
     );
 }
+
+#[test]
+fn design_rows_share_the_entropy_coefficient_of_control_rows_unless_told() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        assert_eq!(s.to_config(None).ppo.design_entropy_coef, None);
+        // D38's option, by name, on any preset.
+        s.design_entropy_coef = Some(0.05);
+        assert_eq!(s.to_config(None).ppo.design_entropy_coef, Some(0.05));
+    }
+}

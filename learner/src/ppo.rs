@@ -68,6 +68,11 @@ pub struct PpoConfig {
     /// throughout (D36).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_weight_iterations: Option<usize>,
+    /// The entropy coefficient of design rows (None: `entropy_coef`, as the
+    /// reference has it). A named option (D38): a larger one holds the body
+    /// distribution open for longer without weighting design rows' surrogate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_entropy_coef: Option<f64>,
 }
 
 /// The PPO ratio of a step whose action has one component per cell (a
@@ -112,6 +117,7 @@ impl Default for PpoConfig {
             control_ratio: ActionRatio::Joint,
             design_weight: default_design_weight(),
             design_weight_iterations: None,
+            design_entropy_coef: None,
         }
     }
 }
@@ -164,6 +170,10 @@ impl PpoConfig {
             ("value_coef", self.value_coef),
             ("entropy_coef", self.entropy_coef),
             ("design_weight", self.design_weight),
+            (
+                "design_entropy_coef",
+                self.design_entropy_coef.unwrap_or(0.0),
+            ),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, v.to_string(), "must be a number ≥ 0");
@@ -405,12 +415,31 @@ pub fn ppo_loss(
     let l2 = (v_clip - &ret)?.sqr()?;
     let value_loss = (l1.maximum(&l2)?.mean_all()? * 0.5)?;
     let entropy = ev.entropy.mean_all()?;
-    let entropy_bonus = match &row_weights {
-        Some(_) => weighted_mean(&ev.entropy)?,
-        None => entropy.clone(),
+    let entropy_bonus = match cfg.design_entropy_coef.filter(|_| nd > 0) {
+        // The reference's one coefficient: the bonus as the surrogate weighs
+        // rows, times the coefficient (bit for bit the code before D38).
+        None => {
+            (match &row_weights {
+                Some(_) => weighted_mean(&ev.entropy)?,
+                None => entropy.clone(),
+            } * cfg.entropy_coef)?
+        }
+        // D38: each row's coefficient in the mean, a design row's times its
+        // weight.
+        Some(design_coef) => {
+            let coef: Vec<f32> = (0..b)
+                .map(|i| {
+                    if i < nd {
+                        (design_coef * cfg.design_weight) as f32
+                    } else {
+                        cfg.entropy_coef as f32
+                    }
+                })
+                .collect();
+            (&ev.entropy * Tensor::from_slice(&coef, b, dev)?)?.mean_all()?
+        }
     };
-    let loss =
-        (((&value_loss * cfg.value_coef)? + &policy_loss)? - (&entropy_bonus * cfg.entropy_coef)?)?;
+    let loss = (((&value_loss * cfg.value_coef)? + &policy_loss)? - &entropy_bonus)?;
     let lr: Vec<f32> = log_ratio.to_vec1()?;
     let approx_kl = lr
         .iter()

@@ -106,6 +106,57 @@ fn ppo_loss_gradients_match_finite_differences() {
         ..cfg
     };
     check_gradients(&policy, &weighted, &input, &per_cell);
+    // Design rows with an entropy coefficient of their own (D38).
+    let design_entropy = PpoConfig {
+        design_entropy_coef: Some(0.5),
+        ..weighted
+    };
+    check_gradients(&policy, &design_entropy, &input, &per_cell);
+}
+
+/// `L = value + surrogate − c·Σ_control H / rows − c_d·w·Σ_design H / rows`:
+/// the design coefficient moves only the design rows' entropy term, at the
+/// design weight's scale, and equal to the shared coefficient it is the
+/// reference's loss (to rounding: the terms are summed in another order).
+#[test]
+fn a_design_entropy_coefficient_moves_only_the_design_rows_entropy_term() {
+    let (policy, input, targets) = sampled_minibatch();
+    let loss = |cfg: &PpoConfig| {
+        let (loss, stats) = ppo_loss(&policy, cfg, &input, &targets).unwrap();
+        (f64::from(loss.to_scalar::<f32>().unwrap()), stats)
+    };
+    let with = |w: f64, c: Option<f64>| {
+        loss(&PpoConfig {
+            design_weight: w,
+            design_entropy_coef: c,
+            ..PpoConfig::default()
+        })
+    };
+    let ev = policy.evaluate(&input, &targets.actions).unwrap();
+    let entropy: Vec<f32> = ev.entropy.to_vec1().unwrap();
+    let nd = input.n_design;
+    assert_eq!(nd, 3);
+    let rows = entropy.len() as f64;
+    let design_h: f64 = entropy[..nd].iter().map(|&h| f64::from(h)).sum::<f64>() / rows;
+    assert!(design_h.abs() > 0.1, "design rows carry entropy {design_h}");
+    let (reference, s_ref) = with(1.0, None);
+    let (same, _) = with(1.0, Some(PpoConfig::default().entropy_coef));
+    assert!(
+        (same - reference).abs() < 1e-6,
+        "{same} against {reference}"
+    );
+    for (w, c) in [(1.0, 0.5), (1.0, 0.0), (3.0, 0.2)] {
+        let (l, s) = with(w, Some(c));
+        let (l_shared, _) = with(w, None);
+        let expected = -(c - PpoConfig::default().entropy_coef) * w * design_h;
+        assert!(
+            (l - l_shared - expected).abs() < 1e-5,
+            "w {w}, c {c}: {l} − {l_shared} against {expected}"
+        );
+        // The value loss and the reported entropy do not move.
+        assert_eq!(s.value_loss, s_ref.value_loss);
+        assert_eq!(s.entropy, s_ref.entropy);
+    }
 }
 
 /// The loss is `control terms + w · design terms`: linear in the design

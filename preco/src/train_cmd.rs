@@ -161,6 +161,10 @@ pub struct RunFlags {
     /// design rows 1 (default: the whole run; decisions D36).
     #[arg(long)]
     design_weight_iterations: Option<usize>,
+    /// The entropy coefficient of design rows (default: the entropy
+    /// coefficient of every row, 0.01, as the reference; decisions D38).
+    #[arg(long)]
+    design_entropy_coef: Option<f64>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -250,6 +254,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         control_ratio: a.control_ratio.map(ActionRatio::from),
         design_weight: a.design_weight,
         design_weight_iterations: a.design_weight_iterations,
+        design_entropy_coef: a.design_entropy_coef,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -330,6 +335,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
             "--design-weight-iterations",
             r.design_weight_iterations.is_some(),
         ),
+        ("--design-entropy-coef", r.design_entropy_coef.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()
@@ -638,10 +644,13 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
                 "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
             );
         }
-        if a.run.design_weight.is_some() || a.run.design_weight_iterations.is_some() {
+        if a.run.design_weight.is_some()
+            || a.run.design_weight_iterations.is_some()
+            || a.run.design_entropy_coef.is_some()
+        {
             bail!(
-                "--design-weight and --design-weight-iterations do not apply to --algo cuco (its loss is the reference's plain \
-                 mean, decisions D33)"
+                "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco (its \
+                 loss is the reference's, decisions D33, D38)"
             );
         }
         let cuco = CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")?;

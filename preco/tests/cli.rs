@@ -590,10 +590,16 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
 }
 
 #[test]
-fn train_with_a_negative_or_nan_design_weight_is_an_error_naming_the_setting() {
+fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_an_error_naming_the_setting(
+) {
     let tmp = TempDir::new("train-design-weight");
     let out = tmp.path("run");
-    for (arg, shown) in [("--design-weight=-1", "-1"), ("--design-weight=nan", "NaN")] {
+    for (arg, field, shown) in [
+        ("--design-weight=-1", "design_weight", "-1"),
+        ("--design-weight=nan", "design_weight", "NaN"),
+        ("--design-entropy-coef=-0.5", "design_entropy_coef", "-0.5"),
+        ("--design-entropy-coef=inf", "design_entropy_coef", "inf"),
+    ] {
         let o = preco([
             "train",
             "--tasks",
@@ -606,33 +612,35 @@ fn train_with_a_negative_or_nan_design_weight_is_an_error_naming_the_setting() {
         assert_code(&o, 2, arg);
         let e = stderr(&o);
         assert!(
-            e.contains(&format!(
-                "ppo.design_weight = {shown}: must be a number ≥ 0"
-            )) && !e.contains("panicked"),
+            e.contains(&format!("ppo.{field} = {shown}: must be a number ≥ 0"))
+                && !e.contains("panicked"),
             "{e}"
         );
         assert!(!out.join("metrics.csv").exists(), "{arg} started a run");
     }
-    // CuCo keeps its reference's loss: the flag is refused by name.
-    let o = preco([
-        "train",
-        "--algo",
-        "cuco",
-        "--tasks",
-        "Walker-v0",
-        "--design-weight",
-        "2",
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert_ne!(o.status.code(), Some(0));
-    let e = stderr(&o);
-    assert!(
-        e.contains("--design-weight and --design-weight-iterations do not apply to --algo cuco")
-            && !e.contains("panicked"),
-        "{e}"
-    );
+    // CuCo keeps its reference's loss: the flags are refused by name.
+    for flag in ["--design-weight", "--design-entropy-coef"] {
+        let o = preco([
+            "train",
+            "--algo",
+            "cuco",
+            "--tasks",
+            "Walker-v0",
+            flag,
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert_ne!(o.status.code(), Some(0), "{flag}");
+        let e = stderr(&o);
+        assert!(
+            e.contains(
+                "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco"
+            ) && !e.contains("panicked"),
+            "{e}"
+        );
+    }
 }
 
 #[test]

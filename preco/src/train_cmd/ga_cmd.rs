@@ -69,6 +69,7 @@ fn refuse_preco_flags(a: &TrainArgs) -> Result<()> {
             "--design-weight-iterations",
             r.design_weight_iterations.is_some(),
         ),
+        ("--design-entropy-coef", r.design_entropy_coef.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
         ("--robot", a.robot.is_some()),
         ("--config", a.config.is_some()),
