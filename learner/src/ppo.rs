@@ -69,8 +69,9 @@ pub struct PpoConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_weight_iterations: Option<usize>,
     /// The entropy coefficient of design rows (None: `entropy_coef`, as the
-    /// reference has it). A named option (D38): a larger one holds the body
-    /// distribution open for longer without weighting design rows' surrogate.
+    /// reference has it). A named option (D38): on Walker-v0, 3–5× the shared
+    /// coefficient raised the design entropy's late floor, not its early
+    /// fall, and did not learn faster.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_entropy_coef: Option<f64>,
 }
