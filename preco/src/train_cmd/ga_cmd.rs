@@ -1,7 +1,7 @@
 //! `preco train --algo ga`: Evolution Gym's GA baseline (decisions D29).
 
 use super::progress_bar;
-use super::{split_tasks, PresetArg, TrainArgs, PRETRAIN_TASKS};
+use super::{split_tasks, train_settings_given, TrainArgs, PRETRAIN_TASKS};
 use anyhow::{bail, Result};
 use clap::Args;
 use preco_ga::{GaConfig, GaRun, CHECKPOINT_FILE};
@@ -44,42 +44,24 @@ pub fn refuse_ga_flags(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-/// Flags of the PreCo trainer that mean nothing to the GA.
+/// Flags of the PreCo trainer that mean nothing to the GA: every run setting
+/// `preco train` knows ([`train_settings_given`]) except the task, the seed
+/// and the evaluation interval, which the GA has too, and the PreCo-only ones
+/// besides.
 fn refuse_preco_flags(a: &TrainArgs) -> Result<()> {
-    let r = &a.run;
-    let set: Vec<&str> = [
-        ("--preset", !matches!(r.preset, PresetArg::Small)),
-        ("--iterations", r.iterations.is_some()),
-        ("--steps-per-task", r.steps_per_task.is_some()),
-        ("--envs-per-task", r.envs_per_task.is_some()),
-        ("--shards-per-task", r.shards_per_task.is_some()),
-        ("--layers", r.layers.is_some()),
-        ("--d-model", r.d_model.is_some()),
-        ("--d-ff", r.d_ff.is_some()),
-        ("--variant", r.variant.is_some()),
-        ("--checkpoint-interval", r.checkpoint_interval.is_some()),
-        ("--epochs", r.epochs.is_some()),
-        ("--minibatches", r.minibatches.is_some()),
-        ("--lr", r.lr.is_some()),
-        ("--lr-horizon", r.lr_horizon.is_some()),
-        ("--design-ratio", r.design_ratio.is_some()),
-        ("--control-ratio", r.control_ratio.is_some()),
-        ("--design-weight", r.design_weight.is_some()),
-        (
-            "--design-weight-iterations",
-            r.design_weight_iterations.is_some(),
-        ),
-        ("--design-entropy-coef", r.design_entropy_coef.is_some()),
-        ("--max-policy-lag", r.max_policy_lag.is_some()),
-        ("--robot", a.robot.is_some()),
-        ("--config", a.config.is_some()),
-        ("--device", a.device != "cpu"),
-        ("--meta-lr", a.meta_lr.is_some()),
-        ("--stage-iterations", a.stage_iterations.is_some()),
-    ]
-    .into_iter()
-    .filter_map(|(f, g)| g.then_some(f))
-    .collect();
+    const GA_SETTINGS: [&str; 3] = ["--tasks", "--seed", "--eval-interval"];
+    let mut set = train_settings_given(a);
+    set.retain(|f| !GA_SETTINGS.contains(f));
+    set.extend(
+        [
+            ("--iterations", a.run.iterations.is_some()),
+            ("--device", a.device != "cpu"),
+            ("--meta-lr", a.meta_lr.is_some()),
+            ("--stage-iterations", a.stage_iterations.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(f, g)| g.then_some(f)),
+    );
     if !set.is_empty() {
         bail!(
             "--algo ga has its own settings (--population, --max-evaluations, --inner-iterations, --eval-interval, --episode-steps, --seed) and runs on the CPU; {} do not apply",
