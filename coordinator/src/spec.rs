@@ -3,7 +3,7 @@
 //! the same words give the same [`TrainConfig`] embedded and as a job.
 
 use crate::train::TrainConfig;
-use preco_learner::ActionRatio;
+use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::Variant;
 use serde::{Deserialize, Serialize};
 
@@ -106,6 +106,9 @@ pub struct RunSpec {
     /// Entropy coefficient of design rows (D38).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_entropy_coef: Option<f64>,
+    /// Range of the clipped value loss (D39).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value_clip: Option<ValueClip>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -170,6 +173,7 @@ impl RunSpec {
             c.ppo.design_entropy_coef,
             self.design_entropy_coef.map(Some)
         );
+        set!(c.ppo.value_clip, self.value_clip);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

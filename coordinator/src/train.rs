@@ -5,7 +5,9 @@ use crate::sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 use candle_core::Device;
 use preco_actor::{EvalResult, WorkerConfig, WorkerError};
 use preco_envs::{CodesignConfig, EnvError, TaskId};
-use preco_learner::{linear_lr, ActionRatio, Learner, LearnerError, PpoConfig, UpdateStats};
+use preco_learner::{
+    linear_lr, ActionRatio, Learner, LearnerError, PpoConfig, UpdateStats, ValueClip,
+};
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::TrajectoryBatch;
 use preco_policy::{Policy, PolicyConfig, PolicyError};
@@ -1067,6 +1069,14 @@ impl Trainer {
                 "design rows weighted {} throughout (decisions D33)",
                 p.design_weight
             ),
+        }
+        match p.value_clip {
+            ValueClip::Surrogate => {}
+            ValueClip::Range(c) => tracing::info!(
+                "value loss clipped at ±{c} (the surrogate's ±{}; decisions D39)",
+                p.clip
+            ),
+            ValueClip::Off => tracing::info!("value loss not clipped (decisions D39)"),
         }
         if let Some(c) = p.design_entropy_coef {
             tracing::info!(

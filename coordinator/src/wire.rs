@@ -4,7 +4,7 @@
 use crate::core::Submission;
 use crate::spec::{Preset, RunSpec};
 use crate::store::{JobKind, JobRecord, JobState};
-use preco_learner::ActionRatio;
+use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::Variant;
 use preco_proto::v1;
 use preco_proto::WireError;
@@ -129,6 +129,13 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_weight: s.design_weight,
             design_weight_iterations: opt(s.design_weight_iterations),
             design_entropy_coef: s.design_entropy_coef,
+            value_clip: match s.value_clip.as_str() {
+                "" => None,
+                v => Some(
+                    v.parse::<ValueClip>()
+                        .map_err(|why| WireError::new("spec.value_clip", why))?,
+                ),
+            },
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
             fixed_connections: None,
@@ -171,6 +178,10 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_weight: spec.design_weight,
         design_weight_iterations: u(spec.design_weight_iterations),
         design_entropy_coef: spec.design_entropy_coef,
+        value_clip: spec
+            .value_clip
+            .map(|c| c.to_string())
+            .unwrap_or_default(),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

@@ -12,7 +12,7 @@ mod suite;
 use preco_coordinator::wire::{spec_to_wire, submission_from_wire};
 use preco_coordinator::{RunSpec, TrainConfig, TrainError};
 use preco_envs::TaskId;
-use preco_learner::{ActionRatio, PpoConfig};
+use preco_learner::{ActionRatio, PpoConfig, ValueClip};
 use preco_proto::v1;
 use proptest::prelude::*;
 use proptest::test_runner::TestCaseError;
@@ -35,6 +35,18 @@ fn wild_count() -> impl Strategy<Value = Option<u32>> + Clone {
         0.5,
         prop_oneof![6 => 0..20u32, 1 => prop::sample::select(vec![64, 128, 1024, 5120, u32::MAX])],
     )
+}
+
+/// A value clip of each kind; `finite` keeps ranges JSON can hold (a NaN or
+/// infinite range is written as null).
+fn value_clip(finite: bool) -> impl Strategy<Value = ValueClip> + Clone {
+    prop_oneof![
+        1 => Just(ValueClip::Surrogate),
+        1 => Just(ValueClip::Off),
+        2 => wild_f64()
+            .prop_map(move |c| if finite && !c.is_finite() { -1.0 } else { c })
+            .prop_map(ValueClip::Range),
+    ]
 }
 
 fn pick(words: &'static [&'static str]) -> impl Strategy<Value = String> + Clone {
@@ -82,6 +94,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             pick(&["", "joint", "per-cell"]),
             pick(&["", "shared", "separate"]),
             wild_count(),
+            pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
         ),
     )
         .prop_map(|(a, b)| {
@@ -102,6 +115,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 cr,
                 variant,
                 lag,
+                value_clip,
             ) = b;
             v1::JobSpec {
                 kind,
@@ -127,6 +141,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_weight,
                 design_weight_iterations,
                 design_entropy_coef,
+                value_clip,
                 variant,
                 max_policy_lag: lag,
             }
@@ -504,6 +519,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             ratio,
             opt(count()),
             body,
+            prop::option::weighted(0.3, value_clip(true)),
         ),
     )
         .prop_map(|(a, b, c)| {
@@ -519,6 +535,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 max_policy_lag,
                 fixed_robot,
+                value_clip,
             ) = c;
             RunSpec {
                 tasks,
@@ -543,6 +560,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_weight,
                 design_weight_iterations,
                 design_entropy_coef,
+                value_clip,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files
@@ -589,6 +607,7 @@ fn ppo_settings_are_checked() {
             count,
             wild_f64(),
             prop::option::of(wild_f64()),
+            value_clip(false),
         ),
     );
     SUITE.run("PPO settings", 4000, strategy, |(a, b, c)| {
@@ -606,6 +625,7 @@ fn ppo_settings_are_checked() {
             chunk_rows: c.2,
             design_weight: c.3,
             design_entropy_coef: c.4,
+            value_clip: c.5,
             ..PpoConfig::default()
         };
         // The rules, in the order they are checked.
@@ -647,6 +667,12 @@ fn ppo_settings_are_checked() {
                     .iter()
                     .find(|(_, v)| !(v.is_finite() && *v >= 0.0))
                     .map(|(f, v)| (*f, v.to_string()))
+            })
+            .or_else(|| match p.value_clip {
+                ValueClip::Range(c) if !(c.is_finite() && c > 0.0) => {
+                    Some(("value_clip", c.to_string()))
+                }
+                _ => None,
             });
         match (p.validate(), first_bad) {
             (Ok(()), None) => Ok(true),

@@ -4,6 +4,7 @@
 //! preset weights design rows 32× on several tasks and 1× on one (D33, D37),
 //! throughout unless a run says for how long (D36).
 
+use preco_learner::ValueClip;
 use preco_coordinator::{
     small_design_weight, Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON,
 };
@@ -128,5 +129,23 @@ fn design_rows_share_the_entropy_coefficient_of_control_rows_unless_told() {
         // D38's option, by name, on any preset.
         s.design_entropy_coef = Some(0.05);
         assert_eq!(s.to_config(None).ppo.design_entropy_coef, Some(0.05));
+    }
+}
+
+#[test]
+fn the_value_loss_is_clipped_at_the_surrogates_clip_unless_told() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.value_clip, ValueClip::Surrogate);
+        assert_eq!(c.ppo.clip, 0.1);
+        // D39's option, by name, on any preset; a config written before D39
+        // (no value_clip) reads as the surrogate's clip.
+        for v in [ValueClip::Off, ValueClip::Range(0.5)] {
+            s.value_clip = Some(v);
+            assert_eq!(s.to_config(None).ppo.value_clip, v);
+        }
+        let text = serde_json::to_string(&c.ppo).unwrap();
+        assert!(!text.contains("value_clip"), "{text}");
     }
 }

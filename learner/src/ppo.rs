@@ -25,7 +25,8 @@ pub struct PpoConfig {
     pub gamma: f64,
     /// GAE λ.
     pub gae_lambda: f64,
-    /// Surrogate clip ε (also the value clip).
+    /// Surrogate clip ε (also the value clip, unless `value_clip` says
+    /// otherwise).
     pub clip: f64,
     /// Value-loss coefficient (multiplies a loss that already has ½).
     pub value_coef: f64,
@@ -74,6 +75,61 @@ pub struct PpoConfig {
     /// fall, and did not learn faster.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_entropy_coef: Option<f64>,
+    /// How far a value may move from the rollout's before its loss is
+    /// clipped ([`ValueClip::Surrogate`], the reference: the surrogate's ε).
+    /// A named option (D39).
+    #[serde(default, skip_serializing_if = "ValueClip::is_surrogate")]
+    pub value_clip: ValueClip,
+}
+
+/// The clipped value loss's range (PPO2's
+/// `½·max((V − R)², (V_old + clamp(V − V_old, ±c) − R)²)`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ValueClip {
+    /// c = the surrogate's clip ε (the reference: one clip parameter).
+    #[default]
+    Surrogate,
+    /// A range of its own.
+    Range(f64),
+    /// No clip: `½·(V − R)²`.
+    Off,
+}
+
+impl ValueClip {
+    /// True for the reference's setting (serde skips it, so configs written
+    /// before D39 read and write the same bytes).
+    pub fn is_surrogate(&self) -> bool {
+        *self == ValueClip::Surrogate
+    }
+}
+
+impl std::fmt::Display for ValueClip {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ValueClip::Surrogate => f.write_str("surrogate"),
+            ValueClip::Range(c) => write!(f, "{c}"),
+            ValueClip::Off => f.write_str("off"),
+        }
+    }
+}
+
+impl std::str::FromStr for ValueClip {
+    type Err = String;
+
+    /// `surrogate`, `off`, or a positive number; the CLI and the wire read
+    /// the same words.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let why = || format!("{s:?} is not a value clip (surrogate, off, or a number > 0)");
+        match s {
+            "surrogate" => Ok(ValueClip::Surrogate),
+            "off" => Ok(ValueClip::Off),
+            _ => match s.parse::<f64>() {
+                Ok(c) if c.is_finite() && c > 0.0 => Ok(ValueClip::Range(c)),
+                _ => Err(why()),
+            },
+        }
+    }
 }
 
 /// The PPO ratio of a step whose action has one component per cell (a
@@ -119,6 +175,7 @@ impl Default for PpoConfig {
             design_weight: default_design_weight(),
             design_weight_iterations: None,
             design_entropy_coef: None,
+            value_clip: ValueClip::Surrogate,
         }
     }
 }
@@ -178,6 +235,15 @@ impl PpoConfig {
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, v.to_string(), "must be a number ≥ 0");
+            }
+        }
+        if let ValueClip::Range(c) = self.value_clip {
+            if !(c.is_finite() && c > 0.0) {
+                return bad(
+                    "value_clip",
+                    c.to_string(),
+                    "must be a positive number (or surrogate, off)",
+                );
             }
         }
         Ok(())
@@ -411,10 +477,21 @@ pub fn ppo_loss(
     };
     let policy_loss = weighted_mean(&surrogate)?.neg()?;
     let v = &ev.values;
-    let v_clip = (&old_v + (v - &old_v)?.clamp(-cfg.clip, cfg.clip)?)?;
-    let l1 = (v - &ret)?.sqr()?;
-    let l2 = (v_clip - &ret)?.sqr()?;
-    let value_loss = (l1.maximum(&l2)?.mean_all()? * 0.5)?;
+    let value_range = match cfg.value_clip {
+        ValueClip::Surrogate => Some(cfg.clip),
+        ValueClip::Range(c) => Some(c),
+        ValueClip::Off => None,
+    };
+    let value_loss = match value_range {
+        Some(c) => {
+            let v_clip = (&old_v + (v - &old_v)?.clamp(-c, c)?)?;
+            let l1 = (v - &ret)?.sqr()?;
+            let l2 = (v_clip - &ret)?.sqr()?;
+            (l1.maximum(&l2)?.mean_all()? * 0.5)?
+        }
+        // D39: the plain squared error.
+        None => ((v - &ret)?.sqr()?.mean_all()? * 0.5)?,
+    };
     let entropy = ev.entropy.mean_all()?;
     let entropy_bonus = match cfg.design_entropy_coef.filter(|_| nd > 0) {
         // The reference's one coefficient: the bonus as the surrogate weighs

@@ -3,7 +3,7 @@
 
 use candle_core::Device;
 use preco_learner::ppo::{gradients, ppo_loss, Targets};
-use preco_learner::{ActionRatio, Learner, PpoConfig};
+use preco_learner::{ActionRatio, Learner, PpoConfig, ValueClip};
 use preco_policy::store::TensorFile;
 use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
@@ -112,6 +112,142 @@ fn ppo_loss_gradients_match_finite_differences() {
         ..weighted
     };
     check_gradients(&policy, &design_entropy, &input, &per_cell);
+    // The value loss unclipped, and clipped at a range of its own (D39).
+    for value_clip in [ValueClip::Off, ValueClip::Range(0.05)] {
+        let cfg = PpoConfig {
+            value_clip,
+            ..design_entropy
+        };
+        check_gradients(&policy, &cfg, &input, &per_cell);
+    }
+}
+
+/// `½·mean(max((V − R)², (V_old + clamp(V − V_old, ±c) − R)²))` with c the
+/// surrogate's ε by default (the reference, bit for bit the same as naming
+/// that range), a range of its own, or no clip (`½·mean((V − R)²)`); the
+/// surrogate and entropy terms do not move.
+#[test]
+fn the_value_clip_sets_how_far_the_value_loss_lets_values_leave_the_rollouts() {
+    let (policy, input, mut targets) = sampled_minibatch();
+    let ev = policy.evaluate(&input, &targets.actions).unwrap();
+    let v: Vec<f64> = ev
+        .values
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|&x| f64::from(x))
+        .collect();
+    // Old values 0.3 away from the current ones, on alternating sides: a
+    // range of 0.1 binds on every row, one of 1 on none.
+    targets.old_values = v
+        .iter()
+        .enumerate()
+        .map(|(i, x)| (x + if i % 2 == 0 { 0.3 } else { -0.3 }) as f32)
+        .collect();
+    let run = |value_clip: ValueClip| {
+        let cfg = PpoConfig {
+            value_clip,
+            ..PpoConfig::default()
+        };
+        let (loss, stats) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+        let grads: Vec<f32> = gradients(&loss, policy.vars())
+            .unwrap()
+            .into_iter()
+            .flatten()
+            .collect();
+        (loss.to_scalar::<f32>().unwrap().to_bits(), grads, stats)
+    };
+    let by_hand = |c: Option<f64>| {
+        let rows = v.len() as f64;
+        v.iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let (old, r) = (
+                    f64::from(targets.old_values[i]),
+                    f64::from(targets.returns[i]),
+                );
+                let l1 = (x - r).powi(2);
+                match c {
+                    Some(c) => l1.max((old + (x - old).clamp(-c, c) - r).powi(2)),
+                    None => l1,
+                }
+            })
+            .sum::<f64>()
+            * 0.5
+            / rows
+    };
+    let (lb, gb, reference) = run(ValueClip::Surrogate);
+    let (ln, gn, _) = run(ValueClip::Range(PpoConfig::default().clip));
+    assert_eq!((lb, &gb), (ln, &gn), "surrogate is the range ε, bit for bit");
+    let cases = [
+        (ValueClip::Surrogate, Some(0.1)),
+        (ValueClip::Range(0.1), Some(0.1)),
+        (ValueClip::Range(1.0), Some(1.0)),
+        (ValueClip::Off, None),
+    ];
+    for (value_clip, c) in cases {
+        let (_, _, s) = run(value_clip);
+        let expected = by_hand(c);
+        assert!(
+            (s.value_loss - expected).abs() < 1e-5,
+            "{value_clip}: {} against {expected}",
+            s.value_loss
+        );
+        assert_eq!(s.policy_loss, reference.policy_loss);
+        assert_eq!(s.entropy, reference.entropy);
+    }
+    assert!(
+        (by_hand(Some(0.1)) - by_hand(None)).abs() > 1e-3,
+        "the 0.1 range binds on this minibatch"
+    );
+    // A range that binds on no row is the unclipped loss.
+    let (_, g_wide, _) = run(ValueClip::Range(1.0));
+    let (_, g_off, _) = run(ValueClip::Off);
+    let gap = g_wide
+        .iter()
+        .zip(&g_off)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(gap < 1e-6, "gradients differ by {gap}");
+    assert_ne!(gb, g_off, "clipping changes the gradient");
+}
+
+#[test]
+fn a_value_clip_reads_and_writes_surrogate_off_or_a_positive_number() {
+    for (text, clip) in [
+        ("surrogate", ValueClip::Surrogate),
+        ("off", ValueClip::Off),
+        ("0.2", ValueClip::Range(0.2)),
+    ] {
+        assert_eq!(text.parse::<ValueClip>().unwrap(), clip);
+        assert_eq!(clip.to_string(), text);
+    }
+    for bad in ["", "0", "-0.1", "inf", "NaN", "none", "0.1x"] {
+        let err = bad.parse::<ValueClip>().unwrap_err();
+        assert!(err.contains(&format!("{bad:?}")), "{err}");
+    }
+    // The reference's setting is not written, so configs from before D39
+    // keep their bytes; the others are.
+    let json = |c: ValueClip| {
+        serde_json::to_string(&PpoConfig {
+            value_clip: c,
+            ..PpoConfig::default()
+        })
+        .unwrap()
+    };
+    assert!(!json(ValueClip::Surrogate).contains("value_clip"));
+    for c in [ValueClip::Off, ValueClip::Range(0.25)] {
+        let back: PpoConfig = serde_json::from_str(&json(c)).unwrap();
+        assert_eq!(back.value_clip, c);
+    }
+    let old: PpoConfig = serde_json::from_str(&json(ValueClip::Surrogate)).unwrap();
+    assert_eq!(old.value_clip, ValueClip::Surrogate);
+    let bad = PpoConfig {
+        value_clip: ValueClip::Range(-1.0),
+        ..PpoConfig::default()
+    };
+    let err = bad.validate().unwrap_err().to_string();
+    assert!(err.contains("ppo.value_clip = -1"), "{err}");
 }
 
 /// `L = value + surrogate − c·Σ_control H / rows − c_d·w·Σ_design H / rows`:

@@ -10,7 +10,7 @@ use preco_coordinator::{
     CHECKPOINT_FILE,
 };
 use preco_envs::TaskId;
-use preco_learner::ActionRatio;
+use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::{PolicyError, Variant};
 use preco_sim::Robot;
 use std::path::PathBuf;
@@ -165,6 +165,11 @@ pub struct RunFlags {
     /// coefficient of every row, 0.01, as the reference; decisions D38).
     #[arg(long)]
     design_entropy_coef: Option<f64>,
+    /// Range of the clipped value loss: `surrogate` (the surrogate's clip,
+    /// 0.1, the reference and the default), `off` (the plain squared
+    /// error), or a number > 0 (decisions D39).
+    #[arg(long)]
+    value_clip: Option<ValueClip>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -255,6 +260,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_weight: a.design_weight,
         design_weight_iterations: a.design_weight_iterations,
         design_entropy_coef: a.design_entropy_coef,
+        value_clip: a.value_clip,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -336,6 +342,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
             r.design_weight_iterations.is_some(),
         ),
         ("--design-entropy-coef", r.design_entropy_coef.is_some()),
+        ("--value-clip", r.value_clip.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()

@@ -644,6 +644,50 @@ fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_a
 }
 
 #[test]
+fn train_with_a_value_clip_that_is_not_surrogate_off_or_a_positive_number_is_an_error_naming_the_flag(
+) {
+    let tmp = TempDir::new("train-value-clip");
+    let out = tmp.path("run");
+    for value in ["-1", "0", "nan", "inf", "loose", ""] {
+        let arg = format!("--value-clip={value}");
+        let o = preco([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            &arg,
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert_code(&o, 2, &arg);
+        let e = stderr(&o);
+        assert!(
+            e.contains("--value-clip")
+                && e.contains(&format!("{value:?} is not a value clip (surrogate, off, or a number > 0)"))
+                && !e.contains("panicked"),
+            "{e}"
+        );
+        assert!(!out.exists(), "{arg} started a run");
+    }
+    // The GA's inner PPO is the spec's own; the flag is refused by name.
+    let o = preco([
+        "train",
+        "--algo",
+        "ga",
+        "--tasks",
+        "Walker-v0",
+        "--value-clip",
+        "off",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "--algo ga --value-clip off");
+    let e = stderr(&o);
+    assert!(e.contains("--value-clip do not apply") && !e.contains("panicked"), "{e}");
+}
+
+#[test]
 fn train_with_a_zero_network_size_is_an_error_naming_the_flag_or_the_file() {
     let tmp = TempDir::new("train-zero");
     let out = tmp.path("run");
