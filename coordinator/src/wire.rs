@@ -178,10 +178,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_weight: spec.design_weight,
         design_weight_iterations: u(spec.design_weight_iterations),
         design_entropy_coef: spec.design_entropy_coef,
-        value_clip: spec
-            .value_clip
-            .map(|c| c.to_string())
-            .unwrap_or_default(),
+        value_clip: spec.value_clip.map(|c| c.to_string()).unwrap_or_default(),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

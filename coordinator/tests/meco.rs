@@ -1,4 +1,5 @@
-//! MeCo runs: a tiny run learns, a seeded run gives the same bytes twice, a
+//! MeCo runs: a tiny run adapts every task, a small one raises every task's
+//! deterministic return, a seeded run gives the same bytes twice, a
 //! resumed run equals the uninterrupted one, one task at meta-lr 1 is plain
 //! PPO, and the checkpoint loads as a trained policy.
 
@@ -343,4 +344,50 @@ fn a_tiny_meco_run_adapts_every_task_and_writes_its_outputs() {
         .unwrap();
     assert!(p.values().unwrap() == t.policy().values().unwrap());
     std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn a_meco_run_raises_every_tasks_deterministic_return_on_a_small_budget() {
+    // A walker body fixed on both tasks, so 8 outer steps (2 inner PPO
+    // iterations × 1024 steps per task each) are enough to see the control
+    // learn: the reference-small network at lr 1e-3 (above the presets',
+    // to learn in this budget).
+    let d = dir("improves");
+    let mut c = tiny(&TASKS, 8);
+    c.fixed_robot = Some(vec![
+        vec![3, 3, 3, 3, 3],
+        vec![3, 3, 3, 3, 3],
+        vec![3, 3, 0, 3, 3],
+        vec![3, 3, 0, 3, 3],
+        vec![3, 3, 0, 3, 3],
+    ]);
+    c.steps_per_task = 1024;
+    c.envs_per_task = 4;
+    c.ppo.epochs = 4;
+    c.ppo.lr = 1e-3;
+    c.policy = PolicyConfig {
+        d_model: 64,
+        d_ff: 128,
+        decoder_hidden: 64,
+        ..c.policy
+    };
+    let (_, reports) = run(c, inner(2), &d);
+    assert_eq!(reports.len(), 8);
+    for (k, task) in TASKS.iter().enumerate() {
+        let r: Vec<f64> = reports
+            .iter()
+            .map(|r| {
+                assert_eq!(r.report.eval[k].0, *task);
+                r.report.eval[k].1
+            })
+            .collect();
+        eprintln!("{task}: {r:?}");
+        // The last three evaluations average at least 0.05 above the best
+        // of the first three (which are within 0.02 of 0), and the last is
+        // above 0.1.
+        let early = r[..3].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let late = r[5..].iter().sum::<f64>() / 3.0;
+        assert!(late > early + 0.05, "{task}: {r:?}");
+        assert!(r[7] > 0.1, "{task}: {r:?}");
+    }
 }

@@ -4,10 +4,10 @@
 //! preset weights design rows 32× on several tasks and 1× on one (D33, D37),
 //! throughout unless a run says for how long (D36).
 
-use preco_learner::ValueClip;
 use preco_coordinator::{
     small_design_weight, Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON,
 };
+use preco_learner::ValueClip;
 
 fn spec(preset: Preset) -> RunSpec {
     RunSpec {

@@ -178,7 +178,11 @@ fn the_value_clip_sets_how_far_the_value_loss_lets_values_leave_the_rollouts() {
     };
     let (lb, gb, reference) = run(ValueClip::Surrogate);
     let (ln, gn, _) = run(ValueClip::Range(PpoConfig::default().clip));
-    assert_eq!((lb, &gb), (ln, &gn), "surrogate is the range ε, bit for bit");
+    assert_eq!(
+        (lb, &gb),
+        (ln, &gn),
+        "surrogate is the range ε, bit for bit"
+    );
     let cases = [
         (ValueClip::Surrogate, Some(0.1)),
         (ValueClip::Range(0.1), Some(0.1)),

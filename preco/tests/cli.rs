@@ -663,7 +663,9 @@ fn train_with_a_value_clip_that_is_not_surrogate_off_or_a_positive_number_is_an_
         let e = stderr(&o);
         assert!(
             e.contains("--value-clip")
-                && e.contains(&format!("{value:?} is not a value clip (surrogate, off, or a number > 0)"))
+                && e.contains(&format!(
+                    "{value:?} is not a value clip (surrogate, off, or a number > 0)"
+                ))
                 && !e.contains("panicked"),
             "{e}"
         );
@@ -684,7 +686,10 @@ fn train_with_a_value_clip_that_is_not_surrogate_off_or_a_positive_number_is_an_
     ]);
     assert_code(&o, 2, "--algo ga --value-clip off");
     let e = stderr(&o);
-    assert!(e.contains("--value-clip do not apply") && !e.contains("panicked"), "{e}");
+    assert!(
+        e.contains("--value-clip do not apply") && !e.contains("panicked"),
+        "{e}"
+    );
 }
 
 #[test]
