@@ -17,6 +17,9 @@ use std::time::Instant;
 pub const DONE_FILE: &str = "done.json";
 /// The child's stderr (and stdout, but for zero-shot steps).
 pub const STEP_LOG: &str = "step.log";
+/// The settings a train or fine-tune step started with, as `preco ...
+/// --print-config` resolved its command line.
+pub const SETTINGS_FILE: &str = "settings.json";
 /// A zero-shot or random step's result.
 pub const EVAL_FILE: &str = "eval.json";
 /// The checkpoint a train or finetune step resumes from.
@@ -225,6 +228,7 @@ fn run_step(
                 planned,
             });
         }
+        check_settings(step, out, exe)?;
         tracing::info!("done before; skipped");
         return Ok(StepOutcome::Skipped);
     }
@@ -258,6 +262,11 @@ fn run_step(
                 std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
             }
             std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+            if resumed {
+                check_settings(step, out, exe)?;
+            } else if let Some(settings) = step_settings(step, out, exe) {
+                write_file(&dir.join(SETTINGS_FILE), settings.to_string().as_bytes())?;
+            }
             let args = Step::render(
                 if resumed {
                     &step.resume_args
@@ -285,6 +294,90 @@ fn run_step(
     write_file(&dir.join(DONE_FILE), &text)?;
     tracing::info!(seconds, resumed, "step done");
     Ok(StepOutcome::Ran { resumed, seconds })
+}
+
+/// The settings `exe` gives a train or fine-tune step's command line
+/// (`--print-config`); `None` for other steps, or, with a warning, when the
+/// build cannot say (one older than `--print-config`).
+fn step_settings(step: &Step, out: &Path, exe: &Path) -> Option<serde_json::Value> {
+    if !matches!(step.kind, StepKind::Train | StepKind::Finetune) {
+        return None;
+    }
+    let mut args = Step::render(&step.args, out);
+    args.push("--print-config".into());
+    let why = match Command::new(exe).args(&args).stdin(Stdio::null()).output() {
+        Ok(o) if o.status.success() => match serde_json::from_slice(&o.stdout) {
+            Ok(v) => return Some(v),
+            Err(e) => format!("it printed no JSON ({e})"),
+        },
+        Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
+        Err(e) => e.to_string(),
+    };
+    tracing::warn!(
+        "preco {} failed, so the step's settings go unchecked: {why}",
+        args.join(" ")
+    );
+    None
+}
+
+/// Refuses a step whose recorded settings ([`SETTINGS_FILE`]) differ from
+/// those this build gives its command line: a done step is skipped, and an
+/// interrupted one continued, only under the same settings. A step without
+/// the file (run by an older build) or a build that cannot say is let
+/// through.
+fn check_settings(step: &Step, out: &Path, exe: &Path) -> Result<()> {
+    let path = step.dir(out).join(SETTINGS_FILE);
+    let recorded: serde_json::Value = match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| ExperimentError::Format {
+            path: path.clone(),
+            message: e.to_string(),
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io("read", &path)(e)),
+    };
+    let Some(now) = step_settings(step, out, exe) else {
+        return Ok(());
+    };
+    let mut changes = Vec::new();
+    differences(&recorded, &now, "", &mut changes);
+    if changes.is_empty() {
+        return Ok(());
+    }
+    let n = changes.len();
+    changes.truncate(5);
+    if n > 5 {
+        changes.push(format!("and {} more", n - 5));
+    }
+    Err(ExperimentError::SettingsChanged {
+        step: step.id.clone(),
+        dir: step.dir(out),
+        changes: changes.join("; "),
+    })
+}
+
+/// Appends `path: a → b` for each leaf where `a` and `b` differ (objects
+/// compared key by key; `(absent)` for a missing key).
+fn differences(a: &serde_json::Value, b: &serde_json::Value, path: &str, out: &mut Vec<String>) {
+    use serde_json::Value;
+    if let (Value::Object(x), Value::Object(y)) = (a, b) {
+        let keys: BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+        for k in keys {
+            let sub = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            match (x.get(k), y.get(k)) {
+                (Some(p), Some(q)) => differences(p, q, &sub, out),
+                (p, q) => {
+                    let show = |v: Option<&Value>| v.map_or("(absent)".into(), Value::to_string);
+                    out.push(format!("{sub}: {} → {}", show(p), show(q)));
+                }
+            }
+        }
+    } else if a != b {
+        out.push(format!("{path}: {a} → {b}"));
+    }
 }
 
 fn run_child(
@@ -355,6 +448,31 @@ mod tests {
             extended: false,
             targets: Some(vec!["Hurdler-v0".into()]),
         })
+    }
+
+    #[test]
+    fn settings_differences_name_each_changed_or_missing_leaf_by_its_path() {
+        let a = serde_json::json!({"algo": "preco", "train": {"ppo": {"lr": 0.5, "clip": 0.1}, "tasks": ["Walker-v0"]}});
+        let b = serde_json::json!({"algo": "preco", "train": {"ppo": {"lr": 0.00025, "clip": 0.1, "value_clip": "off"}, "tasks": ["Walker-v0"]}});
+        let mut d = Vec::new();
+        differences(&a, &b, "", &mut d);
+        assert_eq!(
+            d,
+            [
+                "train.ppo.lr: 0.5 → 0.00025",
+                "train.ppo.value_clip: (absent) → \"off\""
+            ]
+        );
+        d.clear();
+        differences(&a, &a, "", &mut d);
+        assert!(d.is_empty());
+        differences(
+            &serde_json::json!([1, 2]),
+            &serde_json::json!([1]),
+            "tasks",
+            &mut d,
+        );
+        assert_eq!(d, ["tasks: [1,2] → [1]"]);
     }
 
     #[test]
@@ -448,6 +566,7 @@ mod tests {
         let exe = dir.join("fake-preco");
         let script = format!(
             "#!/bin/sh\nout=\"\"; prev=\"\"\nfor a in \"$@\"; do [ \"$prev\" = --out ] && out=\"$a\"; prev=\"$a\"; done\n\
+             for a in \"$@\"; do [ \"$a\" = --print-config ] && {{ echo '{{}}'; exit 0; }}; done\n\
              echo \"start $out\" >> '{0}'\nsleep 0.5\necho \"end $out\" >> '{0}'\n",
             log.display()
         );

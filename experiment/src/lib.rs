@@ -27,7 +27,7 @@ pub mod random;
 pub mod results;
 
 pub use budget::{Budget, BudgetSpec};
-pub use exec::{run_plan, StepOutcome, DONE_FILE, STEP_LOG};
+pub use exec::{run_plan, StepOutcome, DONE_FILE, SETTINGS_FILE, STEP_LOG};
 pub use plan::{Method, Plan, PlanOptions, Step, StepKind, Table};
 pub use results::{write_results, ResultsSummary};
 
@@ -87,6 +87,18 @@ pub enum ExperimentError {
         found: String,
         /// The planned command line.
         planned: String,
+    },
+    /// A step was started or finished by a build that resolves its command
+    /// line to other settings (changed defaults): its results would not be
+    /// this build's.
+    #[error("step {step} in {} was run with other settings than this build gives its command line ({changes}); remove that directory to rerun the step with this build, or use another --out", dir.display())]
+    SettingsChanged {
+        /// The step's id.
+        step: String,
+        /// Its directory.
+        dir: PathBuf,
+        /// The settings that differ: `path: recorded → now`.
+        changes: String,
     },
     /// A step's thread panicked (a bug); rerunning continues it.
     #[error("step {step} panicked; rerun the same command to continue")]

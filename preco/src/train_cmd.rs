@@ -216,6 +216,12 @@ pub struct TrainArgs {
     /// A JSON training config (as saved in checkpoints) instead of a preset.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Print the settings a new run with these flags would have (the
+    /// algorithm and its resolved configuration, as JSON) and stop; nothing
+    /// is written. `preco experiment` records them to notice a build whose
+    /// defaults changed.
+    #[arg(long)]
+    print_config: bool,
     /// No progress bar (log lines only).
     #[arg(long)]
     quiet: bool,
@@ -387,6 +393,9 @@ fn fmt_score(x: f64) -> String {
 }
 
 pub fn train(a: TrainArgs) -> Result<ExitCode> {
+    if a.print_config {
+        return print_settings(new_run_settings(&a)?);
+    }
     if a.algo == AlgoArg::Cuco || (a.resume && CucoRun::exists(&a.out)) {
         return train_cuco(a);
     }
@@ -404,9 +413,7 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     {
         return meco::train(a);
     }
-    if a.inner_iterations.is_some() || a.meta_lr.is_some() {
-        bail!("--inner-iterations and --meta-lr are MeCo (or, --inner-iterations, GA) settings: add --algo meco");
-    }
+    refuse_meco_flags(&a)?;
     let device = preco_policy::device(&a.device)?;
     let trainer = if a.resume {
         refuse_settings_on_resume(&a.out, train_settings_given(&a))?;
@@ -425,6 +432,53 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
         Trainer::new_on(build_config(&a)?, a.out.clone(), &device)?
     };
     run_with_progress(trainer, a.quiet)
+}
+
+fn refuse_meco_flags(a: &TrainArgs) -> Result<()> {
+    if a.inner_iterations.is_some() || a.meta_lr.is_some() {
+        bail!("--inner-iterations and --meta-lr are MeCo (or, --inner-iterations, GA) settings: add --algo meco");
+    }
+    Ok(())
+}
+
+const PRINT_CONFIG_ON_RESUME: &str = "--print-config shows the settings of a new run; --resume continues one with the settings saved in its checkpoint";
+
+/// The settings of the new run the flags describe, as `--print-config`
+/// shows them: the algorithm and its resolved configuration, refused as the
+/// run itself would refuse them. Nothing is read from or written to `--out`.
+fn new_run_settings(a: &TrainArgs) -> Result<serde_json::Value> {
+    if a.resume {
+        bail!(PRINT_CONFIG_ON_RESUME);
+    }
+    let algo = a
+        .algo
+        .to_possible_value()
+        .map_or_else(String::new, |v| v.get_name().to_string());
+    Ok(match a.algo {
+        AlgoArg::Cuco => serde_json::json!({ "algo": algo, "cuco": cuco_config(a)? }),
+        AlgoArg::Ga => serde_json::json!({ "algo": algo, "ga": ga_cmd::new_run_config(a)? }),
+        AlgoArg::Meco => {
+            if a.stage_iterations.is_some() {
+                bail!("--stage-iterations applies to --algo cuco only");
+            }
+            ga_cmd::refuse_ga_flags(a)?;
+            let (config, settings) = meco::new_run_config(a)?;
+            serde_json::json!({ "algo": algo, "train": config.resolved()?, "meco": settings })
+        }
+        AlgoArg::Preco | AlgoArg::PrecoSep => {
+            if a.stage_iterations.is_some() {
+                bail!("--stage-iterations applies to --algo cuco only");
+            }
+            ga_cmd::refuse_ga_flags(a)?;
+            refuse_meco_flags(a)?;
+            serde_json::json!({ "algo": algo, "train": build_config(a)?.resolved()? })
+        }
+    })
+}
+
+fn print_settings(settings: serde_json::Value) -> Result<ExitCode> {
+    println!("{}", serde_json::to_string_pretty(&settings)?);
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Runs `trainer` to its planned end, with a progress bar unless `quiet`
@@ -513,6 +567,10 @@ pub struct FinetuneArgs {
     /// Continue the fine-tune run in `--out` from its checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Print the settings a new fine-tune run with these flags would have
+    /// (resolved, as JSON) and stop; nothing is written.
+    #[arg(long)]
+    print_config: bool,
     /// No progress bar (log lines only).
     #[arg(long)]
     quiet: bool,
@@ -572,11 +630,34 @@ fn finetune_spec(a: &FinetuneArgs) -> Result<RunSpec> {
     Ok(spec)
 }
 
+/// A fine-tune run's spec and the pre-trained policy it starts from.
+fn finetune_source(a: &FinetuneArgs) -> Result<(RunSpec, TrainedPolicy)> {
+    let spec = finetune_spec(a)?;
+    let from = source_checkpoint(&a.from)?;
+    let source =
+        TrainedPolicy::load(&from).with_context(|| format!("--from {}", from.display()))?;
+    tracing::info!(
+        from = %from.display(),
+        trained_on = %source.config.tasks.join(","),
+        iteration = source.iteration,
+        "fine-tuning"
+    );
+    Ok((spec, source))
+}
+
 pub fn finetune(a: FinetuneArgs) -> Result<ExitCode> {
     let out = a
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/finetune-{}", a.task.replace(',', "+"))));
+    if a.print_config {
+        if a.resume {
+            bail!(PRINT_CONFIG_ON_RESUME);
+        }
+        let (spec, source) = finetune_source(&a)?;
+        let config = preco_coordinator::finetune_config(spec.to_config(None), &source)?;
+        return print_settings(serde_json::json!({ "algo": "finetune", "train": config }));
+    }
     let checkpoint = out.join(CHECKPOINT_FILE);
     let device = preco_policy::device(&a.device)?;
     let trainer = if a.resume {
@@ -593,19 +674,40 @@ pub fn finetune(a: FinetuneArgs) -> Result<ExitCode> {
                 checkpoint.display()
             );
         }
-        let spec = finetune_spec(&a)?;
-        let from = source_checkpoint(&a.from)?;
-        let source =
-            TrainedPolicy::load(&from).with_context(|| format!("--from {}", from.display()))?;
-        tracing::info!(
-            from = %from.display(),
-            trained_on = %source.config.tasks.join(","),
-            iteration = source.iteration,
-            "fine-tuning"
-        );
+        let (spec, source) = finetune_source(&a)?;
         Trainer::finetune_on(spec.to_config(None), out, &source, &device)?
     };
     run_with_progress(trainer, a.quiet)
+}
+
+/// The CuCo run the flags describe.
+fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
+    let mut config = build_config(a)?;
+    // D34: the preset's horizon counts PreCo iterations; each CuCo stage
+    // decays over its own unless --lr-horizon says.
+    if a.config.is_none() {
+        config.lr_horizon = a.run.lr_horizon;
+    }
+    // CuCo's controller and critic are the reference-small transformer
+    // (1 layer, d 64, feed-forward 128) whatever the preset, unless the
+    // flags say otherwise (decisions D30).
+    let p = &mut config.policy;
+    p.layers = a.run.layers.unwrap_or(1);
+    p.d_model = a.run.d_model.unwrap_or(64);
+    p.d_ff = a.run.d_ff.unwrap_or(128);
+    if a.run.variant.is_some() {
+        bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
+    }
+    if a.run.design_weight.is_some()
+        || a.run.design_weight_iterations.is_some()
+        || a.run.design_entropy_coef.is_some()
+    {
+        bail!(
+            "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco (its \
+             loss is the reference's, decisions D33, D38)"
+        );
+    }
+    CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")
 }
 
 /// `preco train --algo cuco`: the CuCo baseline (decisions D30).
@@ -633,35 +735,7 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
                 a.out.display()
             );
         }
-        let mut config = build_config(&a)?;
-        // D34: the preset's horizon counts PreCo iterations; each CuCo stage
-        // decays over its own unless --lr-horizon says.
-        if a.config.is_none() {
-            config.lr_horizon = a.run.lr_horizon;
-        }
-        // CuCo's controller and critic are the reference-small transformer
-        // (1 layer, d 64, feed-forward 128) whatever the preset, unless the
-        // flags say otherwise (decisions D30).
-        let p = &mut config.policy;
-        p.layers = a.run.layers.unwrap_or(1);
-        p.d_model = a.run.d_model.unwrap_or(64);
-        p.d_ff = a.run.d_ff.unwrap_or(128);
-        if a.run.variant.is_some() {
-            bail!(
-                "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
-            );
-        }
-        if a.run.design_weight.is_some()
-            || a.run.design_weight_iterations.is_some()
-            || a.run.design_entropy_coef.is_some()
-        {
-            bail!(
-                "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco (its \
-                 loss is the reference's, decisions D33, D38)"
-            );
-        }
-        let cuco = CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")?;
-        CucoRun::new_on(cuco, a.out.clone(), &device)?
+        CucoRun::new_on(cuco_config(&a)?, a.out.clone(), &device)?
     };
     let c = run.config().clone();
     tracing::info!(

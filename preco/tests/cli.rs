@@ -693,6 +693,85 @@ fn train_with_a_value_clip_that_is_not_surrogate_off_or_a_positive_number_is_an_
 }
 
 #[test]
+fn print_config_shows_the_resolved_settings_of_a_new_run_and_writes_nothing() {
+    let tmp = TempDir::new("print-config");
+    let out = tmp.path("run");
+    let out_s = out.to_str().unwrap();
+    let json = |args: &[&str]| -> serde_json::Value {
+        let o = preco(
+            args.iter()
+                .copied()
+                .chain(["--print-config", "--out", out_s]),
+        );
+        assert_code(&o, 0, &args.join(" "));
+        serde_json::from_str(&stdout(&o)).unwrap_or_else(|e| panic!("{e}: {}", stdout(&o)))
+    };
+    let v = json(&[
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--value-clip",
+        "off",
+        "--lr",
+        "5e-4",
+    ]);
+    assert_eq!(v["algo"], "preco");
+    let t = &v["train"];
+    // Resolved: the small preset's sizes, one task's design weight (D37),
+    // the task vector's width, the flags.
+    assert_eq!(t["tasks"], serde_json::json!(["Walker-v0"]));
+    assert_eq!(t["iterations"], 60);
+    assert_eq!(t["policy"]["n_cells"], 25);
+    assert_eq!(t["policy"]["other_dim"], 2);
+    assert_eq!(t["ppo"]["design_weight"], 1.0);
+    assert_eq!(t["ppo"]["value_clip"], "off");
+    assert_eq!(t["ppo"]["lr"], 5e-4);
+    assert!(!out.exists(), "--print-config wrote {}", out.display());
+    // Each algorithm shows its own settings.
+    assert_eq!(
+        json(&["train", "--algo", "preco-sep"])["train"]["policy"]["variant"],
+        "separate"
+    );
+    let m = json(&["train", "--algo", "meco", "--meta-lr", "0.5"]);
+    assert_eq!(m["meco"]["meta_lr"], 0.5);
+    assert_eq!(m["train"]["tasks"].as_array().unwrap().len(), 4);
+    assert!(json(&["train", "--algo", "cuco", "--tasks", "Walker-v0"])["cuco"].is_object());
+    let g = json(&[
+        "train",
+        "--algo",
+        "ga",
+        "--tasks",
+        "Walker-v0",
+        "--population",
+        "6",
+    ]);
+    assert_eq!(g["ga"]["population"], 6);
+    assert!(!out.exists());
+    // It refuses what the run would refuse, and a resumed run's settings are
+    // its checkpoint's.
+    for (args, needle) in [
+        (&["train", "--value-clip", "0"][..], "is not a value clip"),
+        (
+            &["train", "--algo", "ga", "--lr", "1e-3"][..],
+            "--lr do not apply",
+        ),
+        (&["train", "--meta-lr", "0.5"][..], "add --algo meco"),
+        (
+            &["train", "--resume"][..],
+            "--print-config shows the settings of a new run",
+        ),
+    ] {
+        let o = preco(
+            args.iter()
+                .copied()
+                .chain(["--print-config", "--out", out_s]),
+        );
+        assert_code(&o, 2, &args.join(" "));
+        assert!(stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
+    }
+}
+
+#[test]
 fn train_with_a_zero_network_size_is_an_error_naming_the_flag_or_the_file() {
     let tmp = TempDir::new("train-zero");
     let out = tmp.path("run");

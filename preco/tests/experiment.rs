@@ -116,6 +116,35 @@ fn a_tiny_experiment_runs_end_to_end_writes_results_and_pictures_and_a_rerun_ski
         assert_eq!(&read(&out.join(s).join("step.log")), l, "{s} ran again");
     }
     assert_eq!(read(&out.join("results.csv")), csv);
+    // A done step recorded the settings its command line resolved to; one
+    // whose settings this build would resolve differently (changed
+    // defaults) is refused by name, not skipped.
+    let settings_path = out.join(steps[4]).join("settings.json");
+    let settings = read(&settings_path);
+    let v: serde_json::Value = serde_json::from_slice(&settings).unwrap();
+    assert_eq!(v["algo"], "preco");
+    assert_eq!(v["train"]["tasks"][0], "Hurdler-v0");
+    let lr = v["train"]["ppo"]["lr"].clone();
+    let mut old = v.clone();
+    old["train"]["ppo"]["lr"] = serde_json::json!(0.5);
+    std::fs::write(&settings_path, old.to_string()).unwrap();
+    let o = preco()
+        .arg("experiment")
+        .args(&args)
+        .arg("--out")
+        .arg(&out)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("step seed1/scratch/Hurdler-v0")
+            && e.contains("was run with other settings than this build gives its command line")
+            && e.contains(&format!("train.ppo.lr: 0.5 → {lr}")),
+        "{e}"
+    );
+    std::fs::write(&settings_path, &settings).unwrap();
     // --report-only rewrites the same results from disk.
     std::fs::remove_file(out.join("results.csv")).unwrap();
     run(

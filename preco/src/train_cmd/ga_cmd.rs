@@ -71,6 +71,12 @@ fn refuse_preco_flags(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// The new GA run the flags describe, the PreCo flags refused.
+pub fn new_run_config(a: &TrainArgs) -> Result<GaConfig> {
+    refuse_preco_flags(a)?;
+    ga_config(a)
+}
+
 /// The GA configuration the flags describe.
 pub fn ga_config(a: &TrainArgs) -> Result<GaConfig> {
     let tasks = split_tasks(&a.run.tasks);

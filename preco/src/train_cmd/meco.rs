@@ -5,14 +5,10 @@ use super::progress_bar;
 use super::{build_config, fmt_score, refuse_settings_on_resume, train_settings_given, TrainArgs};
 use anyhow::{bail, Result};
 use preco_coordinator::meco::{MecoSettings, MecoTrainer};
-use preco_coordinator::{fmt_lr, CHECKPOINT_FILE};
+use preco_coordinator::{fmt_lr, TrainConfig, CHECKPOINT_FILE};
 use std::process::ExitCode;
 
-/// The MeCo run the flags describe. Without `--iterations` (and without
-/// `--config`), the outer steps match the preset's PreCo budget in policy
-/// iterations (`⌈iterations / (inner·K)⌉`), and evaluations and checkpoints
-/// come every outer step unless `--eval-interval`/`--checkpoint-interval`
-/// say otherwise.
+/// Starts the MeCo run in `--out`, or resumes it.
 fn start(a: &TrainArgs) -> Result<MecoTrainer> {
     let device = preco_policy::device(&a.device)?;
     let checkpoint = a.out.join(CHECKPOINT_FILE);
@@ -49,6 +45,21 @@ fn start(a: &TrainArgs) -> Result<MecoTrainer> {
             checkpoint.display()
         );
     }
+    let (config, settings) = new_run_config(a)?;
+    Ok(MecoTrainer::new_on(
+        config,
+        settings,
+        a.out.clone(),
+        &device,
+    )?)
+}
+
+/// The configuration and MeCo settings of the new run the flags describe. Without `--iterations` (and without
+/// `--config`), the outer steps match the preset's PreCo budget in policy
+/// iterations (`⌈iterations / (inner·K)⌉`), and evaluations and checkpoints
+/// come every outer step unless `--eval-interval`/`--checkpoint-interval`
+/// say otherwise.
+pub(super) fn new_run_config(a: &TrainArgs) -> Result<(TrainConfig, MecoSettings)> {
     let defaults = MecoSettings::default();
     let settings = MecoSettings {
         inner_iterations: a.inner_iterations.unwrap_or(defaults.inner_iterations),
@@ -77,12 +88,7 @@ fn start(a: &TrainArgs) -> Result<MecoTrainer> {
             config.checkpoint_interval = 1;
         }
     }
-    Ok(MecoTrainer::new_on(
-        config,
-        settings,
-        a.out.clone(),
-        &device,
-    )?)
+    Ok((config, settings))
 }
 
 /// Runs (or resumes) a MeCo run with a progress bar over outer steps.
