@@ -14,6 +14,12 @@
 # (`--lr-horizon 2000`), so these are that run's first 1M steps rather than a
 # shorter run whose learning rate reaches 0 at 1M (decisions D15).
 #
+# DEFAULTS=1 runs `preco train`'s own settings instead: the preset's steps
+# per iteration (small: 2048, so 1.02M steps are 500 iterations) and a
+# learning rate that decays over ITERATIONS, with evaluations and
+# checkpoints every 5 iterations, the preset's:
+#   DEFAULTS=1 PARALLEL=1 PRESET=small SEEDS="8 9 10" bench/learning/run_walker.sh DIR 500
+#
 # SEEDS="4 5 6" picks the seeds (default 1 2 3); PRECO_BIN=path runs that
 # binary instead of building target/release/preco (a copy keeps a long run on
 # one build while the tree changes).
@@ -36,6 +42,9 @@ run_seed() {
     local dir="$out/seed$seed"
     if [[ -f "$dir/checkpoint.safetensors" ]]; then
         "$bin" train --out "$dir" --resume --iterations "$iterations" --quiet
+    elif [[ "${DEFAULTS:-0}" == 1 ]]; then
+        "$bin" train --tasks Walker-v0 --preset "$preset" --iterations "$iterations" \
+            --seed "$seed" --out "$dir" --quiet "$@"
     else
         "$bin" train --tasks Walker-v0 --preset "$preset" --steps-per-task 5120 \
             --iterations "$iterations" --lr-horizon 2000 --seed "$seed" --eval-interval 5 \
