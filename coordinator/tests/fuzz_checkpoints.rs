@@ -9,6 +9,9 @@
 //! Nothing may panic; every error names the file, and an error caused by one
 //! edit names the edited tensor, metadata entry or config field.
 
+mod common;
+use common::walker_body;
+
 #[path = "../../fuzz/suite.rs"]
 mod suite;
 
@@ -72,13 +75,7 @@ fn fixtures() -> &'static [Vec<u8>] {
         split.shards_per_task = 2;
         split.max_policy_lag = 1;
         let mut fixed = tiny(&["UpStepper-v0"]);
-        fixed.fixed_robot = Some(vec![
-            vec![3, 3, 3, 3, 3],
-            vec![3, 3, 3, 3, 3],
-            vec![3, 3, 0, 3, 3],
-            vec![3, 3, 0, 3, 3],
-            vec![3, 3, 0, 3, 3],
-        ]);
+        fixed.fixed_robot = Some(walker_body());
         [(fresh, 0), (split, 1), (fixed, 0)]
             .into_iter()
             .map(|(config, steps)| {

@@ -4,7 +4,7 @@
 //! PPO, and the checkpoint loads as a trained policy.
 
 mod common;
-use common::metrics_without_timings;
+use common::{metrics_without_timings, walker_body};
 use preco_coordinator::meco::{MecoReport, MecoSettings, MecoTrainer, MECO_META};
 use preco_coordinator::{TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::TaskId;
@@ -354,13 +354,7 @@ fn a_meco_run_raises_every_tasks_deterministic_return_on_a_small_budget() {
     // to learn in this budget).
     let d = dir("improves");
     let mut c = tiny(&TASKS, 8);
-    c.fixed_robot = Some(vec![
-        vec![3, 3, 3, 3, 3],
-        vec![3, 3, 3, 3, 3],
-        vec![3, 3, 0, 3, 3],
-        vec![3, 3, 0, 3, 3],
-        vec![3, 3, 0, 3, 3],
-    ]);
+    c.fixed_robot = Some(walker_body());
     c.steps_per_task = 1024;
     c.envs_per_task = 4;
     c.ppo.epochs = 4;

@@ -1,4 +1,6 @@
-//! Helpers shared by the coordinator's integration tests.
+//! Helpers shared by the coordinator's integration tests (each test crate
+//! uses some of them).
+#![allow(dead_code)]
 
 use std::path::Path;
 
@@ -23,4 +25,16 @@ pub fn metrics_without_timings(path: &Path) -> Vec<Vec<String>> {
                 .collect()
         })
         .collect()
+}
+
+/// A 5×5 walker: two rows of horizontal actuators on three legs (the
+/// reference's hand-made Walker-v0 body).
+pub fn walker_body() -> Vec<Vec<i64>> {
+    vec![
+        vec![3, 3, 3, 3, 3],
+        vec![3, 3, 3, 3, 3],
+        vec![3, 3, 0, 3, 3],
+        vec![3, 3, 0, 3, 3],
+        vec![3, 3, 0, 3, 3],
+    ]
 }
