@@ -399,13 +399,10 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     if a.algo == AlgoArg::Cuco || (a.resume && CucoRun::exists(&a.out)) {
         return train_cuco(a);
     }
-    if a.stage_iterations.is_some() {
-        bail!("--stage-iterations applies to --algo cuco only");
-    }
     if a.algo == AlgoArg::Ga {
         return ga_cmd::train(&a);
     }
-    ga_cmd::refuse_ga_flags(&a)?;
+    refuse_cuco_and_ga_flags(&a)?;
     let checkpoint = a.out.join(CHECKPOINT_FILE);
     // A MeCo run resumes as one whatever --algo says (decisions D31).
     if a.algo == AlgoArg::Meco
@@ -434,6 +431,15 @@ pub fn train(a: TrainArgs) -> Result<ExitCode> {
     run_with_progress(trainer, a.quiet)
 }
 
+/// PreCo and MeCo runs refuse the flags of CuCo and the GA.
+fn refuse_cuco_and_ga_flags(a: &TrainArgs) -> Result<()> {
+    if a.stage_iterations.is_some() {
+        bail!("--stage-iterations applies to --algo cuco only");
+    }
+    ga_cmd::refuse_ga_flags(a)
+}
+
+/// A PreCo run refuses MeCo's flags.
 fn refuse_meco_flags(a: &TrainArgs) -> Result<()> {
     if a.inner_iterations.is_some() || a.meta_lr.is_some() {
         bail!("--inner-iterations and --meta-lr are MeCo (or, --inner-iterations, GA) settings: add --algo meco");
@@ -458,18 +464,12 @@ fn new_run_settings(a: &TrainArgs) -> Result<serde_json::Value> {
         AlgoArg::Cuco => serde_json::json!({ "algo": algo, "cuco": cuco_config(a)? }),
         AlgoArg::Ga => serde_json::json!({ "algo": algo, "ga": ga_cmd::new_run_config(a)? }),
         AlgoArg::Meco => {
-            if a.stage_iterations.is_some() {
-                bail!("--stage-iterations applies to --algo cuco only");
-            }
-            ga_cmd::refuse_ga_flags(a)?;
+            refuse_cuco_and_ga_flags(a)?;
             let (config, settings) = meco::new_run_config(a)?;
             serde_json::json!({ "algo": algo, "train": config.resolved()?, "meco": settings })
         }
         AlgoArg::Preco | AlgoArg::PrecoSep => {
-            if a.stage_iterations.is_some() {
-                bail!("--stage-iterations applies to --algo cuco only");
-            }
-            ga_cmd::refuse_ga_flags(a)?;
+            refuse_cuco_and_ga_flags(a)?;
             refuse_meco_flags(a)?;
             serde_json::json!({ "algo": algo, "train": build_config(a)?.resolved()? })
         }
