@@ -102,6 +102,21 @@ impl ValueClip {
     pub fn is_surrogate(&self) -> bool {
         *self == ValueClip::Surrogate
     }
+
+    /// The range values are clipped to, given the surrogate's clip ε
+    /// (`None`: not clipped).
+    pub fn range(self, surrogate_clip: f64) -> Option<f64> {
+        match self {
+            ValueClip::Surrogate => Some(surrogate_clip),
+            ValueClip::Range(c) => Some(c),
+            ValueClip::Off => None,
+        }
+    }
+
+    /// Whether `c` may be a range: finite and above 0.
+    fn valid_range(c: f64) -> bool {
+        c.is_finite() && c > 0.0
+    }
 }
 
 impl std::fmt::Display for ValueClip {
@@ -125,7 +140,7 @@ impl std::str::FromStr for ValueClip {
             "surrogate" => Ok(ValueClip::Surrogate),
             "off" => Ok(ValueClip::Off),
             _ => match s.parse::<f64>() {
-                Ok(c) if c.is_finite() && c > 0.0 => Ok(ValueClip::Range(c)),
+                Ok(c) if ValueClip::valid_range(c) => Ok(ValueClip::Range(c)),
                 _ => Err(why()),
             },
         }
@@ -238,7 +253,7 @@ impl PpoConfig {
             }
         }
         if let ValueClip::Range(c) = self.value_clip {
-            if !(c.is_finite() && c > 0.0) {
+            if !ValueClip::valid_range(c) {
                 return bad(
                     "value_clip",
                     c.to_string(),
@@ -477,12 +492,7 @@ pub fn ppo_loss(
     };
     let policy_loss = weighted_mean(&surrogate)?.neg()?;
     let v = &ev.values;
-    let value_range = match cfg.value_clip {
-        ValueClip::Surrogate => Some(cfg.clip),
-        ValueClip::Range(c) => Some(c),
-        ValueClip::Off => None,
-    };
-    let value_loss = match value_range {
+    let value_loss = match cfg.value_clip.range(cfg.clip) {
         Some(c) => {
             let v_clip = (&old_v + (v - &old_v)?.clamp(-c, c)?)?;
             let l1 = (v - &ret)?.sqr()?;

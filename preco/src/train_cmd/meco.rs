@@ -54,11 +54,11 @@ fn start(a: &TrainArgs) -> Result<MecoTrainer> {
     )?)
 }
 
-/// The configuration and MeCo settings of the new run the flags describe. Without `--iterations` (and without
-/// `--config`), the outer steps match the preset's PreCo budget in policy
-/// iterations (`⌈iterations / (inner·K)⌉`), and evaluations and checkpoints
-/// come every outer step unless `--eval-interval`/`--checkpoint-interval`
-/// say otherwise.
+/// The configuration and MeCo settings of the new run the flags describe.
+/// Without `--iterations` (and without `--config`), the outer steps match
+/// the preset's PreCo budget in policy iterations (`⌈iterations /
+/// (inner·K)⌉`), and evaluations and checkpoints come every outer step
+/// unless `--eval-interval`/`--checkpoint-interval` say otherwise.
 pub(super) fn new_run_config(a: &TrainArgs) -> Result<(TrainConfig, MecoSettings)> {
     let defaults = MecoSettings::default();
     let settings = MecoSettings {
