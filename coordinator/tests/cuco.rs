@@ -1,11 +1,12 @@
 //! The CuCo baseline (decisions D30): the curriculum's hand-over, a tiny run
-//! that learns, determinism, and resuming mid-stage and across the stage
-//! boundary to the same bytes.
+//! that learns (its updates fit, and on Thrower-v0 its 3×3 stage raises the
+//! training return and the share of valid designs), determinism, and
+//! resuming mid-stage and across the stage boundary to the same bytes.
 
 mod common;
 use common::metrics_without_timings;
-use preco_coordinator::cuco::{hand_over, CucoConfig, CucoRun, CUCO_FILE};
-use preco_coordinator::{TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
+use preco_coordinator::cuco::{hand_over, CucoConfig, CucoReport, CucoRun, CUCO_FILE};
+use preco_coordinator::{IterationReport, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::{curriculum_canvas, TaskId};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, PolicyConfig};
@@ -269,6 +270,72 @@ fn a_tiny_cuco_run_learns_and_its_checkpoint_loads() {
     assert_eq!(nca.initial_designs["Climber-v0"], source_canvas);
     t.run(|_| {}).unwrap();
     assert!(ft_out.join(CHECKPOINT_FILE).exists());
+}
+
+#[test]
+fn a_cuco_run_learns_to_design_valid_bodies_that_score_in_its_3x3_stage() {
+    // Thrower-v0, where a valid body with an untrained controller already
+    // scores above an invalid one's 0 (on Walker-v0 early bodies walk
+    // backwards, decisions D30), so the designer has something to learn
+    // from in a tiny budget: 15 iterations × 1024 steps at 3×3, then one
+    // at 5×5 to see the hand-over run. Measured with the CLI twin of this
+    // config (`preco train --algo cuco --tasks Thrower-v0 --iterations 16
+    // --stage-iterations 15,1 --steps-per-task 1024 --envs-per-task 4
+    // --d-model 16 --d-ff 32 --epochs 4 --minibatches 4 --lr 1e-3`) on
+    // seeds 1, 2, 3, 7 and 11: the mean training return of the last three
+    // 3×3 iterations was 0.24–0.33 against 0.00–0.04 for the first three,
+    // and the design success rate 0.64–0.89 against 0.04–0.18.
+    let mut c = TrainConfig::small(vec!["Thrower-v0".into()]);
+    c.steps_per_task = 1024;
+    c.envs_per_task = 4;
+    c.eval_interval = 2;
+    c.seed = 7;
+    c.policy = PolicyConfig {
+        d_model: 16,
+        d_ff: 32,
+        ..c.policy
+    };
+    c.ppo.epochs = 4;
+    c.ppo.minibatches = 4;
+    c.ppo.lr = 1e-3;
+    let config = CucoConfig::new(c, Some(&[15, 1])).unwrap();
+    let out = dir("designs");
+    let mut run = CucoRun::new(config, out).unwrap();
+    let mut reports = Vec::new();
+    run.run(|r| reports.push(r.clone())).unwrap();
+    assert_eq!(reports.len(), 16);
+    assert_eq!(reports[15].size, 5);
+    let stage0: Vec<&CucoReport> = reports.iter().filter(|r| r.stage == 0).collect();
+    assert_eq!(stage0.len(), 15);
+    // An iteration in which no episode ended has no score (NaN): the means
+    // are over the iterations that have one.
+    let mean = |rs: &[&CucoReport], f: fn(&IterationReport) -> f64| {
+        let v: Vec<f64> = rs
+            .iter()
+            .map(|r| f(&r.report))
+            .filter(|x| x.is_finite())
+            .collect();
+        assert!(!v.is_empty(), "no finite values");
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let score = |r: &IterationReport| r.train_score;
+    let success = |r: &IterationReport| r.design_success_rate;
+    let (first, last) = (&stage0[..3], &stage0[12..]);
+    let curve = |f: fn(&IterationReport) -> f64| -> Vec<f64> {
+        stage0.iter().map(|r| f(&r.report)).collect()
+    };
+    eprintln!("3×3 training return: {:?}", curve(score));
+    eprintln!("3×3 design success rate: {:?}", curve(success));
+    assert!(
+        mean(last, score) > mean(first, score) + 0.1,
+        "training return {:?}",
+        curve(score)
+    );
+    assert!(
+        mean(last, success) > mean(first, success) + 0.3,
+        "design success rate {:?}",
+        curve(success)
+    );
 }
 
 #[test]
