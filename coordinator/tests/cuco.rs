@@ -5,7 +5,7 @@
 
 mod common;
 use common::metrics_without_timings;
-use preco_coordinator::cuco::{hand_over, CucoConfig, CucoReport, CucoRun, CUCO_FILE};
+use preco_coordinator::cuco::{hand_over, CucoConfig, CucoRun, CUCO_FILE};
 use preco_coordinator::{IterationReport, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::{curriculum_canvas, TaskId};
 use preco_policy::store::TensorFile;
@@ -305,36 +305,30 @@ fn a_cuco_run_learns_to_design_valid_bodies_that_score_in_its_3x3_stage() {
     run.run(|r| reports.push(r.clone())).unwrap();
     assert_eq!(reports.len(), 16);
     assert_eq!(reports[15].size, 5);
-    let stage0: Vec<&CucoReport> = reports.iter().filter(|r| r.stage == 0).collect();
+    let stage0: Vec<&IterationReport> = reports
+        .iter()
+        .filter(|r| r.stage == 0)
+        .map(|r| &r.report)
+        .collect();
     assert_eq!(stage0.len(), 15);
+    let score: Vec<f64> = stage0.iter().map(|r| r.train_score).collect();
+    let success: Vec<f64> = stage0.iter().map(|r| r.design_success_rate).collect();
+    eprintln!("3×3 training return: {score:?}");
+    eprintln!("3×3 design success rate: {success:?}");
     // An iteration in which no episode ended has no score (NaN): the means
     // are over the iterations that have one.
-    let mean = |rs: &[&CucoReport], f: fn(&IterationReport) -> f64| {
-        let v: Vec<f64> = rs
-            .iter()
-            .map(|r| f(&r.report))
-            .filter(|x| x.is_finite())
-            .collect();
+    let mean = |v: &[f64]| {
+        let v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
         assert!(!v.is_empty(), "no finite values");
         v.iter().sum::<f64>() / v.len() as f64
     };
-    let score = |r: &IterationReport| r.train_score;
-    let success = |r: &IterationReport| r.design_success_rate;
-    let (first, last) = (&stage0[..3], &stage0[12..]);
-    let curve = |f: fn(&IterationReport) -> f64| -> Vec<f64> {
-        stage0.iter().map(|r| f(&r.report)).collect()
-    };
-    eprintln!("3×3 training return: {:?}", curve(score));
-    eprintln!("3×3 design success rate: {:?}", curve(success));
     assert!(
-        mean(last, score) > mean(first, score) + 0.1,
-        "training return {:?}",
-        curve(score)
+        mean(&score[12..]) > mean(&score[..3]) + 0.1,
+        "training return {score:?}"
     );
     assert!(
-        mean(last, success) > mean(first, success) + 0.3,
-        "design success rate {:?}",
-        curve(success)
+        mean(&success[12..]) > mean(&success[..3]) + 0.3,
+        "design success rate {success:?}"
     );
 }
 
