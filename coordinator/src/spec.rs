@@ -109,6 +109,9 @@ pub struct RunSpec {
     /// Range of the clipped value loss (D39).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub value_clip: Option<ValueClip>,
+    /// Learning-rate factor of the design-only parameters (D43).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_lr_scale: Option<f64>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -174,6 +177,7 @@ impl RunSpec {
             self.design_entropy_coef.map(Some)
         );
         set!(c.ppo.value_clip, self.value_clip);
+        set!(c.ppo.design_lr_scale, self.design_lr_scale.map(Some));
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

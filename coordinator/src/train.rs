@@ -1078,6 +1078,11 @@ impl Trainer {
             ),
             ValueClip::Off => tracing::info!("value loss not clipped (decisions D39)"),
         }
+        if let Some(s) = p.design_lr_scale {
+            tracing::info!(
+                "design-only parameters learn at {s} × the learning rate (decisions D43)"
+            );
+        }
         if let Some(c) = p.design_entropy_coef {
             tracing::info!(
                 "design rows' entropy coefficient {c} (control rows' {}; decisions D38)",

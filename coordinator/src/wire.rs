@@ -73,11 +73,14 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             ))
         }
     };
-    if let Some(lr) = s.lr {
-        if !(lr.is_finite() && lr > 0.0) {
+    for (field, v) in [
+        ("spec.lr", s.lr),
+        ("spec.design_lr_scale", s.design_lr_scale),
+    ] {
+        if let Some(x) = v.filter(|x| !(x.is_finite() && *x > 0.0)) {
             return Err(WireError::new(
-                "spec.lr",
-                format!("{lr} is not a positive number"),
+                field,
+                format!("{x} is not a positive number"),
             ));
         }
     }
@@ -129,6 +132,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_weight: s.design_weight,
             design_weight_iterations: opt(s.design_weight_iterations),
             design_entropy_coef: s.design_entropy_coef,
+            design_lr_scale: s.design_lr_scale,
             value_clip: match s.value_clip.as_str() {
                 "" => None,
                 v => Some(
@@ -179,6 +183,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_weight_iterations: u(spec.design_weight_iterations),
         design_entropy_coef: spec.design_entropy_coef,
         value_clip: spec.value_clip.map(|c| c.to_string()).unwrap_or_default(),
+        design_lr_scale: spec.design_lr_scale,
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

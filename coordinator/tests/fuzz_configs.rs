@@ -94,7 +94,10 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             pick(&["", "joint", "per-cell"]),
             pick(&["", "shared", "separate"]),
             wild_count(),
-            pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
+            (
+                pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
+                prop::option::weighted(0.2, wild_f64()),
+            ),
         ),
     )
         .prop_map(|(a, b)| {
@@ -115,7 +118,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 cr,
                 variant,
                 lag,
-                value_clip,
+                (value_clip, design_lr_scale),
             ) = b;
             v1::JobSpec {
                 kind,
@@ -142,6 +145,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_weight_iterations,
                 design_entropy_coef,
                 value_clip,
+                design_lr_scale,
                 variant,
                 max_policy_lag: lag,
             }
@@ -519,7 +523,10 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             ratio,
             opt(count()),
             body,
-            prop::option::weighted(0.3, value_clip(true)),
+            (
+                prop::option::weighted(0.3, value_clip(true)),
+                prop::option::weighted(0.2, wild_f64()),
+            ),
         ),
     )
         .prop_map(|(a, b, c)| {
@@ -535,7 +542,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 max_policy_lag,
                 fixed_robot,
-                value_clip,
+                (value_clip, design_lr_scale),
             ) = c;
             RunSpec {
                 tasks,
@@ -561,6 +568,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_weight_iterations,
                 design_entropy_coef,
                 value_clip,
+                design_lr_scale,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files
@@ -583,9 +591,14 @@ fn run_specs_resolve_or_refuse() {
         let text = serde_json::to_string(&spec).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let back: RunSpec =
             serde_json::from_str(&text).map_err(|e| TestCaseError::fail(format!("{e}: {text}")))?;
-        if [spec.lr, spec.design_weight, spec.design_entropy_coef]
-            .iter()
-            .all(|v| v.is_none_or(f64::is_finite))
+        if [
+            spec.lr,
+            spec.design_weight,
+            spec.design_entropy_coef,
+            spec.design_lr_scale,
+        ]
+        .iter()
+        .all(|v| v.is_none_or(f64::is_finite))
         {
             prop_assert_eq!(&back, &spec);
         }
@@ -608,6 +621,7 @@ fn ppo_settings_are_checked() {
             wild_f64(),
             prop::option::of(wild_f64()),
             value_clip(false),
+            prop::option::of(wild_f64()),
         ),
     );
     SUITE.run("PPO settings", 4000, strategy, |(a, b, c)| {
@@ -626,6 +640,7 @@ fn ppo_settings_are_checked() {
             design_weight: c.3,
             design_entropy_coef: c.4,
             value_clip: c.5,
+            design_lr_scale: c.6,
             ..PpoConfig::default()
         };
         // The rules, in the order they are checked.
@@ -640,6 +655,7 @@ fn ppo_settings_are_checked() {
             ("clip", p.clip),
             ("adam_eps", p.adam_eps),
             ("max_grad_norm", p.max_grad_norm),
+            ("design_lr_scale", p.design_lr_scale.unwrap_or(1.0)),
         ];
         let non_negative = [
             ("value_coef", p.value_coef),

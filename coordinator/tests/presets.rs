@@ -149,3 +149,17 @@ fn the_value_loss_is_clipped_at_the_surrogates_clip_unless_told() {
         assert!(!text.contains("value_clip"), "{text}");
     }
 }
+
+#[test]
+fn the_design_head_learns_at_the_shared_rate_unless_told() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.design_lr_scale, None);
+        // Unset, the setting stays out of configs and checkpoints (D43).
+        let text = serde_json::to_string(&c.ppo).unwrap();
+        assert!(!text.contains("design_lr_scale"), "{text}");
+        s.design_lr_scale = Some(0.25);
+        assert_eq!(s.to_config(None).ppo.design_lr_scale, Some(0.25));
+    }
+}

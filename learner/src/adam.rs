@@ -39,14 +39,28 @@ impl Adam {
     /// One update of `params` (in place) with `grads` at learning rate `lr`:
     /// `p −= lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)`.
     pub fn update(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], lr: f64) {
+        self.update_scaled(params, grads, lr, &[]);
+    }
+
+    /// [`Adam::update`] with parameter `k`'s learning rate `lr · lr_scales[k]`
+    /// (PyTorch's parameter groups; a parameter past the end of `lr_scales`
+    /// has scale 1, so `&[]` is [`Adam::update`] bit for bit).
+    pub fn update_scaled(
+        &mut self,
+        params: &mut [Vec<f32>],
+        grads: &[Vec<f32>],
+        lr: f64,
+        lr_scales: &[f64],
+    ) {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
-        let step_size = (lr / bc1) as f32;
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
         let (bc2_sqrt, eps) = (bc2_sqrt as f32, self.eps as f32);
         for (k, (p, g)) in params.iter_mut().zip(grads).enumerate() {
+            let scale = lr_scales.get(k).copied().unwrap_or(1.0);
+            let step_size = (lr * scale / bc1) as f32;
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
             for i in 0..p.len() {
                 m[i] = b1 * m[i] + (1.0 - b1) * g[i];
@@ -147,5 +161,35 @@ mod tests {
         let mut small = vec![vec![0.1f32]];
         clip_grad_norm(&mut small, 0.5);
         assert_eq!(small[0][0], 0.1);
+    }
+
+    #[test]
+    fn a_learning_rate_scale_moves_only_its_parameter_and_by_that_factor() {
+        let grads = [vec![0.5f32, -3.0], vec![2.0]];
+        let run = |scales: &[f64]| {
+            let mut adam = Adam::new(&[2, 1], 1e-8);
+            let mut p = vec![vec![1.0f32, -2.0], vec![4.0]];
+            for _ in 0..3 {
+                adam.update_scaled(&mut p, &grads, 0.1, scales);
+            }
+            (p, adam)
+        };
+        let (plain, plain_adam) = run(&[]);
+        let mut adam = Adam::new(&[2, 1], 1e-8);
+        let mut p = vec![vec![1.0f32, -2.0], vec![4.0]];
+        for _ in 0..3 {
+            adam.update(&mut p, &grads, 0.1);
+        }
+        assert_eq!((&p, &adam), (&plain, &plain_adam), "no scales is update()");
+        assert_eq!(run(&[1.0, 1.0]).0, plain, "scale 1 is bit-exact");
+        let (scaled, scaled_adam) = run(&[1.0, 0.25]);
+        assert_eq!(scaled[0], plain[0], "unscaled parameter unchanged");
+        // Constant gradients: every step moves by lr·sign(g) (up to ε), so a
+        // scale of ¼ moves a quarter as far.
+        let (moved, moved_plain) = (4.0 - scaled[1][0], 4.0 - plain[1][0]);
+        assert!((moved_plain - 0.3).abs() < 1e-5, "{moved_plain}");
+        assert!((moved - 0.075).abs() < 1e-5, "{moved}");
+        // The moments are the gradients', whatever the scale.
+        assert_eq!((scaled_adam.m, scaled_adam.v), (plain_adam.m, plain_adam.v));
     }
 }

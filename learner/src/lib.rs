@@ -30,7 +30,8 @@ pub mod service;
 pub use adam::Adam;
 pub use inbox::{Accepted, Inbox, InboxError, SlotPlan, Work};
 pub use ppo::{
-    compute_returns, linear_lr, ActionRatio, Learner, LossStats, PpoConfig, UpdateStats, ValueClip,
+    compute_returns, design_lr_scales, linear_lr, ActionRatio, Learner, LossStats, PpoConfig,
+    UpdateStats, ValueClip,
 };
 pub use service::LearnerService;
 

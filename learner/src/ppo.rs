@@ -80,6 +80,13 @@ pub struct PpoConfig {
     /// A named option (D39).
     #[serde(default, skip_serializing_if = "ValueClip::is_surrogate")]
     pub value_clip: ValueClip,
+    /// A factor on the learning rate of the parameters only design rows
+    /// train: the design head, and PreCo-Sep's design encoder (None: 1, the
+    /// reference's one parameter group). A named option (D43): Adam's step
+    /// hardly depends on a gradient's scale, so this, not `design_weight`,
+    /// sets how fast the design head moves.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_lr_scale: Option<f64>,
 }
 
 /// The clipped value loss's range (PPO2's
@@ -191,6 +198,7 @@ impl Default for PpoConfig {
             design_weight_iterations: None,
             design_entropy_coef: None,
             value_clip: ValueClip::Surrogate,
+            design_lr_scale: None,
         }
     }
 }
@@ -234,6 +242,7 @@ impl PpoConfig {
             ("clip", self.clip),
             ("adam_eps", self.adam_eps),
             ("max_grad_norm", self.max_grad_norm),
+            ("design_lr_scale", self.design_lr_scale.unwrap_or(1.0)),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(field, v.to_string(), "must be a positive number");
@@ -710,6 +719,7 @@ impl Learner {
             || cfg.control_ratio == ActionRatio::PerCell)
             .then_some(old_cells);
         let mut params = self.policy.values()?;
+        let lr_scales = design_lr_scales(self.policy.names(), cfg.design_lr_scale);
         let mut index: Vec<usize> = (0..rows).collect();
         let mut first: Option<Vec<usize>> = None;
         for epoch in 0..cfg.epochs {
@@ -752,7 +762,7 @@ impl Learner {
                     s.add_weighted(&ps, w);
                 }
                 s.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
-                self.adam.update(&mut params, &grads, lr);
+                self.adam.update_scaled(&mut params, &grads, lr, &lr_scales);
                 self.policy.set_values(&params)?;
                 if epoch == 0 && mb == 0 {
                     stats.first_loss = s.loss;
@@ -932,6 +942,27 @@ impl Learner {
 }
 
 /// The N-wide rows `rows` of a row-major `src`, in that order.
+/// Each parameter's learning-rate factor under `design_lr_scale` (D43):
+/// the scale for the parameters only design rows train (`design_head.*`,
+/// and PreCo-Sep's design encoder `design.*`), 1 for the rest; empty (every
+/// factor 1, the reference) when unset.
+pub fn design_lr_scales(names: &[String], design_lr_scale: Option<f64>) -> Vec<f64> {
+    let Some(s) = design_lr_scale else {
+        return Vec::new();
+    };
+    names
+        .iter()
+        .map(|n| {
+            let design_only = n.starts_with("design_head.") || n.starts_with("design.");
+            if design_only {
+                s
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
 fn cell_rows(src: &[f32], rows: &[usize], n: usize) -> Vec<f32> {
     rows.iter()
         .flat_map(|&i| src[i * n..(i + 1) * n].iter().copied())

@@ -784,3 +784,67 @@ fn cell_clip_fraction_is_a_share_when_only_one_kind_of_step_is_per_cell() {
     let stats = learner.update(&[t], learner.config.lr, &mut rng).unwrap();
     assert!(stats.mean.cell_clip_fraction.is_nan());
 }
+
+/// One PPO update with the design-only parameters' learning rate scaled
+/// (D43): at scale 1 it is the reference's update bit for bit; at ¼ the
+/// design head (and only it) moves a quarter as far in the first Adam step,
+/// whose size is lr·|m̂|/(√v̂ + ε) ≈ lr per value whatever the gradient.
+#[test]
+fn a_design_learning_rate_scale_moves_only_the_design_head_by_its_factor() {
+    let c = tiny(10, 4);
+    let fresh = || Policy::new(c.clone(), 8, &Device::Cpu).unwrap();
+    let t = collect(
+        &Learner::new(fresh(), PpoConfig::default()),
+        &mut toy_envs(2),
+        32,
+        &mut StdRng::seed_from_u64(1),
+    );
+    assert!(t.obs.design.iter().any(|&d| d), "the batch has design rows");
+    // One epoch of one minibatch: one Adam step from the same start.
+    let update = |design_lr_scale: Option<f64>| {
+        let cfg = PpoConfig {
+            epochs: 1,
+            minibatches: 1,
+            design_lr_scale,
+            ..PpoConfig::default()
+        };
+        let mut learner = Learner::new(fresh(), cfg);
+        learner
+            .update(
+                std::slice::from_ref(&t),
+                1e-3,
+                &mut StdRng::seed_from_u64(2),
+            )
+            .unwrap();
+        learner.policy.values().unwrap()
+    };
+    let start = fresh().values().unwrap();
+    let names = fresh().names().to_vec();
+    let reference = update(None);
+    assert_eq!(update(Some(1.0)), reference, "scale 1 is the reference");
+    let scaled = update(Some(0.25));
+    let mut design_params = 0;
+    for (k, name) in names.iter().enumerate() {
+        if !name.starts_with("design_head.") {
+            assert_eq!(scaled[k], reference[k], "{name} moved");
+            continue;
+        }
+        design_params += 1;
+        let moved = |p: &[f32]| -> f64 {
+            p.iter()
+                .zip(&start[k])
+                .map(|(a, b)| f64::from((a - b).abs()))
+                .sum()
+        };
+        let (full, quarter) = (moved(&reference[k]), moved(&scaled[k]));
+        assert!(full > 0.0, "{name} did not move");
+        assert!(
+            (quarter / full - 0.25).abs() < 1e-3,
+            "{name}: moved {quarter} against {full}"
+        );
+    }
+    assert_eq!(
+        design_params, 4,
+        "design_head.hidden and .out, weight and bias"
+    );
+}

@@ -170,6 +170,11 @@ pub struct RunFlags {
     /// error), or a number > 0 (decisions D39).
     #[arg(long)]
     value_clip: Option<ValueClip>,
+    /// A factor on the learning rate of the parameters only design rows
+    /// train: the design head, and PreCo-Sep's design encoder (default 1,
+    /// the reference; decisions D43).
+    #[arg(long)]
+    design_lr_scale: Option<f64>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -267,6 +272,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_weight_iterations: a.design_weight_iterations,
         design_entropy_coef: a.design_entropy_coef,
         value_clip: a.value_clip,
+        design_lr_scale: a.design_lr_scale,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -349,6 +355,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ),
         ("--design-entropy-coef", r.design_entropy_coef.is_some()),
         ("--value-clip", r.value_clip.is_some()),
+        ("--design-lr-scale", r.design_lr_scale.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()
@@ -701,10 +708,11 @@ fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
     if a.run.design_weight.is_some()
         || a.run.design_weight_iterations.is_some()
         || a.run.design_entropy_coef.is_some()
+        || a.run.design_lr_scale.is_some()
     {
         bail!(
-            "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco (its \
-             loss is the reference's, decisions D33, D38)"
+            "--design-weight, --design-weight-iterations, --design-entropy-coef and --design-lr-scale do not apply \
+             to --algo cuco (its loss and optimiser are the reference's, decisions D33, D38, D43)"
         );
     }
     CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")

@@ -636,9 +636,85 @@ fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_a
         let e = stderr(&o);
         assert!(
             e.contains(
-                "--design-weight, --design-weight-iterations and --design-entropy-coef do not apply to --algo cuco"
+                "--design-weight, --design-weight-iterations, --design-entropy-coef and --design-lr-scale do not apply"
             ) && !e.contains("panicked"),
             "{e}"
+        );
+    }
+}
+
+#[test]
+fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_cuco_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-design-lr-scale");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let settings = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--tasks",
+            "Walker-v0",
+            "--out",
+            out,
+            "--print-config",
+        ];
+        args.extend_from_slice(extra);
+        let o = preco(args);
+        assert_code(&o, 0, "--print-config");
+        serde_json::from_str::<serde_json::Value>(&stdout(&o)).unwrap()
+    };
+    let plain = settings(&[]);
+    assert!(
+        plain["train"]["ppo"].get("design_lr_scale").is_none(),
+        "unset stays out of the settings (and the checkpoint's bytes): {plain}"
+    );
+    let scaled = settings(&["--design-lr-scale", "0.25"]);
+    assert_eq!(scaled["train"]["ppo"]["design_lr_scale"], 0.25, "{scaled}");
+    for (arg, shown) in [
+        ("--design-lr-scale=0", "0"),
+        ("--design-lr-scale=-1", "-1"),
+        ("--design-lr-scale=nan", "NaN"),
+    ] {
+        let o = preco([
+            "train",
+            "--tasks",
+            "Walker-v0",
+            arg,
+            "--out",
+            out,
+            "--quiet",
+        ]);
+        assert_code(&o, 2, arg);
+        let e = stderr(&o);
+        assert!(
+            e.contains(&format!(
+                "ppo.design_lr_scale = {shown}: must be a positive number"
+            )) && !e.contains("panicked"),
+            "{e}"
+        );
+        assert!(
+            !tmp.path("run").join("metrics.csv").exists(),
+            "{arg} started a run"
+        );
+    }
+    for algo in ["cuco", "ga"] {
+        let o = preco([
+            "train",
+            "--algo",
+            algo,
+            "--tasks",
+            "Walker-v0",
+            "--design-lr-scale",
+            "0.5",
+            "--out",
+            out,
+            "--quiet",
+        ]);
+        assert_ne!(o.status.code(), Some(0), "{algo}");
+        let e = stderr(&o);
+        assert!(
+            e.contains("--design-lr-scale") && !e.contains("panicked"),
+            "{algo}: {e}"
         );
     }
 }
