@@ -3,6 +3,7 @@
 //! the same words give the same [`TrainConfig`] embedded and as a job.
 
 use crate::train::TrainConfig;
+use preco_envs::InvalidDesign;
 use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::Variant;
 use serde::{Deserialize, Serialize};
@@ -112,6 +113,9 @@ pub struct RunSpec {
     /// Learning-rate factor of the design-only parameters (D43).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_lr_scale: Option<f64>,
+    /// What a sampled design that breaks the validity rule becomes (D44).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub invalid_design: Option<InvalidDesign>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -178,6 +182,7 @@ impl RunSpec {
         );
         set!(c.ppo.value_clip, self.value_clip);
         set!(c.ppo.design_lr_scale, self.design_lr_scale.map(Some));
+        set!(c.invalid_design, self.invalid_design);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

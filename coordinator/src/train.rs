@@ -4,7 +4,7 @@
 use crate::sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 use candle_core::Device;
 use preco_actor::{EvalResult, WorkerConfig, WorkerError};
-use preco_envs::{CodesignConfig, EnvError, TaskId};
+use preco_envs::{CodesignConfig, EnvError, InvalidDesign, TaskId};
 use preco_learner::{
     linear_lr, ActionRatio, Learner, LearnerError, PpoConfig, UpdateStats, ValueClip,
 };
@@ -116,6 +116,11 @@ pub struct TrainConfig {
     /// `None`, the default: PreCo's single design step (D10).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub nca_design: Option<NcaDesign>,
+    /// What a sampled design that breaks EvoGym's validity rule becomes:
+    /// the reference ends its episode (the default, left out of configs),
+    /// `keep-largest-part` keeps its largest actuated part (decisions D44).
+    #[serde(default, skip_serializing_if = "InvalidDesign::is_end")]
+    pub invalid_design: InvalidDesign,
 }
 
 /// CuCo's design MDP in a run (`modular-codesign.md` §1.3, §5.2).
@@ -172,6 +177,7 @@ impl TrainConfig {
             fixed_robot: None,
             fixed_connections: None,
             nca_design: None,
+            invalid_design: InvalidDesign::End,
         }
     }
 
@@ -291,6 +297,21 @@ impl TrainConfig {
             }
         } else if self.fixed_connections.is_some() {
             return bad("fixed_connections without a fixed_robot".into());
+        }
+        if !self.invalid_design.is_end() {
+            let why = if self.fixed_robot.is_some() {
+                Some("a fixed_robot has no design to repair")
+            } else if self.nca_design.is_some() {
+                Some("CuCo's NCA designer keeps the reference's rule (decisions D30)")
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return bad(format!(
+                    "invalid_design = {}: {why}",
+                    self.invalid_design.name()
+                ));
+            }
         }
         let cuco = self.policy.variant == preco_policy::Variant::Cuco;
         match &self.nca_design {
@@ -417,6 +438,7 @@ impl TrainConfig {
             height: self.height,
             ..CodesignConfig::default()
         };
+        w.codesign.invalid_design = self.invalid_design;
         w.gamma = self.ppo.gamma;
         w.fixed_body = self
             .fixed_robot
@@ -1081,6 +1103,11 @@ impl Trainer {
         if let Some(s) = p.design_lr_scale {
             tracing::info!(
                 "design-only parameters learn at {s} × the learning rate (decisions D43)"
+            );
+        }
+        if self.config.invalid_design == InvalidDesign::KeepLargestPart {
+            tracing::info!(
+                "an invalid sampled design keeps its largest actuated part (decisions D44)"
             );
         }
         if let Some(c) = p.design_entropy_coef {

@@ -4,6 +4,7 @@
 use crate::core::Submission;
 use crate::spec::{Preset, RunSpec};
 use crate::store::{JobKind, JobRecord, JobState};
+use preco_envs::InvalidDesign;
 use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::Variant;
 use preco_proto::v1;
@@ -133,6 +134,13 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_weight_iterations: opt(s.design_weight_iterations),
             design_entropy_coef: s.design_entropy_coef,
             design_lr_scale: s.design_lr_scale,
+            invalid_design: match s.invalid_design.as_str() {
+                "" => None,
+                v => Some(
+                    v.parse::<InvalidDesign>()
+                        .map_err(|why| WireError::new("spec.invalid_design", why))?,
+                ),
+            },
             value_clip: match s.value_clip.as_str() {
                 "" => None,
                 v => Some(
@@ -184,6 +192,10 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_entropy_coef: spec.design_entropy_coef,
         value_clip: spec.value_clip.map(|c| c.to_string()).unwrap_or_default(),
         design_lr_scale: spec.design_lr_scale,
+        invalid_design: spec
+            .invalid_design
+            .map(|r| r.name().to_string())
+            .unwrap_or_default(),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

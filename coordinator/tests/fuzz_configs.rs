@@ -11,7 +11,7 @@ mod suite;
 
 use preco_coordinator::wire::{spec_to_wire, submission_from_wire};
 use preco_coordinator::{RunSpec, TrainConfig, TrainError};
-use preco_envs::TaskId;
+use preco_envs::{InvalidDesign, TaskId};
 use preco_learner::{ActionRatio, PpoConfig, ValueClip};
 use preco_proto::v1;
 use proptest::prelude::*;
@@ -97,6 +97,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             (
                 pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
                 prop::option::weighted(0.2, wild_f64()),
+                pick(&["", "end", "keep-largest-part"]),
             ),
         ),
     )
@@ -118,7 +119,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 cr,
                 variant,
                 lag,
-                (value_clip, design_lr_scale),
+                (value_clip, design_lr_scale, invalid_design),
             ) = b;
             v1::JobSpec {
                 kind,
@@ -146,13 +147,14 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_entropy_coef,
                 value_clip,
                 design_lr_scale,
+                invalid_design,
                 variant,
                 max_policy_lag: lag,
             }
         })
 }
 
-const TRAIN_FIELDS: [&str; 32] = [
+const TRAIN_FIELDS: [&str; 33] = [
     "tasks",
     "task",
     "iterations",
@@ -184,6 +186,7 @@ const TRAIN_FIELDS: [&str; 32] = [
     "critic_output_relu",
     "design_ratio",
     "control_ratio",
+    "invalid_design",
     "unknown field",
 ];
 
@@ -311,6 +314,7 @@ fn base_configs() -> Vec<Value> {
     split.shards_per_task = 2;
     split.max_policy_lag = 1;
     split.lr_horizon = Some(100);
+    split.invalid_design = InvalidDesign::KeepLargestPart;
     [TrainConfig::small(vec!["Walker-v0".into()]), split, fixed]
         .iter()
         .map(|c| serde_json::to_value(c).expect("config JSON"))
@@ -526,6 +530,10 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
             (
                 prop::option::weighted(0.3, value_clip(true)),
                 prop::option::weighted(0.2, wild_f64()),
+                prop::option::of(prop::sample::select(vec![
+                    InvalidDesign::End,
+                    InvalidDesign::KeepLargestPart,
+                ])),
             ),
         ),
     )
@@ -542,7 +550,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 max_policy_lag,
                 fixed_robot,
-                (value_clip, design_lr_scale),
+                (value_clip, design_lr_scale, invalid_design),
             ) = c;
             RunSpec {
                 tasks,
@@ -569,6 +577,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_entropy_coef,
                 value_clip,
                 design_lr_scale,
+                invalid_design,
                 max_policy_lag,
                 fixed_robot,
                 // Connections are fuzzed with the robot files

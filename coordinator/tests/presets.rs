@@ -2,11 +2,13 @@
 //! main job is the first 60 iterations of a 150-iteration decay; a run that
 //! names its iterations decays over them, as the reference does. The small
 //! preset weights design rows 32× on several tasks and 1× on one (D33, D37),
-//! throughout unless a run says for how long (D36).
+//! throughout unless a run says for how long (D36). An invalid sampled
+//! design ends its episode unless a run says otherwise (D44).
 
 use preco_coordinator::{
     small_design_weight, Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON,
 };
+use preco_envs::{InvalidDesign, TaskId};
 use preco_learner::ValueClip;
 
 fn spec(preset: Preset) -> RunSpec {
@@ -162,4 +164,45 @@ fn the_design_head_learns_at_the_shared_rate_unless_told() {
         s.design_lr_scale = Some(0.25);
         assert_eq!(s.to_config(None).ppo.design_lr_scale, Some(0.25));
     }
+}
+
+#[test]
+fn an_invalid_design_ends_its_episode_unless_told_and_the_rule_reaches_every_environment() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.invalid_design, InvalidDesign::End);
+        // The reference's rule stays out of configs and checkpoints (D44).
+        let text = serde_json::to_string(&c).unwrap();
+        assert!(!text.contains("invalid_design"), "{text}");
+        s.invalid_design = Some(InvalidDesign::KeepLargestPart);
+        let c = s.to_config(None);
+        let text = serde_json::to_string(&c).unwrap();
+        assert!(
+            text.contains(r#""invalid_design":"keep-largest-part""#),
+            "{text}"
+        );
+        let back: preco_coordinator::TrainConfig = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, c);
+        let resolved = c.resolved().unwrap();
+        let id = TaskId::from_name(&resolved.tasks[0]).unwrap();
+        assert_eq!(
+            resolved.worker_config(id).codesign.invalid_design,
+            InvalidDesign::KeepLargestPart
+        );
+        for shards in resolved.worker_configs().unwrap() {
+            for w in shards {
+                assert_eq!(w.codesign.invalid_design, InvalidDesign::KeepLargestPart);
+            }
+        }
+    }
+    // A fixed robot has nothing to repair: refused by name.
+    let mut s = spec(Preset::Small);
+    s.invalid_design = Some(InvalidDesign::KeepLargestPart);
+    s.fixed_robot = Some(vec![vec![3, 3], vec![3, 3]]);
+    let err = s.to_config(None).resolved().unwrap_err().to_string();
+    assert!(
+        err.contains("invalid_design = keep-largest-part: a fixed_robot has no design"),
+        "{err}"
+    );
 }

@@ -3,7 +3,7 @@
 //! steps (one material per cell of a W×H grid) followed by control steps (one
 //! real value per cell), both through [`CodesignEnv::step`].
 
-use crate::robot::is_valid_design;
+use crate::robot::{is_valid_design, largest_actuated_part};
 use crate::task::{EnvError, TaskEnv, TaskId, TaskRules};
 use preco_sim::{Body, Material, SimError};
 
@@ -45,6 +45,49 @@ pub struct CodesignConfig {
     pub token_order: TokenOrder,
     /// Design observation encoding.
     pub design_encoding: DesignEncoding,
+    /// What the last design step does with an invalid body (D44).
+    pub invalid_design: InvalidDesign,
+}
+
+/// What becomes of a sampled design that breaks EvoGym's validity rule.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InvalidDesign {
+    /// The reference: the episode ends with reward 0 (`design_success` false).
+    #[default]
+    End,
+    /// The last design step keeps the body's largest part that holds an
+    /// actuator and empties the rest ([`largest_actuated_part`]); the episode
+    /// ends only when no part holds one. A named option (D44).
+    KeepLargestPart,
+}
+
+impl InvalidDesign {
+    /// The reference's rule (configs leave it out).
+    pub fn is_end(&self) -> bool {
+        *self == InvalidDesign::End
+    }
+
+    /// The rule's name in configs, job specs and on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            InvalidDesign::End => "end",
+            InvalidDesign::KeepLargestPart => "keep-largest-part",
+        }
+    }
+}
+
+impl std::str::FromStr for InvalidDesign {
+    type Err = String;
+    fn from_str(s: &str) -> Result<InvalidDesign, String> {
+        match s {
+            "end" => Ok(InvalidDesign::End),
+            "keep-largest-part" => Ok(InvalidDesign::KeepLargestPart),
+            other => Err(format!(
+                "{other:?} is not a rule for invalid designs (end, keep-largest-part)"
+            )),
+        }
+    }
 }
 
 /// Width of a control token: 4 corner x, 4 corner y (relative to the COM)
@@ -86,6 +129,7 @@ impl Default for CodesignConfig {
             growth_gate: false,
             token_order: TokenOrder::Grid,
             design_encoding: DesignEncoding::OneHot,
+            invalid_design: InvalidDesign::End,
         }
     }
 }
@@ -403,8 +447,16 @@ impl CodesignEnv {
                 next.set(r, c, m);
             }
         }
-        self.canvas = next;
         self.design_done += 1;
+        let last = self.design_done == self.config.design_steps;
+        if last && self.config.invalid_design == InvalidDesign::KeepLargestPart {
+            // D44: the sampled materials stay the action; the body is their
+            // largest actuated part (unchanged when already valid).
+            if let Some(part) = largest_actuated_part(&next) {
+                next = part;
+            }
+        }
+        self.canvas = next;
         if !is_valid_design(&self.canvas) {
             return Ok(CodesignStep {
                 obs: self.observation(),
@@ -414,7 +466,7 @@ impl CodesignEnv {
                 design_success: false,
             });
         }
-        if self.design_done == self.config.design_steps {
+        if last {
             let env =
                 TaskEnv::new(self.task, self.canvas.clone(), None)?.with_rules(TaskRules::Modular);
             self.env = Some(env);
@@ -585,6 +637,35 @@ mod tests {
         }
         // The time limit counts the design step.
         assert_eq!(steps, TaskId::Walker.max_episode_steps());
+    }
+
+    #[test]
+    fn a_repairing_design_step_controls_the_largest_actuated_part_and_ends_only_without_one() {
+        let config = CodesignConfig {
+            invalid_design: InvalidDesign::KeepLargestPart,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        // Two parts: a 3-voxel actuated row and a lone actuator in a corner.
+        let mut split = [[0u8; 5]; 5];
+        split[0] = [3, 3, 1, 0, 0];
+        split[4][4] = 4;
+        let s = env.step(&body_action(&split)).unwrap();
+        assert!(s.design_success && !s.terminated && s.obs.stage == Stage::Control);
+        let mut kept = [[0u8; 5]; 5];
+        kept[0] = [3, 3, 1, 0, 0];
+        let want: Vec<Vec<i64>> = kept
+            .iter()
+            .map(|r| r.iter().map(|&m| m as i64).collect())
+            .collect();
+        assert_eq!(env.design().to_codes(), want);
+        // Control runs on the kept part: three tokens are voxels.
+        assert_eq!(s.obs.obs_mask.iter().filter(|&&m| m == 0).count(), 3);
+        // No actuated part: the episode ends as the reference's would.
+        env.reset();
+        let passive = [[1u8; 5]; 5];
+        let s = env.step(&body_action(&passive)).unwrap();
+        assert!(s.terminated && !s.design_success && s.reward == 0.0);
     }
 
     #[test]

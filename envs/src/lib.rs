@@ -26,7 +26,7 @@ pub mod task;
 pub use batch::BatchEnv;
 pub use codesign::{
     curriculum_canvas, seed_canvas, CodesignConfig, CodesignEnv, CodesignObs, CodesignStep,
-    DesignEncoding, Stage, TokenOrder, CONTROL_TOKEN_DIM,
+    DesignEncoding, InvalidDesign, Stage, TokenOrder, CONTROL_TOKEN_DIM,
 };
-pub use robot::{is_valid_design, sample_robot};
+pub use robot::{is_valid_design, largest_actuated_part, sample_robot};
 pub use task::{EnvError, StepResult, TaskEnv, TaskId, TaskRules};

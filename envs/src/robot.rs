@@ -10,6 +10,54 @@ pub fn is_valid_design(body: &Body) -> bool {
         && body.is_connected_through(&body.full_connectivity())
 }
 
+/// The body's largest 4-connected part that holds an actuator, every other
+/// voxel emptied (D44's repair of a sampled design): `None` when no part holds
+/// one. Ties go to the part whose first cell comes first in row-major order,
+/// so the result depends on the body alone. A valid design is returned as it
+/// is.
+pub fn largest_actuated_part(body: &Body) -> Option<Body> {
+    let (w, h) = (body.width(), body.height());
+    let mut part_of = vec![usize::MAX; w * h];
+    let mut best: Option<(usize, usize)> = None; // (part, voxels)
+    let mut parts = 0;
+    for start in 0..w * h {
+        if part_of[start] != usize::MAX || body.cells()[start] == Material::Empty {
+            continue;
+        }
+        let (mut voxels, mut actuated, mut stack) = (0, false, vec![start]);
+        part_of[start] = parts;
+        while let Some(i) = stack.pop() {
+            voxels += 1;
+            actuated |= body.cells()[i].is_actuator();
+            let (r, c) = (i / w, i % w);
+            let neighbours = [
+                (r > 0).then(|| i - w),
+                (r + 1 < h).then(|| i + w),
+                (c > 0).then(|| i - 1),
+                (c + 1 < w).then(|| i + 1),
+            ];
+            for j in neighbours.into_iter().flatten() {
+                if part_of[j] == usize::MAX && body.cells()[j] != Material::Empty {
+                    part_of[j] = parts;
+                    stack.push(j);
+                }
+            }
+        }
+        if actuated && best.is_none_or(|(_, most)| voxels > most) {
+            best = Some((parts, voxels));
+        }
+        parts += 1;
+    }
+    let (keep, _) = best?;
+    let mut out = body.clone();
+    for (i, &part) in part_of.iter().enumerate() {
+        if part != keep && part != usize::MAX {
+            out.set(i / w, i % w, Material::Empty);
+        }
+    }
+    Some(out)
+}
+
 /// EvoGym's default voxel distribution (`sample_robot`): weights for empty,
 /// rigid, soft, horizontal and vertical actuator.
 pub const DEFAULT_WEIGHTS: [f64; 5] = [0.6, 0.2, 0.2, 0.2, 0.2];
@@ -67,6 +115,36 @@ mod tests {
             z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
             ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
         }
+    }
+
+    #[test]
+    fn the_repair_keeps_the_largest_part_with_an_actuator_and_empties_the_rest() {
+        // Three parts: a rigid pair (largest, no actuator), an actuated pair
+        // and a lone actuator; the actuated pair (first in row-major order
+        // among the two-voxel actuated parts) stays.
+        let body = Body::from_codes(&[
+            vec![1, 1, 1, 0, 3],
+            vec![0, 0, 0, 0, 0],
+            vec![4, 2, 0, 0, 3],
+            vec![0, 0, 0, 0, 3],
+        ])
+        .unwrap();
+        let kept = largest_actuated_part(&body).unwrap();
+        let want = Body::from_codes(&[
+            vec![0, 0, 0, 0, 0],
+            vec![0, 0, 0, 0, 0],
+            vec![4, 2, 0, 0, 0],
+            vec![0, 0, 0, 0, 0],
+        ])
+        .unwrap();
+        assert_eq!(kept, want);
+        assert!(is_valid_design(&kept));
+        // A valid design is unchanged; one without any actuator has no repair.
+        let valid = Body::from_codes(&[vec![3, 1], vec![0, 2]]).unwrap();
+        assert_eq!(largest_actuated_part(&valid), Some(valid));
+        let passive = Body::from_codes(&[vec![1, 0, 2]]).unwrap();
+        assert_eq!(largest_actuated_part(&passive), None);
+        assert_eq!(largest_actuated_part(&Body::empty(3, 3)), None);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use preco_coordinator::{
     fmt_lr, Preset, RunSpec, StatsSource, TrainConfig, TrainError, TrainedPolicy, Trainer,
     CHECKPOINT_FILE,
 };
-use preco_envs::TaskId;
+use preco_envs::{InvalidDesign, TaskId};
 use preco_learner::{ActionRatio, ValueClip};
 use preco_policy::{PolicyError, Variant};
 use preco_sim::Robot;
@@ -175,6 +175,13 @@ pub struct RunFlags {
     /// the reference; decisions D43).
     #[arg(long)]
     design_lr_scale: Option<f64>,
+    /// What a sampled design that breaks EvoGym's validity rule (one
+    /// 4-connected piece with an actuator) becomes: `end` (its episode ends
+    /// with return 0, the reference and the default) or `keep-largest-part`
+    /// (the body keeps its largest part that holds an actuator; decisions
+    /// D44).
+    #[arg(long)]
+    invalid_design: Option<InvalidDesign>,
     /// 1: collect iteration j with the weights of iteration j − 1, so that
     /// actors collect while the learner updates (decisions D25); 0, the
     /// default: synchronous.
@@ -273,6 +280,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_entropy_coef: a.design_entropy_coef,
         value_clip: a.value_clip,
         design_lr_scale: a.design_lr_scale,
+        invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
         fixed_connections,
@@ -356,6 +364,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ("--design-entropy-coef", r.design_entropy_coef.is_some()),
         ("--value-clip", r.value_clip.is_some()),
         ("--design-lr-scale", r.design_lr_scale.is_some()),
+        ("--invalid-design", r.invalid_design.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
     .into_iter()

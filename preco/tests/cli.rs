@@ -720,6 +720,76 @@ fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_c
 }
 
 #[test]
+fn a_rule_for_invalid_designs_shows_in_the_settings_and_a_bad_one_or_one_without_a_design_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-invalid-design");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let robot = tmp.path("block.json");
+    std::fs::write(&robot, r#"{"body": [[3,3],[3,3]], "connections": null}"#).unwrap();
+    let robot = robot.to_str().unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec!["train", "--tasks", "Walker-v0", "--out", out];
+        args.extend_from_slice(extra);
+        preco(args)
+    };
+    let settings = |extra: &[&str]| {
+        let mut args = vec!["--print-config"];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert_code(&o, 0, "--print-config");
+        serde_json::from_str::<serde_json::Value>(&stdout(&o)).unwrap()
+    };
+    let plain = settings(&[]);
+    assert!(
+        plain["train"].get("invalid_design").is_none(),
+        "the reference's rule stays out of the settings (and the checkpoint's bytes): {plain}"
+    );
+    let repaired = settings(&["--invalid-design", "keep-largest-part"]);
+    assert_eq!(
+        repaired["train"]["invalid_design"], "keep-largest-part",
+        "{repaired}"
+    );
+    let ended = settings(&["--invalid-design", "end"]);
+    assert!(ended["train"].get("invalid_design").is_none(), "{ended}");
+    let o = run(&["--invalid-design", "repair", "--quiet"]);
+    assert_code(&o, 2, "--invalid-design repair");
+    let e = stderr(&o);
+    assert!(
+        e.contains("--invalid-design")
+            && e.contains("\"repair\" is not a rule for invalid designs (end, keep-largest-part)")
+            && !e.contains("panicked"),
+        "{e}"
+    );
+    let refusals: [(&[&str], &str); 3] = [
+        (
+            &["--robot", robot],
+            "invalid_design = keep-largest-part: a fixed_robot has no design to repair",
+        ),
+        (
+            &["--algo", "cuco"],
+            "invalid_design = keep-largest-part: CuCo's NCA designer",
+        ),
+        (&["--algo", "ga"], "--invalid-design"),
+    ];
+    for (extra, want) in refusals {
+        let mut args = vec!["--invalid-design", "keep-largest-part", "--quiet"];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert_ne!(o.status.code(), Some(0), "{extra:?}");
+        let e = stderr(&o);
+        assert!(
+            e.contains(want) && !e.contains("panicked"),
+            "{extra:?}: {e}"
+        );
+        assert!(
+            !tmp.path("run").join("metrics.csv").exists(),
+            "{extra:?} started a run"
+        );
+    }
+}
+
+#[test]
 fn train_with_a_value_clip_that_is_not_surrogate_off_or_a_positive_number_is_an_error_naming_the_flag(
 ) {
     let tmp = TempDir::new("train-value-clip");

@@ -5,7 +5,7 @@
 //! [`WireError::code`] picks) with that text.
 
 use crate::v1;
-use preco_envs::{CodesignConfig, TaskId};
+use preco_envs::{CodesignConfig, InvalidDesign, TaskId};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
 use preco_policy::{ObsBatch, PolicyConfig};
 use preco_sim::Body;
@@ -414,6 +414,7 @@ impl SlotAssignment {
                 .flatten()
                 .flat_map(|&(a, b)| [a as u32, b as u32])
                 .collect(),
+            keep_largest_part: self.codesign.invalid_design == InvalidDesign::KeepLargestPart,
         }
     }
 }
@@ -520,6 +521,11 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
             codesign: CodesignConfig {
                 width,
                 height,
+                invalid_design: if a.keep_largest_part {
+                    InvalidDesign::KeepLargestPart
+                } else {
+                    InvalidDesign::End
+                },
                 ..CodesignConfig::default()
             },
             gamma: a.gamma,

@@ -748,7 +748,7 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
         prop_oneof![Just(0.0), Just(1.0), 0.0..=1.0f64],
         0..3usize,
         any::<bool>(),
-        ("[a-z]{1,4}", 0..3usize, any::<bool>()),
+        ("[a-z]{1,4}", 0..3usize, any::<bool>(), any::<bool>()),
         "[a-z0-9.:]{1,12}",
     )
         .prop_flat_map(
@@ -772,43 +772,50 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                 )
             },
         )
-        .prop_map(|(head, body, (job_id, task_index, sep), learner_address)| {
-            let (task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad) = head;
-            let other_dim = task.task_observation_len() + pad;
-            let policy = PolicyConfig {
-                variant: if sep {
-                    preco_policy::Variant::Separate
-                } else {
-                    preco_policy::Variant::Shared
-                },
-                ..PolicyConfig::reference_small(w * h, other_dim)
-            };
-            SlotAssignment {
-                slot: SlotId {
-                    job_id,
-                    task_index,
-                    shard,
-                },
-                task,
-                shards,
-                n_envs,
-                horizon,
-                seed,
-                codesign: preco_envs::CodesignConfig {
-                    width: w,
-                    height: h,
-                    ..preco_envs::CodesignConfig::default()
-                },
-                gamma,
-                other_dim,
-                fixed_body: body.map(|rows| Body::from_codes(&rows).expect("valid codes")),
-                // Connections need a body that holds together; the robot
-                // file suite fuzzes them (replay/tests/fuzz_files.rs).
-                fixed_connections: None,
-                policy,
-                learner_address,
-            }
-        })
+        .prop_map(
+            |(head, body, (job_id, task_index, sep, repair), learner_address)| {
+                let (task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad) = head;
+                let other_dim = task.task_observation_len() + pad;
+                let policy = PolicyConfig {
+                    variant: if sep {
+                        preco_policy::Variant::Separate
+                    } else {
+                        preco_policy::Variant::Shared
+                    },
+                    ..PolicyConfig::reference_small(w * h, other_dim)
+                };
+                SlotAssignment {
+                    slot: SlotId {
+                        job_id,
+                        task_index,
+                        shard,
+                    },
+                    task,
+                    shards,
+                    n_envs,
+                    horizon,
+                    seed,
+                    codesign: preco_envs::CodesignConfig {
+                        width: w,
+                        height: h,
+                        invalid_design: if repair {
+                            preco_envs::InvalidDesign::KeepLargestPart
+                        } else {
+                            preco_envs::InvalidDesign::End
+                        },
+                        ..preco_envs::CodesignConfig::default()
+                    },
+                    gamma,
+                    other_dim,
+                    fixed_body: body.map(|rows| Body::from_codes(&rows).expect("valid codes")),
+                    // Connections need a body that holds together; the robot
+                    // file suite fuzzes them (replay/tests/fuzz_files.rs).
+                    fixed_connections: None,
+                    policy,
+                    learner_address,
+                }
+            },
+        )
 }
 
 const ASSIGNMENT_FIELDS: [&str; 15] = [

@@ -282,6 +282,10 @@ fn finetune_and_evaluate_jobs_run_from_a_finished_job() {
 fn a_job_with_split_tasks_gives_the_same_bytes_as_preco_train_with_the_same_shards() {
     let c = Cluster::start("shards", 3);
     let mut flags = job_flags("3", "128");
+    // The design MDP's option travels to the actors too (decisions D44): an
+    // actor ending the episodes the learner's evaluation repairs would give
+    // other metrics.
+    flags.extend(["--invalid-design", "keep-largest-part"].map(String::from));
     flags.extend(["--shards-per-task".to_string(), "2".to_string()]);
     let job = submit(&c, "pretrain", &flags);
     watch(&c, &job);
