@@ -643,26 +643,30 @@ fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_a
     }
 }
 
+/// The resolved settings `preco train --tasks Walker-v0 EXTRA` would run
+/// with (`--print-config`), as JSON.
+fn walker_settings(out: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--out",
+        out,
+        "--print-config",
+    ];
+    args.extend_from_slice(extra);
+    let o = preco(args);
+    assert_code(&o, 0, "--print-config");
+    serde_json::from_str(&stdout(&o)).unwrap()
+}
+
 #[test]
 fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_cuco_is_refused_by_name(
 ) {
     let tmp = TempDir::new("train-design-lr-scale");
     let out = tmp.path("run");
     let out = out.to_str().unwrap();
-    let settings = |extra: &[&str]| {
-        let mut args = vec![
-            "train",
-            "--tasks",
-            "Walker-v0",
-            "--out",
-            out,
-            "--print-config",
-        ];
-        args.extend_from_slice(extra);
-        let o = preco(args);
-        assert_code(&o, 0, "--print-config");
-        serde_json::from_str::<serde_json::Value>(&stdout(&o)).unwrap()
-    };
+    let settings = |extra: &[&str]| walker_settings(out, extra);
     let plain = settings(&[]);
     assert!(
         plain["train"]["ppo"].get("design_lr_scale").is_none(),
@@ -733,13 +737,7 @@ fn a_rule_for_invalid_designs_shows_in_the_settings_and_a_bad_one_or_one_without
         args.extend_from_slice(extra);
         preco(args)
     };
-    let settings = |extra: &[&str]| {
-        let mut args = vec!["--print-config"];
-        args.extend_from_slice(extra);
-        let o = run(&args);
-        assert_code(&o, 0, "--print-config");
-        serde_json::from_str::<serde_json::Value>(&stdout(&o)).unwrap()
-    };
+    let settings = |extra: &[&str]| walker_settings(out, extra);
     let plain = settings(&[]);
     assert!(
         plain["train"].get("invalid_design").is_none(),
