@@ -637,6 +637,13 @@ fn check_config(config: TrainConfig, settings: &MecoSettings) -> Result<TrainCon
             config.max_policy_lag
         )));
     }
+    if let Some(k) = config.ppo.design_batch_iterations {
+        // An inner loop starts from θ with a fresh learner each outer step:
+        // held rows would not outlive it (D46).
+        return Err(TrainError::Config(format!(
+            "ppo.design_batch_iterations = {k}: MeCo's inner loops update the design every iteration"
+        )));
+    }
     Ok(config)
 }
 

@@ -113,6 +113,9 @@ pub struct RunSpec {
     /// Learning-rate factor of the design-only parameters (D43).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_lr_scale: Option<f64>,
+    /// Iterations whose design rows make one design update (D46).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_batch_iterations: Option<usize>,
     /// What a sampled design that breaks the validity rule becomes (D44).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub invalid_design: Option<InvalidDesign>,
@@ -182,6 +185,10 @@ impl RunSpec {
         );
         set!(c.ppo.value_clip, self.value_clip);
         set!(c.ppo.design_lr_scale, self.design_lr_scale.map(Some));
+        set!(
+            c.ppo.design_batch_iterations,
+            self.design_batch_iterations.map(Some)
+        );
         set!(c.invalid_design, self.invalid_design);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {

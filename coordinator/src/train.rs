@@ -1105,6 +1105,11 @@ impl Trainer {
                 "design-only parameters learn at {s} × the learning rate (decisions D43)"
             );
         }
+        if let Some(k) = p.design_batch_iterations {
+            tracing::info!(
+                "the design trains every {k} iterations on all their design rows (decisions D46)"
+            );
+        }
         if self.config.invalid_design == InvalidDesign::KeepLargestPart {
             tracing::info!(
                 "an invalid sampled design keeps its largest actuated part (decisions D44)"

@@ -134,6 +134,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_weight_iterations: opt(s.design_weight_iterations),
             design_entropy_coef: s.design_entropy_coef,
             design_lr_scale: s.design_lr_scale,
+            design_batch_iterations: opt(s.design_batch_iterations),
             invalid_design: match s.invalid_design.as_str() {
                 "" => None,
                 v => Some(
@@ -192,6 +193,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         design_entropy_coef: spec.design_entropy_coef,
         value_clip: spec.value_clip.map(|c| c.to_string()).unwrap_or_default(),
         design_lr_scale: spec.design_lr_scale,
+        design_batch_iterations: u(spec.design_batch_iterations),
         invalid_design: spec
             .invalid_design
             .map(|r| r.name().to_string())

@@ -98,6 +98,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
                 prop::option::weighted(0.2, wild_f64()),
                 pick(&["", "end", "keep-largest-part"]),
+                wild_count(),
             ),
         ),
     )
@@ -119,7 +120,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 cr,
                 variant,
                 lag,
-                (value_clip, design_lr_scale, invalid_design),
+                (value_clip, design_lr_scale, invalid_design, design_batch_iterations),
             ) = b;
             v1::JobSpec {
                 kind,
@@ -148,6 +149,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 value_clip,
                 design_lr_scale,
                 invalid_design,
+                design_batch_iterations,
                 variant,
                 max_policy_lag: lag,
             }
@@ -534,6 +536,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     InvalidDesign::End,
                     InvalidDesign::KeepLargestPart,
                 ])),
+                opt(count()),
             ),
         ),
     )
@@ -550,7 +553,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 max_policy_lag,
                 fixed_robot,
-                (value_clip, design_lr_scale, invalid_design),
+                (value_clip, design_lr_scale, invalid_design, design_batch_iterations),
             ) = c;
             RunSpec {
                 tasks,
@@ -577,6 +580,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_entropy_coef,
                 value_clip,
                 design_lr_scale,
+                design_batch_iterations,
                 invalid_design,
                 max_policy_lag,
                 fixed_robot,
@@ -631,6 +635,7 @@ fn ppo_settings_are_checked() {
             prop::option::of(wild_f64()),
             value_clip(false),
             prop::option::of(wild_f64()),
+            prop::option::of(0..4usize),
         ),
     );
     SUITE.run("PPO settings", 4000, strategy, |(a, b, c)| {
@@ -650,6 +655,7 @@ fn ppo_settings_are_checked() {
             design_entropy_coef: c.4,
             value_clip: c.5,
             design_lr_scale: c.6,
+            design_batch_iterations: c.7,
             ..PpoConfig::default()
         };
         // The rules, in the order they are checked.
@@ -657,6 +663,10 @@ fn ppo_settings_are_checked() {
             ("epochs", p.epochs),
             ("minibatches", p.minibatches),
             ("chunk_rows", p.chunk_rows),
+            (
+                "design_batch_iterations",
+                p.design_batch_iterations.unwrap_or(1),
+            ),
         ];
         let unit = [("gamma", p.gamma), ("gae_lambda", p.gae_lambda)];
         let positive = [

@@ -167,6 +167,20 @@ fn the_design_head_learns_at_the_shared_rate_unless_told() {
 }
 
 #[test]
+fn design_rows_train_the_design_every_iteration_unless_told() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.design_batch_iterations, None);
+        // Unset, the setting stays out of configs and checkpoints (D46).
+        let text = serde_json::to_string(&c.ppo).unwrap();
+        assert!(!text.contains("design_batch_iterations"), "{text}");
+        s.design_batch_iterations = Some(4);
+        assert_eq!(s.to_config(None).ppo.design_batch_iterations, Some(4));
+    }
+}
+
+#[test]
 fn an_invalid_design_ends_its_episode_unless_told_and_the_rule_reaches_every_environment() {
     for preset in [Preset::Small, Preset::Paper] {
         let mut s = spec(preset);

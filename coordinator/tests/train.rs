@@ -209,6 +209,94 @@ fn the_design_weight_holds_for_its_iterations_then_design_rows_count_as_control_
     std::fs::remove_dir_all(&half).ok();
 }
 
+#[test]
+fn design_rows_wait_for_their_batch_and_a_resumed_run_holds_the_same_ones() {
+    // Thrower-v0 with 320 steps per environment: every update has design
+    // rows (see the test above).
+    let tasks = ["Thrower-v0"];
+    let config = |iterations, k: Option<usize>| {
+        let mut c = tiny(&tasks, iterations);
+        c.steps_per_task = 960;
+        c.lr_horizon = Some(4);
+        c.eval_interval = 1;
+        c.ppo.design_batch_iterations = k;
+        c
+    };
+    let run = |name: &str, c: TrainConfig| {
+        let d = dir(name);
+        let mut t = Trainer::new(c, d.clone()).unwrap();
+        t.run(|_| {}).unwrap();
+        (t, d)
+    };
+    let design_head = |t: &Trainer| -> Vec<Vec<f32>> {
+        let p = t.policy();
+        let values = p.values().unwrap();
+        p.names()
+            .iter()
+            .zip(values)
+            .filter(|(n, _)| n.starts_with("design_head."))
+            .map(|(_, v)| v)
+            .collect()
+    };
+    let held = |d: &Path| {
+        let f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
+        let meta = |k: &str| {
+            f.meta(&format!("learner/held_design/{k}"), d)
+                .unwrap()
+                .to_string()
+        };
+        (meta("iterations"), meta("rows").parse::<usize>().unwrap())
+    };
+
+    // A batch of one iteration is the reference's update, bit for bit.
+    let (reference, d) = run("db-ref", config(3, None));
+    std::fs::remove_dir_all(&d).ok();
+    let (one, d) = run("db-one", config(3, Some(1)));
+    assert_eq!(
+        one.policy().values().unwrap(),
+        reference.policy().values().unwrap()
+    );
+    std::fs::remove_dir_all(&d).ok();
+
+    // The first update of a batch of 3 leaves the design head as it was
+    // (its rows weigh 0, and Adam has no momentum yet) and holds its rows.
+    let initial = design_head(&Trainer::new(config(1, Some(3)), dir("db-fresh")).unwrap());
+    let (first, d) = run("db-first", config(1, Some(3)));
+    assert_eq!(design_head(&first), initial);
+    let (iterations, rows) = held(&d);
+    assert_eq!(iterations, "1");
+    assert!(rows > 0, "no design rows held");
+    std::fs::remove_dir_all(&d).ok();
+    // The third trains the design on all of them and holds none.
+    let (third, d) = run("db-third", config(3, Some(3)));
+    assert_ne!(design_head(&third), initial);
+    assert_eq!(held(&d), ("0".to_string(), 0));
+    assert_ne!(
+        third.policy().values().unwrap(),
+        reference.policy().values().unwrap()
+    );
+    std::fs::remove_dir_all(&d).ok();
+
+    // Stopped after 2 iterations (2 held) and resumed, it gives the same
+    // bytes as a run that never stopped.
+    let (_, whole) = run("db-whole", config(4, Some(3)));
+    let half = dir("db-half");
+    Trainer::new(config(2, Some(3)), half.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    assert_eq!(held(&half).0, "2");
+    let mut rest = Trainer::resume(&half.join(CHECKPOINT_FILE), half.clone(), Some(4)).unwrap();
+    rest.run(|_| {}).unwrap();
+    assert_same_bytes(
+        &whole,
+        &half,
+        &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
+    );
+    std::fs::remove_dir_all(&whole).ok();
+    std::fs::remove_dir_all(&half).ok();
+}
+
 /// A change that spoils a config.
 type Spoil = fn(&mut TrainConfig);
 

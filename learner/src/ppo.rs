@@ -6,6 +6,7 @@
 //! control steps ([`ActionRatio`], decisions D20).
 
 use crate::adam::{clip_grad_norm, Adam};
+use crate::held::HeldDesignRows;
 use crate::LearnerError;
 use candle_core::{Tensor, Var};
 use preco_policy::store::TensorFile;
@@ -87,6 +88,15 @@ pub struct PpoConfig {
     /// sets how fast the design head moves.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_lr_scale: Option<f64>,
+    /// Iterations whose design rows make one design update (None: every
+    /// iteration's design rows train with its control rows, the reference).
+    /// With K, the learner holds the design rows of K − 1 updates, which
+    /// train only the value (design weight 0) in their own update, and the
+    /// K-th update trains the design on all of them at its design weight: a
+    /// body-distribution step on K times as many bodies, while control still
+    /// updates every iteration. A named option (D46).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_batch_iterations: Option<usize>,
 }
 
 /// The clipped value loss's range (PPO2's
@@ -199,6 +209,7 @@ impl Default for PpoConfig {
             design_entropy_coef: None,
             value_clip: ValueClip::Surrogate,
             design_lr_scale: None,
+            design_batch_iterations: None,
         }
     }
 }
@@ -227,6 +238,10 @@ impl PpoConfig {
             ("epochs", self.epochs),
             ("minibatches", self.minibatches),
             ("chunk_rows", self.chunk_rows),
+            (
+                "design_batch_iterations",
+                self.design_batch_iterations.unwrap_or(1),
+            ),
         ] {
             if v == 0 {
                 return bad(field, v.to_string(), "must be at least 1");
@@ -617,6 +632,9 @@ pub struct Learner {
     pub config: PpoConfig,
     /// Number of updates applied; trajectories carry the version that acted.
     pub version: u64,
+    /// Design rows waiting for their design batch (D46; empty without
+    /// `design_batch_iterations`).
+    pub held_design: HeldDesignRows,
 }
 
 impl Learner {
@@ -624,11 +642,13 @@ impl Learner {
     pub fn new(policy: Policy, config: PpoConfig) -> Learner {
         let sizes: Vec<usize> = policy.vars().iter().map(|v| v.elem_count()).collect();
         let adam = Adam::new(&sizes, config.adam_eps);
+        let held_design = HeldDesignRows::new(policy.config());
         Learner {
             policy,
             adam,
             config,
             version: 0,
+            held_design,
         }
     }
 
@@ -647,7 +667,9 @@ impl Learner {
 
     /// [`Learner::update`] with design rows weighted `design_weight` (this
     /// iteration's value of the config's schedule,
-    /// [`PpoConfig::design_weight_at`]; decisions D36).
+    /// [`PpoConfig::design_weight_at`]; decisions D36). With
+    /// `design_batch_iterations` (D46) the design rows are held until their
+    /// batch is full, and weigh 0 in the updates that hold them.
     pub fn update_weighted<R: Rng>(
         &mut self,
         batches: &[TrajectoryBatch],
@@ -655,8 +677,14 @@ impl Learner {
         design_weight: f64,
         rng: &mut R,
     ) -> Result<UpdateStats, LearnerError> {
+        // D46: this update either holds its design rows (they weigh 0 here)
+        // or trains the design on them and every held one.
+        let design_update = self
+            .config
+            .design_batch_iterations
+            .is_none_or(|k| self.held_design.iterations + 1 >= k);
         let cfg = PpoConfig {
-            design_weight,
+            design_weight: if design_update { design_weight } else { 0.0 },
             ..self.config.clone()
         };
         cfg.validate()?;
@@ -683,6 +711,22 @@ impl Learner {
             old_lp.extend_from_slice(&t.log_probs);
             old_v.extend_from_slice(&t.values);
             returns.extend(compute_returns(t, cfg.gamma, cfg.gae_lambda));
+        }
+        if cfg.design_batch_iterations.is_some() {
+            if design_update {
+                // Held rows acted under older weights: stale, so a per-cell
+                // ratio keeps their joint ratio true (D20).
+                let held = self.held_design.take();
+                obs.extend(&held.obs)?;
+                stale.extend(std::iter::repeat_n(true, held.len()));
+                actions.extend_from_slice(&held.actions);
+                old_lp.extend_from_slice(&held.log_probs);
+                old_v.extend_from_slice(&held.values);
+                returns.extend_from_slice(&held.returns);
+            } else {
+                self.held_design
+                    .hold(&obs, &actions, &old_lp, &old_v, &returns)?;
+            }
         }
         let rows = obs.len();
         let mb_size = rows / cfg.minibatches.max(1);
@@ -905,6 +949,11 @@ impl Learner {
         let ppo = serde_json::to_string(&self.config)
             .map_err(|e| LearnerError::Trajectory(e.to_string()))?;
         f.metadata.insert("learner/ppo".into(), ppo);
+        // Only a run with the option has held rows: every other checkpoint
+        // keeps its bytes.
+        if self.config.design_batch_iterations.is_some() {
+            self.held_design.write(f);
+        }
         Ok(())
     }
 
@@ -930,6 +979,7 @@ impl Learner {
         learner
             .adam
             .read(learner.policy.names(), &learner.policy.shapes(), f, path)?;
+        learner.held_design = HeldDesignRows::read(f, learner.policy.config(), path)?;
         let version = f.meta("learner/version", path)?;
         learner.version = version.parse().map_err(|_| {
             LearnerError::Policy(preco_policy::PolicyError::File {

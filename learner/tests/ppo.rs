@@ -4,7 +4,7 @@
 use candle_core::Device;
 use preco_learner::ppo::{gradients, ppo_loss, Targets};
 use preco_learner::{ActionRatio, Learner, PpoConfig, ValueClip};
-use preco_policy::store::TensorFile;
+use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
 use rand::rngs::StdRng;
@@ -740,6 +740,68 @@ fn learner_state_round_trips_exactly() {
     a.update(std::slice::from_ref(&t), 1e-3, &mut r1).unwrap();
     b.update(&[t], 1e-3, &mut r2).unwrap();
     assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn held_design_rows_round_trip_through_a_checkpoint_and_malformed_ones_are_refused_by_name() {
+    let c = tiny(10, 4);
+    let mut learner = Learner::new(
+        Policy::new(c, 8, &Device::Cpu).unwrap(),
+        PpoConfig {
+            design_batch_iterations: Some(3),
+            ..PpoConfig::default()
+        },
+    );
+    let mut rng = StdRng::seed_from_u64(1);
+    let mut envs = toy_envs(4);
+    let t = collect(&learner, &mut envs, 32, &mut rng);
+    let design_rows = t.obs.design.iter().filter(|&&d| d).count();
+    assert!(design_rows > 0);
+    learner.update(&[t], 1e-3, &mut rng).unwrap();
+    assert_eq!(learner.held_design.iterations, 1);
+    assert_eq!(learner.held_design.len(), design_rows);
+    let mut f = TensorFile::default();
+    learner.write(&mut f).unwrap();
+    let dir = std::env::temp_dir().join(format!("preco-held-{}", std::process::id()));
+    let path = dir.join("ckpt.safetensors");
+    f.save(&path).unwrap();
+    let back = Learner::read(&TensorFile::load(&path).unwrap(), &path, &Device::Cpu).unwrap();
+    assert_eq!(back.held_design, learner.held_design);
+
+    let refused = |f: &TensorFile| {
+        Learner::read(f, &path, &Device::Cpu)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    let mut bad = f.clone();
+    bad.insert(
+        "learner/held_design/pad",
+        vec![design_rows, 4],
+        ArrayData::I64(vec![2; design_rows * 4]),
+    );
+    let e = refused(&bad);
+    assert!(
+        e.contains("learner/held_design/pad") && e.contains("holds 2"),
+        "{e}"
+    );
+    let mut bad = f.clone();
+    bad.insert(
+        "learner/held_design/returns",
+        vec![design_rows + 1],
+        ArrayData::F32(vec![0.0; design_rows + 1]),
+    );
+    let e = refused(&bad);
+    assert!(e.contains("learner/held_design/returns"), "{e}");
+    let mut bad = f.clone();
+    bad.metadata
+        .insert("learner/held_design/rows".into(), "many".into());
+    let e = refused(&bad);
+    assert!(
+        e.contains("learner/held_design/rows") && e.contains("many"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

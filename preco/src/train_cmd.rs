@@ -175,6 +175,12 @@ pub struct RunFlags {
     /// the reference; decisions D43).
     #[arg(long)]
     design_lr_scale: Option<f64>,
+    /// Iterations whose design rows make one design update: the design
+    /// rows of K iterations are held and train the body distribution
+    /// together in the K-th update, while control trains every iteration
+    /// (default 1, the reference; decisions D46).
+    #[arg(long)]
+    design_batch_iterations: Option<usize>,
     /// What a sampled design that breaks EvoGym's validity rule (one
     /// 4-connected piece with an actuator) becomes: `end` (its episode ends
     /// with return 0, the reference and the default) or `keep-largest-part`
@@ -280,6 +286,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_entropy_coef: a.design_entropy_coef,
         value_clip: a.value_clip,
         design_lr_scale: a.design_lr_scale,
+        design_batch_iterations: a.design_batch_iterations,
         invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
@@ -364,6 +371,10 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ("--design-entropy-coef", r.design_entropy_coef.is_some()),
         ("--value-clip", r.value_clip.is_some()),
         ("--design-lr-scale", r.design_lr_scale.is_some()),
+        (
+            "--design-batch-iterations",
+            r.design_batch_iterations.is_some(),
+        ),
         ("--invalid-design", r.invalid_design.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
@@ -718,10 +729,12 @@ fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
         || a.run.design_weight_iterations.is_some()
         || a.run.design_entropy_coef.is_some()
         || a.run.design_lr_scale.is_some()
+        || a.run.design_batch_iterations.is_some()
     {
         bail!(
-            "--design-weight, --design-weight-iterations, --design-entropy-coef and --design-lr-scale do not apply \
-             to --algo cuco (its loss and optimiser are the reference's, decisions D33, D38, D43)"
+            "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale and \
+             --design-batch-iterations do not apply to --algo cuco (its loss and optimiser are the reference's, \
+             decisions D33, D38, D43, D46)"
         );
     }
     CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")

@@ -636,7 +636,8 @@ fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_a
         let e = stderr(&o);
         assert!(
             e.contains(
-                "--design-weight, --design-weight-iterations, --design-entropy-coef and --design-lr-scale do not apply"
+                "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale and \
+                 --design-batch-iterations do not apply to --algo cuco"
             ) && !e.contains("panicked"),
             "{e}"
         );
@@ -701,26 +702,73 @@ fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_c
             "{arg} started a run"
         );
     }
-    for algo in ["cuco", "ga"] {
+    refused_for_algorithms(out, &["cuco", "ga"], "--design-lr-scale", "0.5");
+}
+
+/// `preco train --algo A --tasks Walker-v0 FLAG VALUE` fails, naming the
+/// flag, for every algorithm given.
+fn refused_for_algorithms(out: &str, algos: &[&str], flag: &str, value: &str) {
+    for &algo in algos {
         let o = preco([
             "train",
             "--algo",
             algo,
             "--tasks",
             "Walker-v0",
-            "--design-lr-scale",
-            "0.5",
+            flag,
+            value,
             "--out",
             out,
             "--quiet",
         ]);
         assert_ne!(o.status.code(), Some(0), "{algo}");
         let e = stderr(&o);
-        assert!(
-            e.contains("--design-lr-scale") && !e.contains("panicked"),
-            "{algo}: {e}"
-        );
+        assert!(e.contains(flag) && !e.contains("panicked"), "{algo}: {e}");
     }
+}
+
+#[test]
+fn a_design_batch_shows_in_the_settings_and_one_of_zero_or_for_another_algorithm_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-design-batch");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let plain = walker_settings(out, &[]);
+    assert!(
+        plain["train"]["ppo"]
+            .get("design_batch_iterations")
+            .is_none(),
+        "unset stays out of the settings (and the checkpoint's bytes): {plain}"
+    );
+    let batched = walker_settings(out, &["--design-batch-iterations", "4"]);
+    assert_eq!(
+        batched["train"]["ppo"]["design_batch_iterations"], 4,
+        "{batched}"
+    );
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--design-batch-iterations",
+        "0",
+        "--out",
+        out,
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "--design-batch-iterations 0");
+    let e = stderr(&o);
+    assert!(
+        e.contains("ppo.design_batch_iterations = 0: must be at least 1")
+            && !e.contains("panicked"),
+        "{e}"
+    );
+    assert!(!tmp.path("run").join("metrics.csv").exists());
+    refused_for_algorithms(
+        out,
+        &["cuco", "ga", "meco"],
+        "--design-batch-iterations",
+        "4",
+    );
 }
 
 #[test]

@@ -73,6 +73,11 @@ pub(super) fn new_run_config(a: &TrainArgs) -> Result<(TrainConfig, MecoSettings
         };
         bail!("{flag}: {e}");
     }
+    if a.run.design_batch_iterations.is_some() {
+        bail!(
+            "--design-batch-iterations does not apply to --algo meco (an inner loop's learner lives one outer step, decisions D46)"
+        );
+    }
     let mut config = build_config(a)?;
     if a.config.is_none() {
         if a.run.iterations.is_none() {
