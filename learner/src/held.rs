@@ -78,25 +78,6 @@ impl HeldDesignRows {
         Ok(())
     }
 
-    /// Takes every held row out, leaving nothing held.
-    pub fn take(&mut self) -> HeldDesignRows {
-        let o = &self.obs;
-        let empty = HeldDesignRows {
-            iterations: 0,
-            obs: ObsBatch {
-                n_cells: o.n_cells,
-                token_dim: o.token_dim,
-                other_dim: o.other_dim,
-                ..ObsBatch::default()
-            },
-            actions: Vec::new(),
-            log_probs: Vec::new(),
-            values: Vec::new(),
-            returns: Vec::new(),
-        };
-        std::mem::replace(self, empty)
-    }
-
     /// Writes the held rows into the learner's checkpoint namespace.
     pub fn write(&self, f: &mut TensorFile) {
         f.metadata
@@ -140,16 +121,20 @@ impl HeldDesignRows {
         path: &Path,
     ) -> Result<HeldDesignRows, LearnerError> {
         let mut held = HeldDesignRows::new(config);
+        let bad = |message: String| {
+            LearnerError::Policy(PolicyError::File {
+                path: path.to_path_buf(),
+                message,
+            })
+        };
         let count = |key: &str| -> Result<Option<usize>, LearnerError> {
             let key = format!("{PREFIX}/{key}");
             match f.metadata.get(&key) {
                 None => Ok(None),
-                Some(v) => v.parse().map(Some).map_err(|_| {
-                    LearnerError::Policy(PolicyError::File {
-                        path: path.to_path_buf(),
-                        message: format!("metadata `{key}` is {v:?}, not a count"),
-                    })
-                }),
+                Some(v) => v
+                    .parse()
+                    .map(Some)
+                    .map_err(|_| bad(format!("metadata `{key}` is {v:?}, not a count"))),
             }
         };
         let (Some(iterations), rows) = (count("iterations")?, count("rows")?.unwrap_or(0)) else {
@@ -166,10 +151,7 @@ impl HeldDesignRows {
                 .iter()
                 .map(|&x| {
                     u8::try_from(x).ok().filter(|&b| b <= 1).ok_or_else(|| {
-                        LearnerError::Policy(PolicyError::File {
-                            path: path.to_path_buf(),
-                            message: format!("array `{}` holds {x}, not a 0/1 flag", name(s)),
-                        })
+                        bad(format!("array `{}` holds {x}, not a 0/1 flag", name(s)))
                     })
                 })
                 .collect()

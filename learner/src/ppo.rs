@@ -716,7 +716,10 @@ impl Learner {
             if design_update {
                 // Held rows acted under older weights: stale, so a per-cell
                 // ratio keeps their joint ratio true (D20).
-                let held = self.held_design.take();
+                let held = std::mem::replace(
+                    &mut self.held_design,
+                    HeldDesignRows::new(self.policy.config()),
+                );
                 obs.extend(&held.obs)?;
                 stale.extend(std::iter::repeat_n(true, held.len()));
                 actions.extend_from_slice(&held.actions);

@@ -708,6 +708,19 @@ fn ppo_learns_a_small_codesign_problem() {
     );
 }
 
+/// The learner's checkpoint namespace written, saved under a fresh
+/// temporary folder named `name`, loaded and read back: (what was written,
+/// where it was saved, the learner read back).
+fn through_a_file(learner: &Learner, name: &str) -> (TensorFile, std::path::PathBuf, Learner) {
+    let mut f = TensorFile::default();
+    learner.write(&mut f).unwrap();
+    let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    let path = dir.join("ckpt.safetensors");
+    f.save(&path).unwrap();
+    let back = Learner::read(&TensorFile::load(&path).unwrap(), &path, &Device::Cpu).unwrap();
+    (f, path, back)
+}
+
 #[test]
 fn learner_state_round_trips_exactly() {
     let c = tiny(10, 4);
@@ -721,12 +734,7 @@ fn learner_state_round_trips_exactly() {
     learner
         .update(std::slice::from_ref(&t), 1e-3, &mut rng)
         .unwrap();
-    let mut f = TensorFile::default();
-    learner.write(&mut f).unwrap();
-    let dir = std::env::temp_dir().join(format!("preco-learner-{}", std::process::id()));
-    let path = dir.join("ckpt.safetensors");
-    f.save(&path).unwrap();
-    let back = Learner::read(&TensorFile::load(&path).unwrap(), &path, &Device::Cpu).unwrap();
+    let (_, path, back) = through_a_file(&learner, "preco-learner");
     assert_eq!(
         back.policy.values().unwrap(),
         learner.policy.values().unwrap()
@@ -740,7 +748,7 @@ fn learner_state_round_trips_exactly() {
     a.update(std::slice::from_ref(&t), 1e-3, &mut r1).unwrap();
     b.update(&[t], 1e-3, &mut r2).unwrap();
     assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
-    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }
 
 #[test]
@@ -761,12 +769,7 @@ fn held_design_rows_round_trip_through_a_checkpoint_and_malformed_ones_are_refus
     learner.update(&[t], 1e-3, &mut rng).unwrap();
     assert_eq!(learner.held_design.iterations, 1);
     assert_eq!(learner.held_design.len(), design_rows);
-    let mut f = TensorFile::default();
-    learner.write(&mut f).unwrap();
-    let dir = std::env::temp_dir().join(format!("preco-held-{}", std::process::id()));
-    let path = dir.join("ckpt.safetensors");
-    f.save(&path).unwrap();
-    let back = Learner::read(&TensorFile::load(&path).unwrap(), &path, &Device::Cpu).unwrap();
+    let (f, path, back) = through_a_file(&learner, "preco-held");
     assert_eq!(back.held_design, learner.held_design);
 
     let refused = |f: &TensorFile| {
@@ -802,7 +805,7 @@ fn held_design_rows_round_trip_through_a_checkpoint_and_malformed_ones_are_refus
         e.contains("learner/held_design/rows") && e.contains("many"),
         "{e}"
     );
-    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }
 
 #[test]
