@@ -4,7 +4,7 @@
 
 use crate::train::TrainConfig;
 use preco_envs::InvalidDesign;
-use preco_learner::{ActionRatio, ValueClip};
+use preco_learner::{ActionRatio, DesignBaseline, ValueClip};
 use preco_policy::Variant;
 use serde::{Deserialize, Serialize};
 
@@ -116,6 +116,9 @@ pub struct RunSpec {
     /// Iterations whose design rows make one design update (D46).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_batch_iterations: Option<usize>,
+    /// What design rows' advantages are measured against (D47).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design_baseline: Option<DesignBaseline>,
     /// What a sampled design that breaks the validity rule becomes (D44).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub invalid_design: Option<InvalidDesign>,
@@ -189,6 +192,7 @@ impl RunSpec {
             c.ppo.design_batch_iterations,
             self.design_batch_iterations.map(Some)
         );
+        set!(c.ppo.design_baseline, self.design_baseline);
         set!(c.invalid_design, self.invalid_design);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {

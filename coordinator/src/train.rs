@@ -6,7 +6,8 @@ use candle_core::Device;
 use preco_actor::{EvalResult, WorkerConfig, WorkerError};
 use preco_envs::{CodesignConfig, EnvError, InvalidDesign, TaskId};
 use preco_learner::{
-    linear_lr, ActionRatio, Learner, LearnerError, PpoConfig, UpdateStats, ValueClip,
+    linear_lr, ActionRatio, DesignBaseline, Learner, LearnerError, PpoConfig, UpdateStats,
+    ValueClip,
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::TrajectoryBatch;
@@ -1108,6 +1109,11 @@ impl Trainer {
         if let Some(k) = p.design_batch_iterations {
             tracing::info!(
                 "the design trains every {k} iterations on all their design rows (decisions D46)"
+            );
+        }
+        if p.design_baseline == DesignBaseline::Population {
+            tracing::info!(
+                "design rows' advantages taken against the update's bodies (decisions D47)"
             );
         }
         if self.config.invalid_design == InvalidDesign::KeepLargestPart {

@@ -5,7 +5,7 @@ use crate::core::Submission;
 use crate::spec::{Preset, RunSpec};
 use crate::store::{JobKind, JobRecord, JobState};
 use preco_envs::InvalidDesign;
-use preco_learner::{ActionRatio, ValueClip};
+use preco_learner::{ActionRatio, DesignBaseline, ValueClip};
 use preco_policy::Variant;
 use preco_proto::v1;
 use preco_proto::WireError;
@@ -142,6 +142,13 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
                         .map_err(|why| WireError::new("spec.invalid_design", why))?,
                 ),
             },
+            design_baseline: match s.design_baseline.as_str() {
+                "" => None,
+                v => Some(
+                    v.parse::<DesignBaseline>()
+                        .map_err(|why| WireError::new("spec.design_baseline", why))?,
+                ),
+            },
             value_clip: match s.value_clip.as_str() {
                 "" => None,
                 v => Some(
@@ -194,6 +201,10 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
         value_clip: spec.value_clip.map(|c| c.to_string()).unwrap_or_default(),
         design_lr_scale: spec.design_lr_scale,
         design_batch_iterations: u(spec.design_batch_iterations),
+        design_baseline: spec
+            .design_baseline
+            .map(|b| b.name().to_string())
+            .unwrap_or_default(),
         invalid_design: spec
             .invalid_design
             .map(|r| r.name().to_string())

@@ -12,7 +12,7 @@ mod suite;
 use preco_coordinator::wire::{spec_to_wire, submission_from_wire};
 use preco_coordinator::{RunSpec, TrainConfig, TrainError};
 use preco_envs::{InvalidDesign, TaskId};
-use preco_learner::{ActionRatio, PpoConfig, ValueClip};
+use preco_learner::{ActionRatio, DesignBaseline, PpoConfig, ValueClip};
 use preco_proto::v1;
 use proptest::prelude::*;
 use proptest::test_runner::TestCaseError;
@@ -99,6 +99,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 prop::option::weighted(0.2, wild_f64()),
                 pick(&["", "end", "keep-largest-part"]),
                 wild_count(),
+                pick(&["", "critic", "population", "Population", "pop"]),
             ),
         ),
     )
@@ -120,7 +121,13 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 cr,
                 variant,
                 lag,
-                (value_clip, design_lr_scale, invalid_design, design_batch_iterations),
+                (
+                    value_clip,
+                    design_lr_scale,
+                    invalid_design,
+                    design_batch_iterations,
+                    design_baseline,
+                ),
             ) = b;
             v1::JobSpec {
                 kind,
@@ -150,6 +157,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_lr_scale,
                 invalid_design,
                 design_batch_iterations,
+                design_baseline,
                 variant,
                 max_policy_lag: lag,
             }
@@ -537,6 +545,10 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     InvalidDesign::KeepLargestPart,
                 ])),
                 opt(count()),
+                prop::option::of(prop::sample::select(vec![
+                    DesignBaseline::Critic,
+                    DesignBaseline::Population,
+                ])),
             ),
         ),
     )
@@ -553,7 +565,13 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 control_ratio,
                 max_policy_lag,
                 fixed_robot,
-                (value_clip, design_lr_scale, invalid_design, design_batch_iterations),
+                (
+                    value_clip,
+                    design_lr_scale,
+                    invalid_design,
+                    design_batch_iterations,
+                    design_baseline,
+                ),
             ) = c;
             RunSpec {
                 tasks,
@@ -581,6 +599,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 value_clip,
                 design_lr_scale,
                 design_batch_iterations,
+                design_baseline,
                 invalid_design,
                 max_policy_lag,
                 fixed_robot,

@@ -9,7 +9,7 @@ use preco_coordinator::{
     small_design_weight, Preset, RunSpec, TrainConfig, SMALL_DESIGN_WEIGHT, SMALL_LR_HORIZON,
 };
 use preco_envs::{InvalidDesign, TaskId};
-use preco_learner::ValueClip;
+use preco_learner::{DesignBaseline, ValueClip};
 
 fn spec(preset: Preset) -> RunSpec {
     RunSpec {
@@ -177,6 +177,23 @@ fn design_rows_train_the_design_every_iteration_unless_told() {
         assert!(!text.contains("design_batch_iterations"), "{text}");
         s.design_batch_iterations = Some(4);
         assert_eq!(s.to_config(None).ppo.design_batch_iterations, Some(4));
+    }
+}
+
+#[test]
+fn design_rows_are_measured_against_the_critic_unless_told() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.design_baseline, DesignBaseline::Critic);
+        // The reference's setting stays out of configs and checkpoints (D47).
+        let text = serde_json::to_string(&c.ppo).unwrap();
+        assert!(!text.contains("design_baseline"), "{text}");
+        s.design_baseline = Some(DesignBaseline::Population);
+        assert_eq!(
+            s.to_config(None).ppo.design_baseline,
+            DesignBaseline::Population
+        );
     }
 }
 

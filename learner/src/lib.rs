@@ -31,8 +31,8 @@ pub mod service;
 pub use adam::Adam;
 pub use inbox::{Accepted, Inbox, InboxError, SlotPlan, Work};
 pub use ppo::{
-    compute_returns, design_lr_scales, linear_lr, ActionRatio, Learner, LossStats, PpoConfig,
-    UpdateStats, ValueClip,
+    compute_returns, design_lr_scales, linear_lr, population_design_advantages, ActionRatio,
+    DesignBaseline, Learner, LossStats, PpoConfig, UpdateStats, ValueClip,
 };
 pub use service::LearnerService;
 

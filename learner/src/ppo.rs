@@ -97,6 +97,64 @@ pub struct PpoConfig {
     /// updates every iteration. A named option (D46).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub design_batch_iterations: Option<usize>,
+    /// What a design row's advantage is measured against
+    /// ([`DesignBaseline::Critic`], the reference: the critic's value of the
+    /// design state, normalised with every other row). A named option (D47).
+    #[serde(default, skip_serializing_if = "DesignBaseline::is_critic")]
+    pub design_baseline: DesignBaseline,
+}
+
+/// The baseline of design rows' advantages.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DesignBaseline {
+    /// The reference: `R − V(design state)`, normalised over the whole
+    /// iteration with the control rows.
+    #[default]
+    Critic,
+    /// The update's bodies are a population: each design row's `R − V` is
+    /// taken against their mean and scaled by their std, so the design step
+    /// favours a body only for doing better than the others sampled with
+    /// it. The critic's error at the design state, common to every body of
+    /// an iteration, no longer pushes the body distribution (D47).
+    Population,
+}
+
+impl DesignBaseline {
+    /// True for the reference's setting (serde skips it, so configs written
+    /// before D47 read and write the same bytes).
+    pub fn is_critic(&self) -> bool {
+        *self == DesignBaseline::Critic
+    }
+
+    /// The setting's name in configs, job specs and on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            DesignBaseline::Critic => "critic",
+            DesignBaseline::Population => "population",
+        }
+    }
+}
+
+impl std::fmt::Display for DesignBaseline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for DesignBaseline {
+    type Err = String;
+
+    /// `critic` or `population`; the CLI and the wire read the same words.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "critic" => Ok(DesignBaseline::Critic),
+            "population" => Ok(DesignBaseline::Population),
+            _ => Err(format!(
+                "{s:?} is not a design baseline (critic, population)"
+            )),
+        }
+    }
 }
 
 /// The clipped value loss's range (PPO2's
@@ -210,6 +268,7 @@ impl Default for PpoConfig {
             value_clip: ValueClip::Surrogate,
             design_lr_scale: None,
             design_batch_iterations: None,
+            design_baseline: DesignBaseline::Critic,
         }
     }
 }
@@ -286,6 +345,47 @@ impl PpoConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// Mean and unbiased std of `values` (std 0 for fewer than two).
+fn mean_and_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = values.clone().count();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let mean = values.clone().sum::<f64>() / n as f64;
+    let var = values.map(|a| (a - mean).powi(2)).sum::<f64>() / (n.max(2) - 1) as f64;
+    (mean, var.sqrt())
+}
+
+/// The values of the design rows among `values`.
+fn design_values<'a>(
+    values: &'a [f64],
+    design: &'a [bool],
+) -> impl Iterator<Item = f64> + Clone + 'a {
+    values
+        .iter()
+        .zip(design)
+        .filter(|(_, &d)| d)
+        .map(|(&a, _)| a)
+}
+
+/// D47's population baseline: the design rows' advantages (`raw`, `R − V`)
+/// normalised among themselves, written into `adv` over their jointly
+/// normalised values; control rows keep theirs. Fewer than two design rows
+/// have no population to compare with: their advantage is 0.
+pub fn population_design_advantages(raw: &[f64], design: &[bool], adv: &mut [f32]) {
+    let (mean, std) = mean_and_std(design_values(raw, design));
+    let n = design.iter().filter(|&&d| d).count();
+    for ((a, &r), &d) in adv.iter_mut().zip(raw).zip(design) {
+        if d {
+            *a = if n < 2 {
+                0.0
+            } else {
+                ((r - mean) / (std + 1e-5)) as f32
+            };
+        }
     }
 }
 
@@ -740,18 +840,26 @@ impl Learner {
             )));
         }
         // Advantages normalised over the whole iteration (unbiased std).
-        let adv: Vec<f64> = returns
+        let raw_adv: Vec<f64> = returns
             .iter()
             .zip(&old_v)
             .map(|(&r, &v)| f64::from(r) - f64::from(v))
             .collect();
-        let mean = adv.iter().sum::<f64>() / rows as f64;
-        let var = adv.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / (rows.max(2) - 1) as f64;
-        let std = var.sqrt();
-        let adv: Vec<f32> = adv
+        let (mean, std) = mean_and_std(raw_adv.iter().copied());
+        tracing::debug!(
+            design_rows = obs.design.iter().filter(|&&d| d).count(),
+            design_mean = mean_and_std(design_values(&raw_adv, &obs.design)).0,
+            mean,
+            std,
+            "advantages before normalisation"
+        );
+        let mut adv: Vec<f32> = raw_adv
             .iter()
             .map(|a| ((a - mean) / (std + 1e-5)) as f32)
             .collect();
+        if cfg.design_baseline == DesignBaseline::Population {
+            population_design_advantages(&raw_adv, &obs.design, &mut adv);
+        }
 
         let mut stats = UpdateStats {
             samples: rows,

@@ -3,7 +3,9 @@
 
 use candle_core::Device;
 use preco_learner::ppo::{gradients, ppo_loss, Targets};
-use preco_learner::{ActionRatio, Learner, PpoConfig, ValueClip};
+use preco_learner::{
+    population_design_advantages, ActionRatio, DesignBaseline, Learner, PpoConfig, ValueClip,
+};
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
 use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
@@ -912,4 +914,124 @@ fn a_design_learning_rate_scale_moves_only_the_design_head_by_its_factor() {
         design_params, 4,
         "design_head.hidden and .out, weight and bias"
     );
+}
+
+#[test]
+fn a_population_baseline_normalises_design_rows_among_themselves_and_leaves_control_rows_alone() {
+    let raw = [0.9, -0.2, 0.4, 0.1, -0.7, 0.3];
+    let design = [true, false, true, false, true, false];
+    let joint: Vec<f32> = vec![1.5, -0.5, 0.25, 0.0, -1.25, 0.5];
+    let mut adv = joint.clone();
+    population_design_advantages(&raw, &design, &mut adv);
+    for k in [1, 3, 5] {
+        assert_eq!(adv[k].to_bits(), joint[k].to_bits(), "control row {k}");
+    }
+    let d: Vec<f64> = [0, 2, 4].iter().map(|&k| f64::from(adv[k])).collect();
+    let mean = d.iter().sum::<f64>() / 3.0;
+    let var = d.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / 2.0;
+    assert!(mean.abs() < 1e-6, "mean {mean}");
+    assert!((var.sqrt() - 1.0).abs() < 1e-4, "std {}", var.sqrt());
+    // A critic error common to every body (here +5 on each design row's
+    // R − V) changes nothing: bodies are judged against each other (D47).
+    let shifted: Vec<f64> = raw
+        .iter()
+        .zip(&design)
+        .map(|(&r, &d)| if d { r + 5.0 } else { r })
+        .collect();
+    let mut again = joint.clone();
+    population_design_advantages(&shifted, &design, &mut again);
+    for (a, b) in adv.iter().zip(&again) {
+        assert!((a - b).abs() < 1e-5, "{a} against {b}");
+    }
+    // One body has no population to be compared with.
+    let mut one = joint.clone();
+    population_design_advantages(&raw, &[false, false, true, false, false, false], &mut one);
+    assert_eq!(one[2], 0.0);
+    assert_eq!(&one[..2], &joint[..2]);
+}
+
+#[test]
+fn a_population_baseline_changes_only_updates_that_hold_design_rows() {
+    let c = tiny(10, 4);
+    let fresh = || Policy::new(c.clone(), 8, &Device::Cpu).unwrap();
+    let with_design = collect(
+        &Learner::new(fresh(), PpoConfig::default()),
+        &mut toy_envs(4),
+        32,
+        &mut StdRng::seed_from_u64(1),
+    );
+    assert!(with_design.obs.design.iter().filter(|&&d| d).count() >= 2);
+    // Environments one step past their design, for 10 steps: control rows
+    // only.
+    let mut envs = toy_envs(4);
+    for env in &mut envs {
+        env.design = vec![3, 4, 1, 3];
+        env.t = 1;
+    }
+    let control_only = collect(
+        &Learner::new(fresh(), PpoConfig::default()),
+        &mut envs,
+        10,
+        &mut StdRng::seed_from_u64(1),
+    );
+    assert!(control_only.obs.design.iter().all(|&d| !d));
+    let update = |t: &TrajectoryBatch, design_baseline: DesignBaseline| {
+        let mut learner = Learner::new(
+            fresh(),
+            PpoConfig {
+                design_baseline,
+                ..PpoConfig::default()
+            },
+        );
+        learner
+            .update(std::slice::from_ref(t), 1e-3, &mut StdRng::seed_from_u64(2))
+            .unwrap();
+        learner.policy.values().unwrap()
+    };
+    assert_eq!(
+        update(&control_only, DesignBaseline::Population),
+        update(&control_only, DesignBaseline::Critic),
+        "no design rows: the reference's update bit for bit"
+    );
+    let names = fresh().names().to_vec();
+    let (population, critic) = (
+        update(&with_design, DesignBaseline::Population),
+        update(&with_design, DesignBaseline::Critic),
+    );
+    let k = names
+        .iter()
+        .position(|n| n.starts_with("design_head."))
+        .unwrap();
+    assert_ne!(
+        population[k], critic[k],
+        "{} did not see the baseline",
+        names[k]
+    );
+}
+
+#[test]
+fn a_design_baseline_reads_and_writes_critic_or_population_and_names_a_bad_one() {
+    for b in [DesignBaseline::Critic, DesignBaseline::Population] {
+        assert_eq!(b.name().parse::<DesignBaseline>(), Ok(b));
+        assert_eq!(b.to_string(), b.name());
+    }
+    let e = "pop".parse::<DesignBaseline>().unwrap_err();
+    assert!(
+        e.contains("\"pop\"") && e.contains("critic, population"),
+        "{e}"
+    );
+    // The reference's setting stays out of a config's bytes.
+    let text = serde_json::to_string(&PpoConfig::default()).unwrap();
+    assert!(!text.contains("design_baseline"), "{text}");
+    let p = PpoConfig {
+        design_baseline: DesignBaseline::Population,
+        ..PpoConfig::default()
+    };
+    let text = serde_json::to_string(&p).unwrap();
+    assert!(
+        text.contains("\"design_baseline\":\"population\""),
+        "{text}"
+    );
+    let back: PpoConfig = serde_json::from_str(&text).unwrap();
+    assert_eq!(back.design_baseline, DesignBaseline::Population);
 }

@@ -10,7 +10,7 @@ use preco_coordinator::{
     CHECKPOINT_FILE,
 };
 use preco_envs::{InvalidDesign, TaskId};
-use preco_learner::{ActionRatio, ValueClip};
+use preco_learner::{ActionRatio, DesignBaseline, ValueClip};
 use preco_policy::{PolicyError, Variant};
 use preco_sim::Robot;
 use std::path::PathBuf;
@@ -181,6 +181,12 @@ pub struct RunFlags {
     /// (default 1, the reference; decisions D46).
     #[arg(long)]
     design_batch_iterations: Option<usize>,
+    /// What a design row's advantage is measured against: `critic` (the
+    /// critic's value of the design state, normalised with every row; the
+    /// reference and the default) or `population` (each body against the
+    /// mean and std of the bodies in its update; decisions D47).
+    #[arg(long)]
+    design_baseline: Option<DesignBaseline>,
     /// What a sampled design that breaks EvoGym's validity rule (one
     /// 4-connected piece with an actuator) becomes: `end` (its episode ends
     /// with return 0, the reference and the default) or `keep-largest-part`
@@ -287,6 +293,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         value_clip: a.value_clip,
         design_lr_scale: a.design_lr_scale,
         design_batch_iterations: a.design_batch_iterations,
+        design_baseline: a.design_baseline,
         invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
         fixed_robot,
@@ -375,6 +382,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
             "--design-batch-iterations",
             r.design_batch_iterations.is_some(),
         ),
+        ("--design-baseline", r.design_baseline.is_some()),
         ("--invalid-design", r.invalid_design.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
@@ -730,11 +738,12 @@ fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
         || a.run.design_entropy_coef.is_some()
         || a.run.design_lr_scale.is_some()
         || a.run.design_batch_iterations.is_some()
+        || a.run.design_baseline.is_some()
     {
         bail!(
-            "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale and \
-             --design-batch-iterations do not apply to --algo cuco (its loss and optimiser are the reference's, \
-             decisions D33, D38, D43, D46)"
+            "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale, \
+             --design-batch-iterations and --design-baseline do not apply to --algo cuco (its loss and optimiser \
+             are the reference's, decisions D33, D38, D43, D46, D47)"
         );
     }
     CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")

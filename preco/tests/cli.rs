@@ -636,8 +636,8 @@ fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_a
         let e = stderr(&o);
         assert!(
             e.contains(
-                "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale and \
-                 --design-batch-iterations do not apply to --algo cuco"
+                "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale, \
+                 --design-batch-iterations and --design-baseline do not apply to --algo cuco"
             ) && !e.contains("panicked"),
             "{e}"
         );
@@ -769,6 +769,44 @@ fn a_design_batch_shows_in_the_settings_and_one_of_zero_or_for_another_algorithm
         "--design-batch-iterations",
         "4",
     );
+}
+
+#[test]
+fn a_population_design_baseline_shows_in_the_settings_and_a_bad_one_or_one_for_cuco_or_ga_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-design-baseline");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let plain = walker_settings(out, &[]);
+    assert!(
+        plain["train"]["ppo"].get("design_baseline").is_none(),
+        "unset stays out of the settings (and the checkpoint's bytes): {plain}"
+    );
+    let population = walker_settings(out, &["--design-baseline", "population"]);
+    assert_eq!(
+        population["train"]["ppo"]["design_baseline"], "population",
+        "{population}"
+    );
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--design-baseline",
+        "pop",
+        "--out",
+        out,
+        "--quiet",
+    ]);
+    assert_code(&o, 2, "--design-baseline pop");
+    let e = stderr(&o);
+    assert!(
+        e.contains("--design-baseline")
+            && e.contains("\"pop\" is not a design baseline (critic, population)")
+            && !e.contains("panicked"),
+        "{e}"
+    );
+    assert!(!tmp.path("run").join("metrics.csv").exists());
+    refused_for_algorithms(out, &["cuco", "ga"], "--design-baseline", "population");
 }
 
 #[test]

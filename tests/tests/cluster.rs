@@ -289,6 +289,8 @@ fn a_job_with_split_tasks_gives_the_same_bytes_as_preco_train_with_the_same_shar
     // And the learner's held design rows (decisions D46) live in the learner
     // node as in `preco train`'s.
     flags.extend(["--design-batch-iterations", "2"].map(String::from));
+    // The population baseline (decisions D47) travels in the job spec.
+    flags.extend(["--design-baseline", "population"].map(String::from));
     flags.extend(["--shards-per-task".to_string(), "2".to_string()]);
     let job = submit(&c, "pretrain", &flags);
     watch(&c, &job);
