@@ -705,6 +705,26 @@ fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_c
     refused_for_algorithms(out, &["cuco", "ga"], "--design-lr-scale", "0.5");
 }
 
+/// `preco train --tasks Walker-v0 FLAG VALUE --out OUT` refused as a usage
+/// error (exit 2) without a panic or a metrics file: its stderr.
+fn walker_refusal(out: &str, flag: &str, value: &str) -> String {
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v0",
+        flag,
+        value,
+        "--out",
+        out,
+        "--quiet",
+    ]);
+    assert_code(&o, 2, &format!("{flag} {value}"));
+    let e = stderr(&o);
+    assert!(!e.contains("panicked"), "{e}");
+    assert!(!std::path::Path::new(out).join("metrics.csv").exists());
+    e
+}
+
 /// `preco train --algo A --tasks Walker-v0 FLAG VALUE` fails, naming the
 /// flag, for every algorithm given.
 fn refused_for_algorithms(out: &str, algos: &[&str], flag: &str, value: &str) {
@@ -745,24 +765,11 @@ fn a_design_batch_shows_in_the_settings_and_one_of_zero_or_for_another_algorithm
         batched["train"]["ppo"]["design_batch_iterations"], 4,
         "{batched}"
     );
-    let o = preco([
-        "train",
-        "--tasks",
-        "Walker-v0",
-        "--design-batch-iterations",
-        "0",
-        "--out",
-        out,
-        "--quiet",
-    ]);
-    assert_code(&o, 2, "--design-batch-iterations 0");
-    let e = stderr(&o);
+    let e = walker_refusal(out, "--design-batch-iterations", "0");
     assert!(
-        e.contains("ppo.design_batch_iterations = 0: must be at least 1")
-            && !e.contains("panicked"),
+        e.contains("ppo.design_batch_iterations = 0: must be at least 1"),
         "{e}"
     );
-    assert!(!tmp.path("run").join("metrics.csv").exists());
     refused_for_algorithms(
         out,
         &["cuco", "ga", "meco"],
@@ -787,25 +794,12 @@ fn a_population_design_baseline_shows_in_the_settings_and_a_bad_one_or_one_for_c
         population["train"]["ppo"]["design_baseline"], "population",
         "{population}"
     );
-    let o = preco([
-        "train",
-        "--tasks",
-        "Walker-v0",
-        "--design-baseline",
-        "pop",
-        "--out",
-        out,
-        "--quiet",
-    ]);
-    assert_code(&o, 2, "--design-baseline pop");
-    let e = stderr(&o);
+    let e = walker_refusal(out, "--design-baseline", "pop");
     assert!(
         e.contains("--design-baseline")
-            && e.contains("\"pop\" is not a design baseline (critic, population)")
-            && !e.contains("panicked"),
+            && e.contains("\"pop\" is not a design baseline (critic, population)"),
         "{e}"
     );
-    assert!(!tmp.path("run").join("metrics.csv").exists());
     refused_for_algorithms(out, &["cuco", "ga"], "--design-baseline", "population");
 }
 
