@@ -705,19 +705,30 @@ fn a_design_learning_rate_scale_shows_in_the_settings_and_a_bad_one_or_one_for_c
     refused_for_algorithms(out, &["cuco", "ga"], "--design-lr-scale", "0.5");
 }
 
+/// A named PPO option's resolved setting `ppo.KEY` with `flags` given,
+/// after checking that without them it stays out of the settings (and so
+/// out of the checkpoint's bytes).
+fn ppo_option_setting(out: &str, key: &str, flags: &[&str]) -> serde_json::Value {
+    let plain = walker_settings(out, &[]);
+    assert!(
+        plain["train"]["ppo"].get(key).is_none(),
+        "unset stays out of the settings: {plain}"
+    );
+    walker_settings(out, flags)["train"]["ppo"][key].clone()
+}
+
+/// `preco train --tasks Walker-v0 EXTRA --out OUT --quiet`.
+fn walker_train(out: &str, extra: &[&str]) -> Output {
+    let mut args = vec!["train", "--tasks", "Walker-v0"];
+    args.extend_from_slice(extra);
+    args.extend(["--out", out, "--quiet"]);
+    preco(args)
+}
+
 /// `preco train --tasks Walker-v0 FLAG VALUE --out OUT` refused as a usage
 /// error (exit 2) without a panic or a metrics file: its stderr.
 fn walker_refusal(out: &str, flag: &str, value: &str) -> String {
-    let o = preco([
-        "train",
-        "--tasks",
-        "Walker-v0",
-        flag,
-        value,
-        "--out",
-        out,
-        "--quiet",
-    ]);
+    let o = walker_train(out, &[flag, value]);
     assert_code(&o, 2, &format!("{flag} {value}"));
     let e = stderr(&o);
     assert!(!e.contains("panicked"), "{e}");
@@ -729,18 +740,7 @@ fn walker_refusal(out: &str, flag: &str, value: &str) -> String {
 /// flag, for every algorithm given.
 fn refused_for_algorithms(out: &str, algos: &[&str], flag: &str, value: &str) {
     for &algo in algos {
-        let o = preco([
-            "train",
-            "--algo",
-            algo,
-            "--tasks",
-            "Walker-v0",
-            flag,
-            value,
-            "--out",
-            out,
-            "--quiet",
-        ]);
+        let o = walker_train(out, &["--algo", algo, flag, value]);
         assert_ne!(o.status.code(), Some(0), "{algo}");
         let e = stderr(&o);
         assert!(e.contains(flag) && !e.contains("panicked"), "{algo}: {e}");
@@ -753,17 +753,13 @@ fn a_design_batch_shows_in_the_settings_and_one_of_zero_or_for_another_algorithm
     let tmp = TempDir::new("train-design-batch");
     let out = tmp.path("run");
     let out = out.to_str().unwrap();
-    let plain = walker_settings(out, &[]);
-    assert!(
-        plain["train"]["ppo"]
-            .get("design_batch_iterations")
-            .is_none(),
-        "unset stays out of the settings (and the checkpoint's bytes): {plain}"
-    );
-    let batched = walker_settings(out, &["--design-batch-iterations", "4"]);
     assert_eq!(
-        batched["train"]["ppo"]["design_batch_iterations"], 4,
-        "{batched}"
+        ppo_option_setting(
+            out,
+            "design_batch_iterations",
+            &["--design-batch-iterations", "4"]
+        ),
+        4
     );
     let e = walker_refusal(out, "--design-batch-iterations", "0");
     assert!(
@@ -784,15 +780,9 @@ fn a_population_design_baseline_shows_in_the_settings_and_a_bad_one_or_one_for_c
     let tmp = TempDir::new("train-design-baseline");
     let out = tmp.path("run");
     let out = out.to_str().unwrap();
-    let plain = walker_settings(out, &[]);
-    assert!(
-        plain["train"]["ppo"].get("design_baseline").is_none(),
-        "unset stays out of the settings (and the checkpoint's bytes): {plain}"
-    );
-    let population = walker_settings(out, &["--design-baseline", "population"]);
     assert_eq!(
-        population["train"]["ppo"]["design_baseline"], "population",
-        "{population}"
+        ppo_option_setting(out, "design_baseline", &["--design-baseline", "population"]),
+        "population"
     );
     let e = walker_refusal(out, "--design-baseline", "pop");
     assert!(
