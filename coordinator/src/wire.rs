@@ -26,6 +26,21 @@ fn ratio(field: &str, s: &str) -> Result<Option<ActionRatio>, WireError> {
     }
 }
 
+/// An optional named setting (`""` for the preset's), read with the same
+/// words as the command line.
+fn named<T: std::str::FromStr<Err = String>>(
+    field: &str,
+    value: &str,
+) -> Result<Option<T>, WireError> {
+    if value.is_empty() {
+        return Ok(None);
+    }
+    value
+        .parse()
+        .map(Some)
+        .map_err(|why| WireError::new(field, why))
+}
+
 fn ratio_name(r: Option<ActionRatio>) -> String {
     match r {
         None => String::new(),
@@ -135,27 +150,9 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_entropy_coef: s.design_entropy_coef,
             design_lr_scale: s.design_lr_scale,
             design_batch_iterations: opt(s.design_batch_iterations),
-            invalid_design: match s.invalid_design.as_str() {
-                "" => None,
-                v => Some(
-                    v.parse::<InvalidDesign>()
-                        .map_err(|why| WireError::new("spec.invalid_design", why))?,
-                ),
-            },
-            design_baseline: match s.design_baseline.as_str() {
-                "" => None,
-                v => Some(
-                    v.parse::<DesignBaseline>()
-                        .map_err(|why| WireError::new("spec.design_baseline", why))?,
-                ),
-            },
-            value_clip: match s.value_clip.as_str() {
-                "" => None,
-                v => Some(
-                    v.parse::<ValueClip>()
-                        .map_err(|why| WireError::new("spec.value_clip", why))?,
-                ),
-            },
+            invalid_design: named::<InvalidDesign>("spec.invalid_design", &s.invalid_design)?,
+            design_baseline: named::<DesignBaseline>("spec.design_baseline", &s.design_baseline)?,
+            value_clip: named::<ValueClip>("spec.value_clip", &s.value_clip)?,
             max_policy_lag: opt(s.max_policy_lag),
             fixed_robot: None,
             fixed_connections: None,

@@ -123,6 +123,13 @@ fn a_small_run_on_one_task_counts_design_rows_as_control_rows_unless_told() {
     );
 }
 
+/// A named option left unset stays out of a config's bytes (and so out of
+/// every checkpoint written before it existed).
+fn stays_out_of_the_config(c: &TrainConfig, key: &str) {
+    let text = serde_json::to_string(&c.ppo).unwrap();
+    assert!(!text.contains(key), "{text}");
+}
+
 #[test]
 fn design_rows_share_the_entropy_coefficient_of_control_rows_unless_told() {
     for preset in [Preset::Small, Preset::Paper] {
@@ -147,8 +154,7 @@ fn the_value_loss_is_clipped_at_the_surrogates_clip_unless_told() {
             s.value_clip = Some(v);
             assert_eq!(s.to_config(None).ppo.value_clip, v);
         }
-        let text = serde_json::to_string(&c.ppo).unwrap();
-        assert!(!text.contains("value_clip"), "{text}");
+        stays_out_of_the_config(&c, "value_clip");
     }
 }
 
@@ -159,8 +165,7 @@ fn the_design_head_learns_at_the_shared_rate_unless_told() {
         let c = s.to_config(None);
         assert_eq!(c.ppo.design_lr_scale, None);
         // Unset, the setting stays out of configs and checkpoints (D43).
-        let text = serde_json::to_string(&c.ppo).unwrap();
-        assert!(!text.contains("design_lr_scale"), "{text}");
+        stays_out_of_the_config(&c, "design_lr_scale");
         s.design_lr_scale = Some(0.25);
         assert_eq!(s.to_config(None).ppo.design_lr_scale, Some(0.25));
     }
@@ -173,8 +178,7 @@ fn design_rows_train_the_design_every_iteration_unless_told() {
         let c = s.to_config(None);
         assert_eq!(c.ppo.design_batch_iterations, None);
         // Unset, the setting stays out of configs and checkpoints (D46).
-        let text = serde_json::to_string(&c.ppo).unwrap();
-        assert!(!text.contains("design_batch_iterations"), "{text}");
+        stays_out_of_the_config(&c, "design_batch_iterations");
         s.design_batch_iterations = Some(4);
         assert_eq!(s.to_config(None).ppo.design_batch_iterations, Some(4));
     }
@@ -187,8 +191,7 @@ fn design_rows_are_measured_against_the_critic_unless_told() {
         let c = s.to_config(None);
         assert_eq!(c.ppo.design_baseline, DesignBaseline::Critic);
         // The reference's setting stays out of configs and checkpoints (D47).
-        let text = serde_json::to_string(&c.ppo).unwrap();
-        assert!(!text.contains("design_baseline"), "{text}");
+        stays_out_of_the_config(&c, "design_baseline");
         s.design_baseline = Some(DesignBaseline::Population);
         assert_eq!(
             s.to_config(None).ppo.design_baseline,

@@ -348,15 +348,15 @@ impl PpoConfig {
     }
 }
 
-/// Mean and unbiased std of `values` (std 0 for fewer than two).
-fn mean_and_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+/// Count, mean and unbiased std of `values` (std 0 for fewer than two).
+fn mean_and_std(values: impl Iterator<Item = f64> + Clone) -> (usize, f64, f64) {
     let n = values.clone().count();
     if n == 0 {
-        return (0.0, 0.0);
+        return (0, 0.0, 0.0);
     }
     let mean = values.clone().sum::<f64>() / n as f64;
     let var = values.map(|a| (a - mean).powi(2)).sum::<f64>() / (n.max(2) - 1) as f64;
-    (mean, var.sqrt())
+    (n, mean, var.sqrt())
 }
 
 /// The values of the design rows among `values`.
@@ -376,8 +376,7 @@ fn design_values<'a>(
 /// normalised values; control rows keep theirs. Fewer than two design rows
 /// have no population to compare with: their advantage is 0.
 pub fn population_design_advantages(raw: &[f64], design: &[bool], adv: &mut [f32]) {
-    let (mean, std) = mean_and_std(design_values(raw, design));
-    let n = design.iter().filter(|&&d| d).count();
+    let (n, mean, std) = mean_and_std(design_values(raw, design));
     for ((a, &r), &d) in adv.iter_mut().zip(raw).zip(design) {
         if d {
             *a = if n < 2 {
@@ -845,14 +844,17 @@ impl Learner {
             .zip(&old_v)
             .map(|(&r, &v)| f64::from(r) - f64::from(v))
             .collect();
-        let (mean, std) = mean_and_std(raw_adv.iter().copied());
-        tracing::debug!(
-            design_rows = obs.design.iter().filter(|&&d| d).count(),
-            design_mean = mean_and_std(design_values(&raw_adv, &obs.design)).0,
-            mean,
-            std,
-            "advantages before normalisation"
-        );
+        let (_, mean, std) = mean_and_std(raw_adv.iter().copied());
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            let (design_rows, design_mean, _) = mean_and_std(design_values(&raw_adv, &obs.design));
+            tracing::debug!(
+                design_rows,
+                design_mean,
+                mean,
+                std,
+                "advantages before normalisation"
+            );
+        }
         let mut adv: Vec<f32> = raw_adv
             .iter()
             .map(|a| ((a - mean) / (std + 1e-5)) as f32)
