@@ -187,6 +187,7 @@ pub fn worker_config(a: &SlotAssignment) -> WorkerConfig {
         codesign: a.codesign,
         fixed_body: a.fixed_body.clone(),
         fixed_connections: a.fixed_connections.clone(),
+        initial_design: a.initial_design.clone(),
         gamma: a.gamma,
         ..WorkerConfig::new(a.task, a.n_envs, a.other_dim)
     }

@@ -5,6 +5,7 @@
 //! next scheduling pass (at most a lease plus the 250 ms tick after its last
 //! heartbeat).
 
+use crate::cuco::CucoConfig;
 use crate::spec::RunSpec;
 use crate::store::{now_ms, JobKind, JobRecord, JobState, JobStore, StoreError};
 use crate::train::{TrainConfig, TrainError};
@@ -54,6 +55,58 @@ fn invalid(field: &str, message: impl Into<String>) -> CoordinatorError {
         field: field.into(),
         message: message.into(),
     }
+}
+
+/// A submitted spec's config that does not resolve, named by the spec's
+/// field where one is to blame.
+fn config_error(e: TrainError) -> CoordinatorError {
+    match e {
+        TrainError::Task(e) => invalid("spec.tasks", e.to_string()),
+        // The network settings a spec can give are named as its fields.
+        TrainError::Policy(preco_policy::PolicyError::InvalidConfig(e))
+            if matches!(e.field, "layers" | "d_model" | "d_ff") =>
+        {
+            invalid(&format!("spec.{}", e.field), e.to_string())
+        }
+        other => invalid("spec", other.to_string()),
+    }
+}
+
+/// A CuCo job's stage config as its learner reports it, checked to be one of
+/// the curriculum's stages (only the initial canvases are the learner's to
+/// choose: they are the previous stage's bodies), as stored JSON.
+fn stage_config_of(cuco: &CucoConfig, text: &str) -> Result<String, CoordinatorError> {
+    let field = "stage_config_json";
+    let c: TrainConfig = serde_json::from_str(text).map_err(|e| invalid(field, e.to_string()))?;
+    let s = cuco
+        .stages
+        .iter()
+        .position(|&n| n == c.width)
+        .ok_or_else(|| {
+            invalid(
+                field,
+                format!(
+                    "width {} is no stage of the curriculum {:?}",
+                    c.width, cuco.stages
+                ),
+            )
+        })?;
+    let designs = c
+        .nca_design
+        .as_ref()
+        .map(|n| n.initial_designs.clone())
+        .unwrap_or_default();
+    let expected = cuco
+        .stage_config(s, designs)
+        .resolved()
+        .map_err(|e| invalid(field, e.to_string()))?;
+    if expected != c {
+        return Err(invalid(
+            field,
+            format!("not stage {s} of the job's curriculum"),
+        ));
+    }
+    serde_json::to_string(&expected).map_err(|e| invalid(field, e.to_string()))
 }
 
 /// Limits on what one job may ask for.
@@ -130,7 +183,7 @@ pub struct CoordinatorCore {
 }
 
 /// The artifact names a job may have.
-pub const ARTIFACTS: [&str; 8] = [
+pub const ARTIFACTS: [&str; 9] = [
     "policy.safetensors",
     "policy.json",
     "metrics.csv",
@@ -139,6 +192,7 @@ pub const ARTIFACTS: [&str; 8] = [
     "checkpoint.safetensors",
     "evaluation.json",
     "train_config.json",
+    crate::cuco::CUCO_FILE,
 ];
 
 impl CoordinatorCore {
@@ -225,6 +279,22 @@ impl CoordinatorCore {
                 ),
             ));
         }
+        // CuCo (decisions D30, D48): a curriculum of runs; the job's config
+        // is its current stage's, the first one's until its learner reports
+        // the next.
+        let cuco_job = s.spec.variant == Some(preco_policy::Variant::Cuco);
+        if s.spec.stage_iterations.is_some() && !cuco_job {
+            return Err(invalid(
+                "spec.stage_iterations",
+                "applies to variant cuco only",
+            ));
+        }
+        if cuco_job && s.kind != JobKind::Pretrain {
+            return Err(invalid(
+                "spec.variant",
+                "cuco trains as a pretrain job; a finetune job of a finished cuco job keeps its network without naming it",
+            ));
+        }
         let source = match (&s.from_job, s.kind) {
             (None, JobKind::Pretrain) => None,
             (Some(_), JobKind::Pretrain) => {
@@ -259,16 +329,23 @@ impl CoordinatorCore {
         if let Some(src) = &source {
             config = config.on_network_of(src);
         }
-        let config = config.resolved().map_err(|e| match e {
-            TrainError::Task(e) => invalid("spec.tasks", e.to_string()),
-            // The network settings a spec can give are named as its fields.
-            TrainError::Policy(preco_policy::PolicyError::InvalidConfig(e))
-                if matches!(e.field, "layers" | "d_model" | "d_ff") =>
-            {
-                invalid(&format!("spec.{}", e.field), e.to_string())
+        let cuco = if cuco_job {
+            if let Some(field) = s.spec.cuco_refuses() {
+                return Err(invalid(
+                    &format!("spec.{field}"),
+                    "does not apply to variant cuco (its loss and optimiser are the reference's; decisions D30, D33)",
+                ));
             }
-            other => invalid("spec", other.to_string()),
-        })?;
+            let c = CucoConfig::from_spec(config, &s.spec, false).map_err(config_error)?;
+            config = c.stage_config(0, BTreeMap::new());
+            Some(c)
+        } else {
+            None
+        };
+        let config = config.resolved().map_err(config_error)?;
+        let planned = cuco
+            .as_ref()
+            .map_or(config.iterations, |c| c.train.iterations);
         if let Some(src) = &source {
             if config.policy != src.policy {
                 return Err(invalid(
@@ -283,7 +360,7 @@ impl CoordinatorCore {
             }
         }
         for (field, got, max) in [
-            ("spec.iterations", config.iterations, limits.max_iterations),
+            ("spec.iterations", planned, limits.max_iterations),
             (
                 "spec.envs_per_task",
                 config.envs_per_task,
@@ -302,7 +379,7 @@ impl CoordinatorCore {
                 ));
             }
         }
-        if config.iterations == 0 && s.kind != JobKind::Evaluate {
+        if planned == 0 && s.kind != JobKind::Evaluate {
             return Err(invalid("spec.iterations", "0"));
         }
         let train_config =
@@ -314,11 +391,12 @@ impl CoordinatorCore {
             iterations: if s.kind == JobKind::Evaluate {
                 0
             } else {
-                config.iterations
+                planned
             },
             spec: s.spec,
             from_job: s.from_job,
             train_config,
+            cuco,
             state: JobState::Queued,
             iteration: 0,
             error: String::new(),
@@ -415,6 +493,7 @@ impl CoordinatorCore {
         address: &str,
         running: Option<&str>,
         iteration: usize,
+        stage_config: &str,
     ) -> Result<(Option<JobRecord>, bool), CoordinatorError> {
         if learner_id.is_empty() || address.is_empty() {
             return Err(invalid("learner_id", "learner_id and address must be set"));
@@ -462,6 +541,14 @@ impl CoordinatorCore {
             }
             if iteration > job.iteration {
                 job.iteration = iteration;
+            }
+            // A CuCo job's actors follow its learner's stage (D48).
+            if let (Some(cuco), false) = (&job.cuco, stage_config.is_empty()) {
+                let stage = stage_config_of(cuco, stage_config)?;
+                if stage != job.train_config {
+                    tracing::info!(job = %job_id, "curriculum stage reported");
+                    job.train_config = stage;
+                }
             }
             self.save(&mut job)?;
             if let Some(m) = self.registry().learners.get_mut(learner_id) {
@@ -765,7 +852,165 @@ fn assignment(c: &TrainConfig, slot: &SlotId, learner: &str) -> Option<SlotAssig
         other_dim: w.other_dim,
         fixed_body: w.fixed_body.clone(),
         fixed_connections: w.fixed_connections.clone(),
+        initial_design: w.initial_design.clone(),
         policy: c.policy.clone(),
         learner_address: learner.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use preco_policy::Variant;
+
+    fn core(name: &str) -> Arc<CoordinatorCore> {
+        let dir = std::env::temp_dir().join(format!("preco-core-{name}-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        let store = JobStore::open(&dir.join("jobs.redb")).expect("store");
+        CoordinatorCore::new(
+            store,
+            CoordinatorOptions {
+                lease: Duration::from_secs(60),
+                artifacts: dir.join("artifacts"),
+                limits: JobLimits::default(),
+            },
+        )
+    }
+
+    fn cuco_spec() -> RunSpec {
+        RunSpec {
+            tasks: vec!["Walker-v0".into(), "UpStepper-v0".into()],
+            iterations: Some(4),
+            stage_iterations: Some(vec![1, 3]),
+            steps_per_task: Some(64),
+            envs_per_task: Some(2),
+            variant: Some(Variant::Cuco),
+            ..RunSpec::default()
+        }
+    }
+
+    fn pretrain(spec: RunSpec) -> Submission {
+        Submission {
+            kind: JobKind::Pretrain,
+            spec,
+            from_job: None,
+        }
+    }
+
+    fn refused_field(r: Result<JobRecord, CoordinatorError>) -> String {
+        match r {
+            Err(CoordinatorError::Invalid { field, .. }) => field,
+            other => panic!("not refused as invalid: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_cuco_job_is_queued_with_its_curriculum_and_its_first_stage_as_its_config() {
+        let c = core("cuco-submit");
+        let job = c.submit(pretrain(cuco_spec()), "").expect("submitted");
+        let cuco = job.cuco.as_ref().expect("the curriculum is stored");
+        assert_eq!(cuco.stages, [3, 5]);
+        assert_eq!(cuco.stage_iterations, [1, 3]);
+        assert_eq!(job.iterations, 4);
+        let stage: TrainConfig = serde_json::from_str(&job.train_config).expect("config");
+        assert_eq!(
+            stage,
+            cuco.stage_config(0, BTreeMap::new())
+                .resolved()
+                .expect("stage 0")
+        );
+        assert_eq!(stage.policy.variant, Variant::Cuco);
+        // The same words make the same curriculum as `preco train --algo cuco`.
+        let spec = cuco_spec();
+        let embedded = CucoConfig::from_spec(spec.to_config(None), &spec, false).expect("cuco");
+        assert_eq!(cuco, &embedded);
+    }
+
+    #[test]
+    fn settings_a_cuco_job_does_not_take_are_refused_naming_the_spec_field() {
+        let c = core("cuco-refused");
+        let spec = RunSpec {
+            design_weight: Some(2.0),
+            ..cuco_spec()
+        };
+        assert_eq!(
+            refused_field(c.submit(pretrain(spec), "")),
+            "spec.design_weight"
+        );
+        let spec = RunSpec {
+            variant: None,
+            ..cuco_spec()
+        };
+        assert_eq!(
+            refused_field(c.submit(pretrain(spec), "")),
+            "spec.stage_iterations"
+        );
+        let finetune = Submission {
+            kind: JobKind::Finetune,
+            spec: cuco_spec(),
+            from_job: Some("job-000001".into()),
+        };
+        assert_eq!(refused_field(c.submit(finetune, "")), "spec.variant");
+    }
+
+    #[test]
+    fn a_learner_moves_a_cuco_job_to_its_next_stage_and_to_nothing_else() {
+        let c = core("cuco-stage");
+        let job = c.submit(pretrain(cuco_spec()), "").expect("submitted");
+        let (given, _) = c
+            .learner_heartbeat("l1", "127.0.0.1:1", None, 0, "")
+            .expect("heartbeat");
+        assert_eq!(given.map(|j| j.job_id), Some(job.job_id.clone()));
+        let cuco = job.cuco.clone().expect("curriculum");
+        let canvas: Vec<Vec<i64>> = (0..5)
+            .map(|r| {
+                (0..5)
+                    .map(|k| if r == 2 && k >= 1 { 3 } else { 0 })
+                    .collect()
+            })
+            .collect();
+        let designs: BTreeMap<String, Vec<Vec<i64>>> = ["Walker-v0", "UpStepper-v0"]
+            .into_iter()
+            .map(|t| (t.to_string(), canvas.clone()))
+            .collect();
+        let next = cuco.stage_config(1, designs).resolved().expect("stage 1");
+        let beat =
+            |text: &str| c.learner_heartbeat("l1", "127.0.0.1:1", Some(&job.job_id), 1, text);
+        // Anything but one of the curriculum's stages is refused, naming the
+        // field, and the job keeps its stage.
+        let mut other = next.clone();
+        other.ppo.lr *= 2.0;
+        let mut off_curriculum = next.clone();
+        off_curriculum.width = 4;
+        for bad in [
+            "{".to_string(),
+            serde_json::to_string(&other).expect("json"),
+            serde_json::to_string(&off_curriculum).expect("json"),
+        ] {
+            match beat(&bad) {
+                Err(CoordinatorError::Invalid { field, .. }) => {
+                    assert_eq!(field, "stage_config_json")
+                }
+                r => panic!("a bad stage config was taken: {r:?}"),
+            }
+        }
+        assert_eq!(
+            c.job(&job.job_id).expect("job").train_config,
+            job.train_config
+        );
+        beat(&serde_json::to_string(&next).expect("json")).expect("the next stage");
+        let now: TrainConfig =
+            serde_json::from_str(&c.job(&job.job_id).expect("job").train_config).expect("config");
+        assert_eq!(now, next);
+        // Its actors' assignments follow: the 5×5 canvas travels with them.
+        c.actor_heartbeat("a1").expect("actor");
+        let slots = c.actor_heartbeat("a1").expect("actor");
+        assert!(!slots.is_empty(), "the actor got no slot");
+        for a in slots {
+            assert_eq!((a.codesign.width, a.codesign.design_steps), (5, 10));
+            assert!(a.codesign.growth_gate);
+            let held = a.initial_design.expect("the stage's canvas").to_codes();
+            assert_eq!(held, canvas);
+        }
+    }
 }

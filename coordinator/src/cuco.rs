@@ -18,11 +18,12 @@
 //! reached, at that stage's size) and, once the last stage is done, its
 //! `checkpoint.safetensors` and `policy.safetensors`.
 
+use crate::spec::RunSpec;
 use crate::train::{read_run, IterationReport, NcaDesign, TrainConfig, TrainError, Trainer};
 use crate::CHECKPOINT_FILE;
 use candle_core::Device;
 use preco_envs::{curriculum_canvas, TaskId};
-use preco_policy::PolicyConfig;
+use preco_policy::{Policy, PolicyConfig};
 use preco_streams::{stream, UPDATE_STREAM};
 use preco_telemetry::MetricsSink;
 use rand::Rng;
@@ -134,6 +135,35 @@ impl CucoConfig {
         Ok(c)
     }
 
+    /// CuCo on the run `spec` describes: `config` is what `spec` made of its
+    /// preset (`from_file` false) or of a config file. `preco train --algo
+    /// cuco` and a `cuco` job both come here, so the same words give the
+    /// same run (decisions D48). The controller and critic are the
+    /// reference-small transformer (1 layer, d 64, feed-forward 128) unless
+    /// the spec sizes them (D30), and each stage's learning rate decays over
+    /// the stage unless the spec names a horizon (the preset's D34 horizon
+    /// counts PreCo iterations).
+    pub fn from_spec(
+        mut config: TrainConfig,
+        spec: &RunSpec,
+        from_file: bool,
+    ) -> Result<CucoConfig, TrainError> {
+        if let Some(field) = spec.cuco_refuses() {
+            return Err(TrainError::Config(format!(
+                "{field} does not apply to cuco (its network is the NCA and a controller, its loss \
+                 and optimiser the reference's; decisions D30, D33)"
+            )));
+        }
+        if !from_file {
+            config.lr_horizon = spec.lr_horizon;
+        }
+        let p = &mut config.policy;
+        p.layers = spec.layers.unwrap_or(1);
+        p.d_model = spec.d_model.unwrap_or(64);
+        p.d_ff = spec.d_ff.unwrap_or(128);
+        CucoConfig::new(config, spec.stage_iterations.as_deref())
+    }
+
     /// Number of stages.
     pub fn n_stages(&self) -> usize {
         self.stages.len()
@@ -202,16 +232,15 @@ pub struct CucoReport {
 }
 
 /// CuCo's hand-over from a finished stage to the next (decisions D30): the
-/// next stage's run, its network carrying `prev`'s weights but for fresh
-/// position embeddings, each task starting from `prev`'s final deterministic
-/// body pasted into the seed canvas's centre; a fresh optimiser, fresh
-/// statistics and a restarted learning rate come with the new run.
-pub fn hand_over(
+/// next stage's config, each task starting from `prev`'s final deterministic
+/// body pasted into the seed canvas's centre, and its network carrying
+/// `prev`'s weights but for fresh position embeddings. A fresh optimiser,
+/// fresh statistics and a restarted learning rate come with the new run.
+pub fn next_stage(
     config: &CucoConfig,
     prev: &Trainer,
     next_stage: usize,
-    out: &Path,
-) -> Result<Trainer, TrainError> {
+) -> Result<(TrainConfig, Policy), TrainError> {
     let size = config.stages[next_stage];
     let results = prev.evaluate()?;
     let mut initial = BTreeMap::new();
@@ -230,9 +259,84 @@ pub fn hand_over(
     let policy = prev
         .policy()
         .with_new_sequence_length(next.policy.clone(), next.seed)?;
-    let mut t = Trainer::new_with_policy(next, config.stage_dir(out, next_stage), policy)?;
-    t.set_checkpoint_metadata("cuco/stage", next_stage.to_string());
+    Ok((next, policy))
+}
+
+/// [`next_stage`]'s run in this process, in the stage's directory under
+/// `out`.
+pub fn hand_over(
+    config: &CucoConfig,
+    prev: &Trainer,
+    next: usize,
+    out: &Path,
+) -> Result<Trainer, TrainError> {
+    let (stage, policy) = next_stage(config, prev, next)?;
+    let mut t = Trainer::new_with_policy(stage, config.stage_dir(out, next), policy)?;
+    t.set_checkpoint_metadata("cuco/stage", next.to_string());
     Ok(t)
+}
+
+/// How a CuCo run makes each curriculum stage's [`Trainer`]: in this process
+/// ([`EmbeddedStages`]), or over a learner node's actors (a `cuco` job,
+/// decisions D48). The same stage configs and weights give the same bytes
+/// either way.
+pub trait StageTrainers {
+    /// Where new networks live.
+    fn device(&self) -> &Device;
+    /// The stage run `config` (resolved) in `dir` from `policy`'s weights,
+    /// at its iteration 0.
+    fn start(
+        &mut self,
+        config: TrainConfig,
+        dir: PathBuf,
+        policy: Policy,
+    ) -> Result<Trainer, TrainError>;
+    /// The stage run saved in `checkpoint`, `iterations` long.
+    fn resume(
+        &mut self,
+        checkpoint: &Path,
+        dir: PathBuf,
+        iterations: usize,
+    ) -> Result<Trainer, TrainError>;
+}
+
+/// Stages run in this process (`preco train --algo cuco`).
+#[derive(Debug)]
+pub struct EmbeddedStages {
+    device: Device,
+}
+
+impl EmbeddedStages {
+    /// Stages whose networks live on `device`.
+    pub fn new(device: &Device) -> EmbeddedStages {
+        EmbeddedStages {
+            device: device.clone(),
+        }
+    }
+}
+
+impl StageTrainers for EmbeddedStages {
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn start(
+        &mut self,
+        config: TrainConfig,
+        dir: PathBuf,
+        policy: Policy,
+    ) -> Result<Trainer, TrainError> {
+        Trainer::new_with_policy(config, dir, policy)
+    }
+
+    fn resume(
+        &mut self,
+        checkpoint: &Path,
+        dir: PathBuf,
+        iterations: usize,
+    ) -> Result<Trainer, TrainError> {
+        Trainer::resume_on(checkpoint, dir, Some(iterations), &self.device)
+    }
 }
 
 /// A CuCo run in a directory.
@@ -242,6 +346,7 @@ pub struct CucoRun {
     stage: usize,
     trainer: Trainer,
     tasks: Vec<TaskId>,
+    stages: Box<dyn StageTrainers>,
 }
 
 impl std::fmt::Debug for CucoRun {
@@ -281,9 +386,19 @@ impl CucoRun {
         out_dir: PathBuf,
         device: &Device,
     ) -> Result<CucoRun, TrainError> {
-        let stage0 = config.stage_config(0, BTreeMap::new());
+        CucoRun::start_with(config, out_dir, Box::new(EmbeddedStages::new(device)))
+    }
+
+    /// A fresh run whose stages `stages` makes.
+    pub fn start_with(
+        config: CucoConfig,
+        out_dir: PathBuf,
+        mut stages: Box<dyn StageTrainers>,
+    ) -> Result<CucoRun, TrainError> {
+        let stage0 = config.stage_config(0, BTreeMap::new()).resolved()?;
         let tasks = stage0.task_ids()?;
-        let mut trainer = Trainer::new_on(stage0, config.stage_dir(&out_dir, 0), device)?;
+        let policy = Policy::new(stage0.policy.clone(), stage0.seed, stages.device())?;
+        let mut trainer = stages.start(stage0, config.stage_dir(&out_dir, 0), policy)?;
         trainer.set_checkpoint_metadata("cuco/stage", "0".into());
         write_json(&out_dir.join(CUCO_FILE), &config)?;
         Ok(CucoRun {
@@ -292,6 +407,7 @@ impl CucoRun {
             stage: 0,
             trainer,
             tasks,
+            stages,
         })
     }
 
@@ -309,6 +425,14 @@ impl CucoRun {
 
     /// [`CucoRun::resume`] with the networks on `device`.
     pub fn resume_on(out_dir: PathBuf, device: &Device) -> Result<CucoRun, TrainError> {
+        CucoRun::resume_with(out_dir, Box::new(EmbeddedStages::new(device)))
+    }
+
+    /// [`CucoRun::resume`] with the stages `stages` makes.
+    pub fn resume_with(
+        out_dir: PathBuf,
+        mut stages: Box<dyn StageTrainers>,
+    ) -> Result<CucoRun, TrainError> {
         let path = out_dir.join(CUCO_FILE);
         let text = std::fs::read(&path).map_err(|source| TrainError::Io {
             path: path.clone(),
@@ -330,11 +454,11 @@ impl CucoRun {
             .find(|&s| config.stage_dir(&out_dir, s).join(CHECKPOINT_FILE).exists());
         let Some(s) = latest else {
             // Nothing checkpointed yet: start over (the same bytes).
-            return CucoRun::new_on(config, out_dir, device);
+            return CucoRun::start_with(config, out_dir, stages);
         };
         let dir = config.stage_dir(&out_dir, s);
         let ckpt = dir.join(CHECKPOINT_FILE);
-        let mut trainer = Trainer::resume_on(&ckpt, dir, Some(config.stage_iterations[s]), device)?;
+        let mut trainer = stages.resume(&ckpt, dir, config.stage_iterations[s])?;
         trainer.set_checkpoint_metadata("cuco/stage", s.to_string());
         let mut run = CucoRun {
             config,
@@ -342,6 +466,7 @@ impl CucoRun {
             stage: s,
             trainer,
             tasks,
+            stages,
         };
         let f = preco_policy::TensorFile::load(&ckpt)?;
         let (_, done) = read_run(&f, &ckpt)?;
@@ -373,7 +498,11 @@ impl CucoRun {
 
     fn advance(&mut self) -> Result<(), TrainError> {
         let next = self.stage + 1;
-        self.trainer = hand_over(&self.config, &self.trainer, next, &self.out_dir)?;
+        let (config, policy) = next_stage(&self.config, &self.trainer, next)?;
+        let dir = self.config.stage_dir(&self.out_dir, next);
+        self.trainer = self.stages.start(config, dir, policy)?;
+        self.trainer
+            .set_checkpoint_metadata("cuco/stage", next.to_string());
         self.stage = next;
         Ok(())
     }

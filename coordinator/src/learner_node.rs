@@ -5,6 +5,7 @@
 //! its checkpoint in the data folder after a restart; when it ends, its
 //! artifacts go to the coordinator.
 
+use crate::cuco::{CucoConfig, CucoRun, StageTrainers, CUCO_FILE};
 use crate::eval::TrainedPolicy;
 use crate::remote::{initial_states, plan, InitialStates, RemoteRollouts};
 use crate::train::{
@@ -22,7 +23,7 @@ use preco_proto::v1::cluster_client::ClusterClient;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// Where the learner process reaches the cluster and keeps its files.
@@ -39,7 +40,7 @@ pub struct LearnerNodeOptions {
 }
 
 /// Files a finished training job uploads.
-const TRAIN_ARTIFACTS: [&str; 7] = [
+const TRAIN_ARTIFACTS: [&str; 8] = [
     "policy.safetensors",
     "policy.json",
     "metrics.csv",
@@ -47,6 +48,7 @@ const TRAIN_ARTIFACTS: [&str; 7] = [
     "best_design.png",
     CHECKPOINT_FILE,
     "train_config.json",
+    CUCO_FILE,
 ];
 
 /// Name of the source checkpoint of a fine-tune or evaluate job.
@@ -57,6 +59,8 @@ struct RunningJob {
     kind: v1::JobKind,
     out: PathBuf,
     iteration: Arc<AtomicUsize>,
+    /// A CuCo job's current stage config (JSON; empty for other jobs).
+    stage_config: Arc<Mutex<String>>,
     cancelled: Arc<AtomicBool>,
     shutdown: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<Result<(), TrainError>>>,
@@ -124,6 +128,10 @@ pub async fn run_learner_node(
                 iteration: running
                     .as_ref()
                     .map_or(0, |r| r.iteration.load(Ordering::SeqCst) as u32),
+                stage_config_json: running
+                    .as_ref()
+                    .and_then(|r| r.stage_config.lock().ok().map(|s| s.clone()))
+                    .unwrap_or_default(),
             })
             .await;
         let wait = match beat {
@@ -289,6 +297,14 @@ async fn start_job(
     let kind = v1::JobKind::try_from(spec.kind).unwrap_or(v1::JobKind::Unspecified);
     let config: TrainConfig = serde_json::from_str(&job.train_config_json)
         .map_err(|e| TrainError::Config(format!("train_config_json: {e}")))?;
+    let cuco: Option<CucoConfig> = if job.cuco_config_json.is_empty() {
+        None
+    } else {
+        Some(
+            serde_json::from_str(&job.cuco_config_json)
+                .map_err(|e| TrainError::Config(format!("cuco_config_json: {e}")))?,
+        )
+    };
     let out = options.data.join("jobs").join(&job.job_id);
     std::fs::create_dir_all(&out).map_err(|source| TrainError::Io {
         path: out.clone(),
@@ -301,14 +317,16 @@ async fn start_job(
         }
     }
     let iteration = Arc::new(AtomicUsize::new(0));
+    let stage_config = Arc::new(Mutex::new(String::new()));
     let cancelled = Arc::new(AtomicBool::new(false));
     let shutdown = Arc::new(AtomicBool::new(false));
     let (job_id, learner_id) = (job.job_id.clone(), options.learner_id.clone());
     let thread = {
-        let (job_out, service, iteration, cancelled, shutdown) = (
+        let (job_out, service, iteration, stage, cancelled, shutdown) = (
             out.clone(),
             service.clone(),
             iteration.clone(),
+            stage_config.clone(),
             cancelled.clone(),
             shutdown.clone(),
         );
@@ -319,9 +337,9 @@ async fn start_job(
             .spawn(move || {
                 let span = tracing::info_span!("job", job = %job_id);
                 let _enter = span.enter();
-                let stop: crate::remote::StopCheck = Box::new(move || {
+                let stop = Arc::new(move || {
                     if cancelled.load(Ordering::SeqCst) {
-                        Some("job cancelled".into())
+                        Some("job cancelled".to_string())
                     } else if shutdown.load(Ordering::SeqCst) {
                         Some("learner shutting down".into())
                     } else {
@@ -333,13 +351,27 @@ async fn start_job(
                     record_metrics(r);
                     let _ = progress.try_send(progress_report(&job_id, &learner_id, r));
                 };
-                match kind {
-                    v1::JobKind::Evaluate => {
+                match (kind, cuco) {
+                    (v1::JobKind::Evaluate, _) => {
                         evaluate_job(&job_out, &config, &job_id, &learner_id, &progress)
                     }
-                    _ => train_job(
-                        &job_out, config, kind, &job_id, &service, &device, stop, report,
-                    ),
+                    (_, Some(cuco)) => {
+                        let stages = RemoteStages {
+                            job_id: job_id.clone(),
+                            service,
+                            device,
+                            stop,
+                            stage_config: stage,
+                            inbox: None,
+                        };
+                        cuco_job(&job_out, cuco, stages, report)
+                    }
+                    (_, None) => {
+                        let stop: crate::remote::StopCheck = Box::new(move || stop());
+                        train_job(
+                            &job_out, config, kind, &job_id, &service, &device, stop, report,
+                        )
+                    }
                 }
             })
             .map_err(|source| TrainError::Io {
@@ -353,6 +385,7 @@ async fn start_job(
         kind,
         out,
         iteration,
+        stage_config,
         cancelled,
         shutdown: shutdown.clone(),
         thread: Some(thread),
@@ -405,6 +438,99 @@ fn progress_report(job_id: &str, learner_id: &str, r: &IterationReport) -> v1::P
     }
 }
 
+/// Where a run on this learner starts: its config, the update side, the
+/// worker states its slots start from, its progress and (a resumed lagged
+/// run) the weights its next iteration collects with.
+struct RunStart {
+    config: TrainConfig,
+    learner: Learner,
+    states: Vec<Vec<u8>>,
+    progress: RunProgress,
+    acting: Option<(u64, Policy)>,
+}
+
+impl RunStart {
+    /// The run saved in `checkpoint` (`iterations`, if given, its planned
+    /// total).
+    fn resumed(
+        checkpoint: &Path,
+        iterations: Option<usize>,
+        device: &Device,
+    ) -> Result<RunStart, TrainError> {
+        let f = TensorFile::load(checkpoint)?;
+        let config = resume_config(&f, checkpoint, iterations)?;
+        let learner = Learner::read(&f, checkpoint, device)?;
+        let (_, configs) = plan(&config)?;
+        let states = initial_states(&configs, InitialStates::Checkpoint(&f, checkpoint))?;
+        let progress = RunProgress::read(&f, checkpoint)?;
+        let acting = crate::sides::read_acting(&f, checkpoint, &learner.policy)?;
+        tracing::info!(
+            iteration = progress.iteration,
+            "resuming from the checkpoint"
+        );
+        Ok(RunStart {
+            config,
+            learner,
+            states,
+            progress,
+            acting,
+        })
+    }
+
+    /// A run of the resolved `config` at iteration 0 from `policy`'s weights.
+    fn fresh(
+        config: TrainConfig,
+        policy: Policy,
+        states: InitialStates<'_>,
+    ) -> Result<RunStart, TrainError> {
+        let (_, configs) = plan(&config)?;
+        let states = initial_states(&configs, states)?;
+        let learner = Learner::new(policy, config.ppo.clone());
+        Ok(RunStart {
+            config,
+            learner,
+            states,
+            progress: RunProgress::start(),
+            acting: None,
+        })
+    }
+
+    /// The run in `out`, its batches from actors through a fresh inbox that
+    /// `service` serves.
+    fn serve(
+        self,
+        out: &Path,
+        job_id: &str,
+        service: &LearnerService,
+        stop: crate::remote::StopCheck,
+    ) -> Result<(Trainer, Arc<Inbox>), TrainError> {
+        let (slots, _) = plan(&self.config)?;
+        let inbox = Inbox::new(
+            job_id.to_string(),
+            self.config.policy.clone(),
+            slots,
+            self.states,
+            self.progress.iteration as u64,
+        );
+        service.serve(inbox.clone());
+        let rollouts = RemoteRollouts::new(&self.config, inbox.clone(), stop, self.acting)?;
+        let trainer = Trainer::from_sides(
+            self.config,
+            out.to_path_buf(),
+            Box::new(rollouts),
+            Box::new(self.learner),
+            self.progress,
+        )?;
+        Ok((trainer, inbox))
+    }
+}
+
+fn write_train_config(out: &Path, config: &TrainConfig) -> Result<(), TrainError> {
+    let text = serde_json::to_vec_pretty(config).map_err(|e| TrainError::Config(e.to_string()))?;
+    preco_fsio::write_atomic_creating_dirs(&out.join("train_config.json"), &text)?;
+    Ok(())
+}
+
 /// A pretrain or fine-tune job: fresh, fine-tuned from the source, or
 /// resumed from this learner's checkpoint of it.
 #[allow(clippy::too_many_arguments)] // the job, its place, its device and its two callbacks
@@ -419,19 +545,8 @@ fn train_job(
     report: impl FnMut(&IterationReport),
 ) -> Result<(), TrainError> {
     let checkpoint = out.join(CHECKPOINT_FILE);
-    let (config, learner, states, progress, acting) = if checkpoint.exists() {
-        let f = TensorFile::load(&checkpoint)?;
-        let config = resume_config(&f, &checkpoint, None)?;
-        let learner = Learner::read(&f, &checkpoint, device)?;
-        let (_, configs) = plan(&config)?;
-        let states = initial_states(&configs, InitialStates::Checkpoint(&f, &checkpoint))?;
-        let progress = RunProgress::read(&f, &checkpoint)?;
-        let acting = crate::sides::read_acting(&f, &checkpoint, &learner.policy)?;
-        tracing::info!(
-            iteration = progress.iteration,
-            "resuming from the checkpoint"
-        );
-        (config, learner, states, progress, acting)
+    let start = if checkpoint.exists() {
+        RunStart::resumed(&checkpoint, None, device)?
     } else {
         // A fresh start: nothing of an earlier attempt may stay behind.
         for name in TRAIN_ARTIFACTS {
@@ -443,41 +558,111 @@ fn train_job(
             let policy = Policy::new(config.policy.clone(), config.seed, device)?;
             policy.set_values(&source.policy.values()?)?;
             let stats = finetune_stats(&config, &source)?;
-            let (_, configs) = plan(&config)?;
-            let states = initial_states(&configs, InitialStates::WithStats(&stats))?;
-            let learner = Learner::new(policy, config.ppo.clone());
-            (config, learner, states, RunProgress::start(), None)
+            RunStart::fresh(config, policy, InitialStates::WithStats(&stats))?
         } else {
             let config = config.resolved()?;
             let policy = Policy::new(config.policy.clone(), config.seed, device)?;
-            let (_, configs) = plan(&config)?;
-            let states = initial_states(&configs, InitialStates::Fresh)?;
-            let learner = Learner::new(policy, config.ppo.clone());
-            (config, learner, states, RunProgress::start(), None)
+            RunStart::fresh(config, policy, InitialStates::Fresh)?
         }
     };
-    let text = serde_json::to_vec_pretty(&config).map_err(|e| TrainError::Config(e.to_string()))?;
-    preco_fsio::write_atomic_creating_dirs(&out.join("train_config.json"), &text)?;
-    let (slots, _) = plan(&config)?;
-    let inbox = Inbox::new(
-        job_id.to_string(),
-        config.policy.clone(),
-        slots,
-        states,
-        progress.iteration as u64,
-    );
-    service.serve(inbox.clone());
-    let rollouts = RemoteRollouts::new(&config, inbox.clone(), stop, acting)?;
-    let mut trainer = Trainer::from_sides(
-        config,
-        out.to_path_buf(),
-        Box::new(rollouts),
-        Box::new(learner),
-        progress,
-    )?;
+    write_train_config(out, &start.config)?;
+    let (mut trainer, inbox) = start.serve(out, job_id, service, stop)?;
     let result = trainer.run(report);
     inbox.finish();
     result
+}
+
+/// A CuCo job's stages on this learner (decisions D48): each stage is a run
+/// over the job's actors with an inbox of its own; as a stage starts, its
+/// config goes into `stage_config`, which the heartbeat carries to the
+/// coordinator, so the actors' assignments follow the stage.
+struct RemoteStages {
+    job_id: String,
+    service: LearnerService,
+    device: Device,
+    stop: Arc<dyn Fn() -> Option<String> + Send + Sync>,
+    stage_config: Arc<Mutex<String>>,
+    inbox: Option<Arc<Inbox>>,
+}
+
+impl RemoteStages {
+    fn serve(&mut self, start: RunStart, dir: PathBuf) -> Result<Trainer, TrainError> {
+        if let Some(previous) = self.inbox.take() {
+            previous.finish();
+        }
+        let text =
+            serde_json::to_string(&start.config).map_err(|e| TrainError::Config(e.to_string()))?;
+        if let Ok(mut held) = self.stage_config.lock() {
+            *held = text;
+        }
+        write_train_config(&dir, &start.config)?;
+        let stop = self.stop.clone();
+        let (trainer, inbox) =
+            start.serve(&dir, &self.job_id, &self.service, Box::new(move || stop()))?;
+        self.inbox = Some(inbox);
+        Ok(trainer)
+    }
+}
+
+impl Drop for RemoteStages {
+    fn drop(&mut self) {
+        if let Some(inbox) = self.inbox.take() {
+            inbox.finish();
+        }
+    }
+}
+
+impl StageTrainers for RemoteStages {
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn start(
+        &mut self,
+        config: TrainConfig,
+        dir: PathBuf,
+        policy: Policy,
+    ) -> Result<Trainer, TrainError> {
+        let config = config.resolved()?;
+        self.serve(RunStart::fresh(config, policy, InitialStates::Fresh)?, dir)
+    }
+
+    fn resume(
+        &mut self,
+        checkpoint: &Path,
+        dir: PathBuf,
+        iterations: usize,
+    ) -> Result<Trainer, TrainError> {
+        let start = RunStart::resumed(checkpoint, Some(iterations), &self.device)?;
+        self.serve(start, dir)
+    }
+}
+
+/// A CuCo job: fresh, or resumed from this learner's stage checkpoints.
+fn cuco_job(
+    out: &Path,
+    config: CucoConfig,
+    stages: RemoteStages,
+    mut report: impl FnMut(&IterationReport),
+) -> Result<(), TrainError> {
+    let stages = Box::new(stages);
+    let mut run = if CucoRun::exists(out) {
+        CucoRun::resume_with(out.to_path_buf(), stages)?
+    } else {
+        for name in TRAIN_ARTIFACTS {
+            let _ = std::fs::remove_file(out.join(name));
+        }
+        CucoRun::start_with(config, out.to_path_buf(), stages)?
+    };
+    // The job's iterations and steps count over all stages.
+    run.run(|r| {
+        let mut whole = r.report.clone();
+        whole.iteration = r.iteration;
+        whole.timesteps = r.timesteps;
+        report(&whole);
+    })?;
+    let last = run.trainer().config().clone();
+    write_train_config(out, &last)
 }
 
 /// An evaluate job: one deterministic episode per task with the source's

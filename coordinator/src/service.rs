@@ -206,7 +206,13 @@ impl Cluster for CoordinatorService {
         let core = self.core.clone();
         let (job, cancel) = tokio::task::spawn_blocking(move || {
             let running = (!r.job_id.is_empty()).then_some(r.job_id.as_str());
-            core.learner_heartbeat(&r.learner_id, &r.address, running, r.iteration as usize)
+            core.learner_heartbeat(
+                &r.learner_id,
+                &r.address,
+                running,
+                r.iteration as usize,
+                &r.stage_config_json,
+            )
         })
         .await
         .map_err(|e| Status::internal(e.to_string()))??;
@@ -216,6 +222,11 @@ impl Cluster for CoordinatorService {
                 spec: job_to_wire(&j).spec,
                 job_id: j.job_id,
                 train_config_json: j.train_config,
+                cuco_config_json: j
+                    .cuco
+                    .as_ref()
+                    .and_then(|c| serde_json::to_string(c).ok())
+                    .unwrap_or_default(),
             }),
             cancel,
         }))

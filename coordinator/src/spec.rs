@@ -125,6 +125,10 @@ pub struct RunSpec {
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
+    /// CuCo: iterations of each curriculum stage, one value for every stage
+    /// or one per stage (`None`: `iterations` split evenly; D30).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage_iterations: Option<Vec<usize>>,
     /// Control only: a fixed body (rows of material codes, top first).
     pub fixed_robot: Option<Vec<Vec<i64>>>,
     /// Its connections (flat top-row-first index pairs; `None`: full
@@ -134,6 +138,30 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
+    /// The first setting the spec gives that a CuCo run does not take, by
+    /// field name: the PreCo network variants, and the design-row remedies
+    /// of PreCo's loss and optimiser (CuCo's are the reference's; decisions
+    /// D30, D33, D38, D43, D46, D47).
+    pub fn cuco_refuses(&self) -> Option<&'static str> {
+        [
+            ("variant", self.variant.is_some_and(|v| v != Variant::Cuco)),
+            ("design_weight", self.design_weight.is_some()),
+            (
+                "design_weight_iterations",
+                self.design_weight_iterations.is_some(),
+            ),
+            ("design_entropy_coef", self.design_entropy_coef.is_some()),
+            ("design_lr_scale", self.design_lr_scale.is_some()),
+            (
+                "design_batch_iterations",
+                self.design_batch_iterations.is_some(),
+            ),
+            ("design_baseline", self.design_baseline.is_some()),
+        ]
+        .into_iter()
+        .find_map(|(field, given)| given.then_some(field))
+    }
+
     /// The configuration: `base` (a config file) or the preset on the
     /// spec's tasks, then every override that is set.
     pub fn to_config(&self, base: Option<TrainConfig>) -> TrainConfig {

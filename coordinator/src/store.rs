@@ -69,8 +69,12 @@ pub struct JobRecord {
     pub spec: RunSpec,
     /// Source job of a fine-tune or evaluate job.
     pub from_job: Option<String>,
-    /// The resolved training config (JSON), fixed at submission.
+    /// The resolved training config (JSON), fixed at submission; a CuCo
+    /// job's is its current curriculum stage's (decisions D48).
     pub train_config: String,
+    /// A CuCo job's curriculum.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cuco: Option<crate::cuco::CucoConfig>,
     /// State.
     pub state: JobState,
     /// Iterations completed.
@@ -215,6 +219,7 @@ mod tests {
             spec: RunSpec::default(),
             from_job: None,
             train_config: "{}".into(),
+            cuco: None,
             state: JobState::Queued,
             iteration: 0,
             iterations: 3,

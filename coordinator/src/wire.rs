@@ -82,13 +82,17 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
         "" => None,
         "shared" => Some(Variant::Shared),
         "separate" => Some(Variant::Separate),
+        "cuco" => Some(Variant::Cuco),
         other => {
             return Err(WireError::new(
                 "spec.variant",
-                format!("{other:?} is not a variant (shared, separate)"),
+                format!("{other:?} is not a variant (shared, separate, cuco)"),
             ))
         }
     };
+    if let Some(i) = s.stage_iterations.iter().position(|&n| n == 0) {
+        return Err(WireError::new(format!("spec.stage_iterations[{i}]"), "0"));
+    }
     for (field, v) in [
         ("spec.lr", s.lr),
         ("spec.design_lr_scale", s.design_lr_scale),
@@ -154,6 +158,8 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_baseline: named::<DesignBaseline>("spec.design_baseline", &s.design_baseline)?,
             value_clip: named::<ValueClip>("spec.value_clip", &s.value_clip)?,
             max_policy_lag: opt(s.max_policy_lag),
+            stage_iterations: (!s.stage_iterations.is_empty())
+                .then(|| s.stage_iterations.iter().map(|&n| n as usize).collect()),
             fixed_robot: None,
             fixed_connections: None,
         },
@@ -210,11 +216,15 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),
             Some(Variant::Separate) => "separate".into(),
-            // Not a job variant (CuCo runs embedded; decisions D30): the
-            // coordinator refuses it by name.
             Some(Variant::Cuco) => "cuco".into(),
         },
         max_policy_lag: u(spec.max_policy_lag),
+        stage_iterations: spec
+            .stage_iterations
+            .iter()
+            .flatten()
+            .map(|&n| n as u32)
+            .collect(),
     }
 }
 

@@ -9,6 +9,7 @@
 #[path = "../../fuzz/suite.rs"]
 mod suite;
 
+use preco_coordinator::cuco::CucoConfig;
 use preco_coordinator::wire::{spec_to_wire, submission_from_wire};
 use preco_coordinator::{RunSpec, TrainConfig, TrainError};
 use preco_envs::{InvalidDesign, TaskId};
@@ -92,7 +93,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
             wild_count(),
             pick(&["", "joint", "per-cell"]),
             pick(&["", "joint", "per-cell"]),
-            pick(&["", "shared", "separate"]),
+            pick(&["", "shared", "separate", "cuco", "Cuco"]),
             wild_count(),
             (
                 pick(&["", "surrogate", "off", "0.2", "1", "0", "-1", "nan", "inf"]),
@@ -100,6 +101,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 pick(&["", "end", "keep-largest-part"]),
                 wild_count(),
                 pick(&["", "critic", "population", "Population", "pop"]),
+                prop::collection::vec(prop_oneof![4 => 1..5u32, 1 => any::<u32>()], 0..3),
             ),
         ),
     )
@@ -127,6 +129,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                     invalid_design,
                     design_batch_iterations,
                     design_baseline,
+                    stage_iterations,
                 ),
             ) = b;
             v1::JobSpec {
@@ -160,6 +163,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 design_baseline,
                 variant,
                 max_policy_lag: lag,
+                stage_iterations,
             }
         })
 }
@@ -202,6 +206,32 @@ const TRAIN_FIELDS: [&str; 33] = [
 
 /// Resolves a config: no panic; an accepted one satisfies what the training
 /// loop relies on; a refusal says which setting.
+/// A submitted spec's run as the coordinator builds it: a CuCo curriculum
+/// whose every stage resolves, or a config that resolves, or a refusal
+/// naming what is wrong.
+fn check_spec(spec: &RunSpec) -> Result<Verdict, TestCaseError> {
+    if spec.variant != Some(preco_policy::Variant::Cuco) {
+        return check_resolve(spec.to_config(None));
+    }
+    match CucoConfig::from_spec(spec.to_config(None), spec, false) {
+        Ok(c) => {
+            prop_assert_eq!(c.stages.len(), c.stage_iterations.len());
+            prop_assert_eq!(c.train.iterations, c.stage_iterations.iter().sum::<usize>());
+            for s in 0..c.n_stages() {
+                prop_assert_eq!(
+                    check_resolve(c.stage_config(s, Default::default()))?,
+                    Verdict::Accepted
+                );
+            }
+            Ok(Verdict::Accepted)
+        }
+        Err(e) => {
+            prop_assert!(!e.to_string().is_empty());
+            Ok(Verdict::Refused)
+        }
+    }
+}
+
 fn check_resolve(c: TrainConfig) -> Result<Verdict, TestCaseError> {
     match c.resolved() {
         Ok(r) => {
@@ -260,8 +290,7 @@ fn job_specs_convert_or_name_the_field() {
                 let again = submission_from_wire(Some(wire));
                 prop_assert_eq!(again.as_ref(), Ok(&s));
                 // The coordinator then builds and resolves the config.
-                check_resolve(s.spec.to_config(None))?;
-                Ok(Verdict::Accepted)
+                check_spec(&s.spec)
             }
             Err(e) => {
                 prop_assert!(e.field.starts_with("spec"), "{e}");
@@ -299,10 +328,7 @@ fn job_spec_bytes_never_panic() {
                 return Ok(Verdict::Refused);
             };
             match submission_from_wire(req.spec) {
-                Ok(s) => {
-                    check_resolve(s.spec.to_config(None))?;
-                    Ok(Verdict::Accepted)
-                }
+                Ok(s) => check_spec(&s.spec),
                 Err(e) => {
                     prop_assert!(e.field.starts_with("spec"), "{e}");
                     Ok(Verdict::Refused)
@@ -602,6 +628,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_baseline,
                 invalid_design,
                 max_policy_lag,
+                stage_iterations: None,
                 fixed_robot,
                 // Connections are fuzzed with the robot files
                 // (replay/tests/fuzz_files.rs).

@@ -1,13 +1,14 @@
 //! Clients of the job API: `preco submit` and `preco jobs`.
 
 use crate::serve::SecurityArgs;
-use crate::train_cmd::{run_spec, RunFlags};
+use crate::train_cmd::{run_spec, AlgoArg, RunFlags};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::store::JobKind;
 use preco_coordinator::wire::{is_terminal, spec_to_wire};
 use preco_net::client::{AuthChannel, ClientSecurity};
+use preco_policy::Variant;
 use preco_proto::v1;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use std::path::PathBuf;
@@ -36,6 +37,15 @@ pub struct SubmitArgs {
     coordinator: String,
     #[command(flatten)]
     run: RunFlags,
+    /// The algorithm: PreCo, PreCo-Sep, or the CuCo baseline (pretrain jobs;
+    /// decisions D48). MeCo and the GA run embedded only (`preco train`).
+    #[arg(long, value_enum, default_value_t = AlgoArg::Preco)]
+    algo: AlgoArg,
+    /// CuCo: iterations of each curriculum stage, one value for all or a
+    /// comma-separated list, one per stage (default: `--iterations` split
+    /// evenly over the stages).
+    #[arg(long, value_delimiter = ',')]
+    stage_iterations: Option<Vec<usize>>,
     /// The finished job a fine-tune or evaluate job starts from.
     #[arg(long)]
     from_job: Option<String>,
@@ -197,7 +207,25 @@ pub fn submit(a: SubmitArgs) -> Result<ExitCode> {
         KindArg::Finetune => JobKind::Finetune,
         KindArg::Evaluate => JobKind::Evaluate,
     };
-    let spec = run_spec(&a.run, None)?;
+    let mut spec = run_spec(&a.run, None)?;
+    match a.algo {
+        AlgoArg::Preco => {}
+        AlgoArg::PrecoSep => spec.variant = Some(Variant::Separate),
+        AlgoArg::Cuco => {
+            if spec.variant.is_some() {
+                bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
+            }
+            spec.variant = Some(Variant::Cuco);
+        }
+        AlgoArg::Meco | AlgoArg::Ga => bail!(
+            "--algo {} runs embedded only (preco train --algo {0}); a job runs preco, preco-sep or cuco",
+            a.algo.to_possible_value().map_or(String::new(), |v| v.get_name().to_string())
+        ),
+    }
+    if a.stage_iterations.is_some() && a.algo != AlgoArg::Cuco {
+        bail!("--stage-iterations applies to --algo cuco only");
+    }
+    spec.stage_iterations = a.stage_iterations.clone();
     let wire = spec_to_wire(kind, &spec, a.from_job.as_deref());
     runtime()?.block_on(async move {
         let mut client = connect(&a.coordinator, &a.security.client()?).await?;

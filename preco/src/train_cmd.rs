@@ -296,6 +296,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_baseline: a.design_baseline,
         invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
+        stage_iterations: None,
         fixed_robot,
         fixed_connections,
     })
@@ -717,19 +718,6 @@ pub fn finetune(a: FinetuneArgs) -> Result<ExitCode> {
 
 /// The CuCo run the flags describe.
 fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
-    let mut config = build_config(a)?;
-    // D34: the preset's horizon counts PreCo iterations; each CuCo stage
-    // decays over its own unless --lr-horizon says.
-    if a.config.is_none() {
-        config.lr_horizon = a.run.lr_horizon;
-    }
-    // CuCo's controller and critic are the reference-small transformer
-    // (1 layer, d 64, feed-forward 128) whatever the preset, unless the
-    // flags say otherwise (decisions D30).
-    let p = &mut config.policy;
-    p.layers = a.run.layers.unwrap_or(1);
-    p.d_model = a.run.d_model.unwrap_or(64);
-    p.d_ff = a.run.d_ff.unwrap_or(128);
     if a.run.variant.is_some() {
         bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
     }
@@ -746,7 +734,9 @@ fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
              are the reference's, decisions D33, D38, D43, D46, D47)"
         );
     }
-    CucoConfig::new(config, a.stage_iterations.as_deref()).context("--algo cuco")
+    let mut spec = run_spec(&a.run, a.robot.as_ref())?;
+    spec.stage_iterations = a.stage_iterations.clone();
+    CucoConfig::from_spec(build_config(a)?, &spec, a.config.is_some()).context("--algo cuco")
 }
 
 /// `preco train --algo cuco`: the CuCo baseline (decisions D30).

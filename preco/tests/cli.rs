@@ -1382,6 +1382,51 @@ fn train_algo_meco_runs_resumes_as_meco_and_its_checkpoint_evaluates() {
 }
 
 #[test]
+fn submit_refuses_algorithms_that_run_embedded_only_and_cuco_settings_for_other_jobs() {
+    // Refused before any connection: no coordinator listens there.
+    let nowhere = ["--coordinator", "127.0.0.1:1"];
+    for algo in ["meco", "ga"] {
+        let o = preco(
+            ["submit", "pretrain", "--algo", algo]
+                .iter()
+                .chain(&nowhere),
+        );
+        assert_code(&o, 2, algo);
+        let e = stderr(&o);
+        assert!(e.contains("runs embedded only") && e.contains(algo), "{e}");
+    }
+    let o = preco(
+        ["submit", "pretrain", "--stage-iterations", "2,3"]
+            .iter()
+            .chain(&nowhere),
+    );
+    assert_code(&o, 2, "--stage-iterations without cuco");
+    assert!(
+        stderr(&o).contains("--stage-iterations applies to --algo cuco only"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco(
+        [
+            "submit",
+            "pretrain",
+            "--algo",
+            "cuco",
+            "--variant",
+            "separate",
+        ]
+        .iter()
+        .chain(&nowhere),
+    );
+    assert_code(&o, 2, "--variant with cuco");
+    assert!(
+        stderr(&o).contains("--variant does not apply"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
 fn train_algo_cuco_runs_its_curriculum_resumes_and_evaluates() {
     let tmp = TempDir::new("cuco");
     let out = tmp.path("run");

@@ -5,7 +5,7 @@
 //! [`WireError::code`] picks) with that text.
 
 use crate::v1;
-use preco_envs::{CodesignConfig, InvalidDesign, TaskId};
+use preco_envs::{CodesignConfig, DesignEncoding, InvalidDesign, TaskId};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
 use preco_policy::{ObsBatch, PolicyConfig};
 use preco_sim::Body;
@@ -369,10 +369,39 @@ pub struct SlotAssignment {
     pub fixed_body: Option<Body>,
     /// Its connections (`None`: full connectivity).
     pub fixed_connections: Option<Vec<(usize, usize)>>,
+    /// Designing in CuCo's MDP: the canvas every episode starts from
+    /// (`None`: the rigid centre seed; decisions D30, D48).
+    pub initial_design: Option<Body>,
     /// The network.
     pub policy: PolicyConfig,
     /// The learner's address.
     pub learner_address: String,
+}
+
+/// Most design steps an episode may take (CuCo takes 10).
+pub const MAX_DESIGN_STEPS: usize = 1 << 10;
+
+fn body_codes(b: &Body) -> Vec<i32> {
+    b.to_codes()
+        .into_iter()
+        .flatten()
+        .map(|c| c as i32)
+        .collect()
+}
+
+/// A `width`-wide body from flattened rows, or the error naming `field`.
+fn body_from_wire(
+    field: &str,
+    codes: &[i32],
+    width: usize,
+    height: usize,
+) -> Result<Body, WireError> {
+    check_len(field, codes.len(), width * height)?;
+    let rows: Vec<Vec<i64>> = codes
+        .chunks(width)
+        .map(|r| r.iter().map(|&c| i64::from(c)).collect())
+        .collect();
+    Body::from_codes(&rows).map_err(|e| WireError::new(field, e.to_string()))
 }
 
 /// Most environments one shard may run.
@@ -384,16 +413,19 @@ impl SlotAssignment {
     /// As sent.
     pub fn to_wire(&self) -> v1::Assignment {
         let (width, fixed_body) = match &self.fixed_body {
-            Some(b) => (
-                b.width(),
-                b.to_codes()
-                    .into_iter()
-                    .flatten()
-                    .map(|c| c as i32)
-                    .collect(),
-            ),
+            Some(b) => (b.width(), body_codes(b)),
             None => (self.codesign.width, Vec::new()),
         };
+        // CuCo's MDP is the growth gate's (with its design steps and raw
+        // windows); PreCo's has none.
+        let nca_design = self.codesign.growth_gate.then(|| v1::NcaDesign {
+            design_steps: self.codesign.design_steps as u32,
+            initial_design: self
+                .initial_design
+                .as_ref()
+                .map(body_codes)
+                .unwrap_or_default(),
+        });
         v1::Assignment {
             slot: Some(self.slot.to_wire()),
             task: self.task.name().to_string(),
@@ -415,6 +447,7 @@ impl SlotAssignment {
                 .flat_map(|&(a, b)| [a as u32, b as u32])
                 .collect(),
             keep_largest_part: self.codesign.invalid_design == InvalidDesign::KeepLargestPart,
+            nca_design,
         }
     }
 }
@@ -453,14 +486,46 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
         let fixed_body = if a.fixed_body.is_empty() {
             None
         } else {
-            check_len("fixed_body", a.fixed_body.len(), width * height)?;
-            let rows: Vec<Vec<i64>> = a
-                .fixed_body
-                .chunks(width)
-                .map(|r| r.iter().map(|&c| i64::from(c)).collect())
-                .collect();
-            Some(Body::from_codes(&rows).map_err(|e| WireError::new("fixed_body", e.to_string()))?)
+            Some(body_from_wire("fixed_body", &a.fixed_body, width, height)?)
         };
+        let mut codesign = CodesignConfig {
+            width,
+            height,
+            invalid_design: if a.keep_largest_part {
+                InvalidDesign::KeepLargestPart
+            } else {
+                InvalidDesign::End
+            },
+            ..CodesignConfig::default()
+        };
+        let mut initial_design = None;
+        if let Some(nca) = &a.nca_design {
+            if fixed_body.is_some() {
+                return Err(WireError::new(
+                    "nca_design",
+                    "a design MDP with a fixed body (nothing to design)",
+                ));
+            }
+            let steps = to_usize(
+                "nca_design.design_steps",
+                nca.design_steps,
+                MAX_DESIGN_STEPS,
+            )?;
+            if steps == 0 {
+                return Err(WireError::new("nca_design.design_steps", "0"));
+            }
+            codesign.design_steps = steps;
+            codesign.growth_gate = true;
+            codesign.design_encoding = DesignEncoding::Raw;
+            if !nca.initial_design.is_empty() {
+                initial_design = Some(body_from_wire(
+                    "nca_design.initial_design",
+                    &nca.initial_design,
+                    width,
+                    height,
+                )?);
+            }
+        }
         let fixed_connections = match (&fixed_body, a.fixed_connections.is_empty()) {
             (_, true) => None,
             (None, false) => {
@@ -518,20 +583,12 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
             n_envs,
             horizon,
             seed: a.seed,
-            codesign: CodesignConfig {
-                width,
-                height,
-                invalid_design: if a.keep_largest_part {
-                    InvalidDesign::KeepLargestPart
-                } else {
-                    InvalidDesign::End
-                },
-                ..CodesignConfig::default()
-            },
+            codesign,
             gamma: a.gamma,
             other_dim,
             fixed_body,
             fixed_connections,
+            initial_design,
             policy,
             learner_address: a.learner_address,
         })

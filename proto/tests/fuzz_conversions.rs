@@ -750,6 +750,7 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
         any::<bool>(),
         ("[a-z]{1,4}", 0..3usize, any::<bool>(), any::<bool>()),
         "[a-z0-9.:]{1,12}",
+        prop::option::of(1..12usize),
     )
         .prop_flat_map(
             |(
@@ -762,28 +763,50 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                 fixed,
                 job,
                 addr,
+                nca,
             )| {
-                let body = prop::collection::vec(prop::collection::vec(0..=5i64, w), h);
+                let body = || prop::collection::vec(prop::collection::vec(0..=5i64, w), h);
+                // CuCo's MDP designs: never with a fixed body.
+                let nca = nca.filter(|_| !fixed);
                 (
                     Just((task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad)),
-                    prop::option::of(body).prop_map(move |b| b.filter(|_| fixed)),
+                    prop::option::of(body()).prop_map(move |b| b.filter(|_| fixed)),
                     Just(job),
                     Just(addr),
+                    (Just(nca), prop::option::of(body())),
                 )
             },
         )
         .prop_map(
-            |(head, body, (job_id, task_index, sep, repair), learner_address)| {
+            |(head, body, (job_id, task_index, sep, repair), learner_address, (nca, canvas))| {
                 let (task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad) = head;
                 let other_dim = task.task_observation_len() + pad;
-                let policy = PolicyConfig {
-                    variant: if sep {
-                        preco_policy::Variant::Separate
-                    } else {
-                        preco_policy::Variant::Shared
+                let policy = match nca {
+                    Some(_) => PolicyConfig::cuco(w * h, other_dim),
+                    None => PolicyConfig {
+                        variant: if sep {
+                            preco_policy::Variant::Separate
+                        } else {
+                            preco_policy::Variant::Shared
+                        },
+                        ..PolicyConfig::reference_small(w * h, other_dim)
                     },
-                    ..PolicyConfig::reference_small(w * h, other_dim)
                 };
+                let mut codesign = preco_envs::CodesignConfig {
+                    width: w,
+                    height: h,
+                    invalid_design: if repair {
+                        preco_envs::InvalidDesign::KeepLargestPart
+                    } else {
+                        preco_envs::InvalidDesign::End
+                    },
+                    ..preco_envs::CodesignConfig::default()
+                };
+                if let Some(steps) = nca {
+                    codesign.design_steps = steps;
+                    codesign.growth_gate = true;
+                    codesign.design_encoding = preco_envs::DesignEncoding::Raw;
+                }
                 SlotAssignment {
                     slot: SlotId {
                         job_id,
@@ -795,22 +818,16 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                     n_envs,
                     horizon,
                     seed,
-                    codesign: preco_envs::CodesignConfig {
-                        width: w,
-                        height: h,
-                        invalid_design: if repair {
-                            preco_envs::InvalidDesign::KeepLargestPart
-                        } else {
-                            preco_envs::InvalidDesign::End
-                        },
-                        ..preco_envs::CodesignConfig::default()
-                    },
+                    codesign,
                     gamma,
                     other_dim,
                     fixed_body: body.map(|rows| Body::from_codes(&rows).expect("valid codes")),
                     // Connections need a body that holds together; the robot
                     // file suite fuzzes them (replay/tests/fuzz_files.rs).
                     fixed_connections: None,
+                    initial_design: canvas
+                        .filter(|_| nca.is_some())
+                        .map(|rows| Body::from_codes(&rows).expect("valid codes")),
                     policy,
                     learner_address,
                 }
@@ -818,7 +835,10 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
         )
 }
 
-const ASSIGNMENT_FIELDS: [&str; 15] = [
+const ASSIGNMENT_FIELDS: [&str; 18] = [
+    "nca_design",
+    "nca_design.design_steps",
+    "nca_design.initial_design",
     "slot",
     "slot.job_id",
     "slot.task_index",
@@ -876,6 +896,8 @@ enum AssignMutation {
     Counts(usize, u32),
     Gamma(f64),
     Body(Vec<i32>),
+    /// CuCo's MDP: design steps and a canvas, or none.
+    Nca(Option<(u32, Vec<i32>)>),
     /// Replace the policy JSON with this text.
     PolicyText(String),
     /// Set one numeric field of the policy JSON.
@@ -905,6 +927,11 @@ fn assign_mutation() -> impl Strategy<Value = AssignMutation> {
         1 => wild_f64().prop_map(AssignMutation::Gamma),
         2 => prop::collection::vec(prop_oneof![8 => 0..=5i32, 1 => any::<i32>()], 0..40)
             .prop_map(AssignMutation::Body),
+        2 => prop::option::of((
+            prop_oneof![4 => 0..20u32, 1 => any::<u32>()],
+            prop::collection::vec(prop_oneof![8 => 0..=5i32, 1 => any::<i32>()], 0..40),
+        ))
+        .prop_map(AssignMutation::Nca),
         1 => prop_oneof!["\\PC{0,20}", Just("{}".to_string()), Just("null".to_string())]
             .prop_map(AssignMutation::PolicyText),
         3 => (0..POLICY_FIELDS.len(), prop_oneof![4 => -2..70i64, 1 => any::<i64>()])
@@ -934,6 +961,14 @@ fn mutate_assignment(a: &mut v1::Assignment, m: &AssignMutation) {
         },
         AssignMutation::Gamma(g) => a.gamma = *g,
         AssignMutation::Body(b) => a.fixed_body = b.clone(),
+        AssignMutation::Nca(n) => {
+            a.nca_design = n
+                .clone()
+                .map(|(design_steps, initial_design)| v1::NcaDesign {
+                    design_steps,
+                    initial_design,
+                })
+        }
         AssignMutation::PolicyText(t) => a.policy_config_json = t.clone(),
         AssignMutation::PolicyField(k, v) => {
             // (After an edit that left no JSON object, nothing to set.)

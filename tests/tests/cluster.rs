@@ -300,3 +300,74 @@ fn a_job_with_split_tasks_gives_the_same_bytes_as_preco_train_with_the_same_shar
     let unsplit = embedded(&c.dir, "unsplit", &args[..args.len() - 2]);
     assert!(read(&unsplit.join("policy.safetensors")) != read(&fetched.join("policy.safetensors")));
 }
+
+#[test]
+fn a_cuco_job_runs_its_curriculum_on_the_actors_to_preco_trains_bytes_through_a_learner_restart() {
+    let mut c = Cluster::start("cuco", 2);
+    let mut flags = job_flags("5", "128");
+    flags.extend(["--algo", "cuco", "--stage-iterations", "2,3"].map(String::from));
+    let job = submit(&c, "pretrain", &flags);
+    // Into the 5×5 stage, whose episodes start from the 3×3 stage's bodies
+    // (decisions D30): the actors get them with the stage (D48).
+    wait_for("iteration 3", Duration::from_secs(180), || {
+        iteration(&c, &job) >= 3
+    });
+    if let Some(l) = c.learner.as_mut() {
+        l.kill();
+    }
+    c.start_learner();
+    watch(&c, &job);
+    let fetched = assert_same_as_preco_train(&c, &job, &flags);
+    assert_eq!(c.job(&job)["iteration"], 5);
+    for f in ["cuco.json", "checkpoint.safetensors", "best_design.json"] {
+        assert!(fetched.join(f).exists(), "the cuco job has no {f}");
+    }
+    let last: serde_json::Value =
+        serde_json::from_slice(&read(&fetched.join("train_config.json"))).expect("config JSON");
+    assert_eq!(last["width"], 5);
+    let canvases = last["nca_design"]["initial_designs"]
+        .as_object()
+        .cloned()
+        .unwrap_or_default();
+    assert_eq!(canvases.len(), 2, "each task starts from its 3×3 body");
+    // A fine-tune job from it keeps designing in CuCo's MDP on its actors:
+    // the same bytes as `preco finetune` from the fetched run.
+    let ft = [
+        "--tasks",
+        "BridgeWalker-v0",
+        "--iterations",
+        "2",
+        "--steps-per-task",
+        "128",
+        "--envs-per-task",
+        "4",
+        "--eval-interval",
+        "2",
+        "--seed",
+        "3",
+    ]
+    .map(String::from);
+    let mut submitted = ft.to_vec();
+    submitted.extend(["--from-job".to_string(), job.clone()]);
+    let finetune = submit(&c, "finetune", &submitted);
+    watch(&c, &finetune);
+    let fetched_ft = c.fetch(&finetune);
+    let embedded_ft = c.dir.join("embedded-cuco-finetune");
+    let mut args: Vec<String> = [
+        "finetune",
+        "--quiet",
+        "--from",
+        &fetched.display().to_string(),
+        "--task",
+        "BridgeWalker-v0",
+        "--out",
+        &embedded_ft.display().to_string(),
+    ]
+    .map(String::from)
+    .to_vec();
+    args.extend(ft[2..].iter().cloned());
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, _, err) = preco_system_tests::run(&args, Duration::from_secs(240));
+    assert_eq!(code, 0, "preco finetune failed: {err}");
+    assert_same_run(&embedded_ft, &fetched_ft);
+}
