@@ -1384,46 +1384,35 @@ fn train_algo_meco_runs_resumes_as_meco_and_its_checkpoint_evaluates() {
 #[test]
 fn submit_refuses_algorithms_that_run_embedded_only_and_cuco_settings_for_other_jobs() {
     // Refused before any connection: no coordinator listens there.
-    let nowhere = ["--coordinator", "127.0.0.1:1"];
+    let refusal = |args: &[&str], what: &str| {
+        let o = preco(args.iter().chain(&["--coordinator", "127.0.0.1:1"]));
+        assert_code(&o, 2, what);
+        stderr(&o)
+    };
     for algo in ["meco", "ga"] {
-        let o = preco(
-            ["submit", "pretrain", "--algo", algo]
-                .iter()
-                .chain(&nowhere),
-        );
-        assert_code(&o, 2, algo);
-        let e = stderr(&o);
+        let e = refusal(&["submit", "pretrain", "--algo", algo], algo);
         assert!(e.contains("runs embedded only") && e.contains(algo), "{e}");
     }
-    let o = preco(
-        ["submit", "pretrain", "--stage-iterations", "2,3"]
-            .iter()
-            .chain(&nowhere),
+    let e = refusal(
+        &["submit", "pretrain", "--stage-iterations", "2,3"],
+        "--stage-iterations without cuco",
     );
-    assert_code(&o, 2, "--stage-iterations without cuco");
     assert!(
-        stderr(&o).contains("--stage-iterations applies to --algo cuco only"),
-        "{}",
-        stderr(&o)
+        e.contains("--stage-iterations applies to --algo cuco only"),
+        "{e}"
     );
-    let o = preco(
-        [
+    let e = refusal(
+        &[
             "submit",
             "pretrain",
             "--algo",
             "cuco",
             "--variant",
             "separate",
-        ]
-        .iter()
-        .chain(&nowhere),
+        ],
+        "--variant with cuco",
     );
-    assert_code(&o, 2, "--variant with cuco");
-    assert!(
-        stderr(&o).contains("--variant does not apply"),
-        "{}",
-        stderr(&o)
-    );
+    assert!(e.contains("--variant does not apply"), "{e}");
 }
 
 #[test]

@@ -54,6 +54,18 @@ fn iteration(c: &Cluster, job: &str) -> u64 {
     c.job(job)["iteration"].as_u64().unwrap_or(0)
 }
 
+/// Waits for `job` to reach iteration `at`, then SIGKILLs the learner and
+/// starts a new one on the same data folder.
+fn restart_learner_at(c: &mut Cluster, job: &str, at: u64) {
+    wait_for(&format!("iteration {at}"), Duration::from_secs(180), || {
+        iteration(c, job) >= at
+    });
+    if let Some(l) = c.learner.as_mut() {
+        l.kill();
+    }
+    c.start_learner();
+}
+
 /// Fetches `job` and checks it against `preco train` with the same flags
 /// (weights bytes and metrics); the fetched folder.
 fn assert_same_as_preco_train(c: &Cluster, job: &str, flags: &[String]) -> std::path::PathBuf {
@@ -107,15 +119,9 @@ fn a_lagged_cluster_job_gives_the_same_bytes_as_a_lagged_preco_train() {
     let mut flags = job_flags("6", "128");
     flags.extend(["--max-policy-lag".to_string(), "1".to_string()]);
     let job = submit(&c, "pretrain", &flags);
-    wait_for("iteration 3", Duration::from_secs(120), || {
-        iteration(&c, &job) >= 3
-    });
     // A restart in a lagged run resumes with the weights its next
     // iteration was opened with (kept in the checkpoint).
-    if let Some(l) = c.learner.as_mut() {
-        l.kill();
-    }
-    c.start_learner();
+    restart_learner_at(&mut c, &job, 3);
     watch(&c, &job);
     let fetched = assert_same_as_preco_train(&c, &job, &flags);
     let metrics = std::fs::read_to_string(fetched.join("metrics.csv")).unwrap_or_default();
@@ -160,13 +166,7 @@ fn a_learner_killed_and_restarted_resumes_to_the_same_bytes() {
     let mut c = Cluster::start("learner-kill", 2);
     let flags = job_flags("10", "256");
     let job = submit(&c, "pretrain", &flags);
-    wait_for("iteration 3", Duration::from_secs(120), || {
-        iteration(&c, &job) >= 3
-    });
-    if let Some(l) = c.learner.as_mut() {
-        l.kill();
-    }
-    c.start_learner();
+    restart_learner_at(&mut c, &job, 3);
     watch(&c, &job);
     assert_same_as_preco_train(&c, &job, &flags);
     let learner_log = c
@@ -309,13 +309,7 @@ fn a_cuco_job_runs_its_curriculum_on_the_actors_to_preco_trains_bytes_through_a_
     let job = submit(&c, "pretrain", &flags);
     // Into the 5×5 stage, whose episodes start from the 3×3 stage's bodies
     // (decisions D30): the actors get them with the stage (D48).
-    wait_for("iteration 3", Duration::from_secs(180), || {
-        iteration(&c, &job) >= 3
-    });
-    if let Some(l) = c.learner.as_mut() {
-        l.kill();
-    }
-    c.start_learner();
+    restart_learner_at(&mut c, &job, 3);
     watch(&c, &job);
     let fetched = assert_same_as_preco_train(&c, &job, &flags);
     assert_eq!(c.job(&job)["iteration"], 5);
