@@ -173,13 +173,17 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// `mean ± std (n)`, or `—` without values.
+/// `mean ± std (n)`, the value alone for one seed (one value has no
+/// sample std), or `—` without values.
 pub fn fmt_cell(v: &[f64]) -> String {
-    if v.is_empty() {
-        return "—".into();
+    match v {
+        [] => "—".into(),
+        [x] => format!("{x:.2} (1)"),
+        _ => {
+            let (m, s) = mean_std(v);
+            format!("{m:.2} ± {s:.2} ({})", v.len())
+        }
     }
-    let (m, s) = mean_std(v);
-    format!("{m:.2} ± {s:.2} ({})", v.len())
 }
 
 fn fmt_paper(p: Option<(f64, f64)>) -> String {
@@ -455,7 +459,7 @@ pub fn write_results(plan: &Plan, out: &Path, algos: &BTreeSet<String>) -> Resul
         o.methods.iter().map(|m| m.name()).collect::<Vec<_>>().join(", "),
         if o.extended { "; extended task sets (appendix G.2)" } else { "" }
     );
-    md.push_str("Each cell is the final performance (the last evaluation's `eval_score`, one deterministic episode per task) as mean ± sample std (number of seeds), with the paper's value (7 runs) beside it; `results.csv` also holds the best evaluation of each run. Rewritten from the run directories by `preco experiment --report-only`.\n\n");
+    md.push_str("Each cell is the final performance (the last evaluation's `eval_score`, one deterministic episode per task) as mean ± sample std (number of seeds; one seed's value stands alone), with the paper's value (7 runs) beside it; `results.csv` also holds the best evaluation of each run. Rewritten from the run directories by `preco experiment --report-only`.\n\n");
     let mut unavailable: BTreeSet<(String, &'static str)> = BTreeSet::new();
     for ((_, column, _), cell) in &c.cells {
         if let Some(a) = cell.unavailable {
@@ -826,6 +830,7 @@ mod tests {
         assert_eq!(mean_std(&[4.0]), (4.0, 0.0));
         assert!(mean_std(&[]).0.is_nan());
         assert_eq!(fmt_cell(&[1.0, 2.0, 3.0]), "2.00 ± 1.00 (3)");
+        assert_eq!(fmt_cell(&[0.971]), "0.97 (1)");
         assert_eq!(fmt_cell(&[]), "—");
     }
 
