@@ -542,8 +542,12 @@ impl CoordinatorCore {
             if iteration > job.iteration {
                 job.iteration = iteration;
             }
-            // A CuCo job's actors follow its learner's stage (D48).
-            if let (Some(cuco), false) = (&job.cuco, stage_config.is_empty()) {
+            // A CuCo job's actors follow its learner's stage (D48); a stage
+            // already stored needs no second check.
+            if let (Some(cuco), false) = (
+                &job.cuco,
+                stage_config.is_empty() || stage_config == job.train_config,
+            ) {
                 let stage = stage_config_of(cuco, stage_config)?;
                 if stage != job.train_config {
                     tracing::info!(job = %job_id, "curriculum stage reported");

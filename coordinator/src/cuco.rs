@@ -270,9 +270,39 @@ pub fn hand_over(
     next: usize,
     out: &Path,
 ) -> Result<Trainer, TrainError> {
+    hand_over_with(
+        &mut EmbeddedStages::new(&Device::Cpu),
+        config,
+        prev,
+        next,
+        out,
+    )
+}
+
+/// [`next_stage`]'s run as `stages` makes it.
+fn hand_over_with(
+    stages: &mut dyn StageTrainers,
+    config: &CucoConfig,
+    prev: &Trainer,
+    next: usize,
+    out: &Path,
+) -> Result<Trainer, TrainError> {
     let (stage, policy) = next_stage(config, prev, next)?;
-    let mut t = Trainer::new_with_policy(stage, config.stage_dir(out, next), policy)?;
-    t.set_checkpoint_metadata("cuco/stage", next.to_string());
+    start_stage(stages, config, out, next, stage, policy)
+}
+
+/// Stage `s`'s run `run` in its directory, its checkpoints marked with the
+/// stage.
+fn start_stage(
+    stages: &mut dyn StageTrainers,
+    config: &CucoConfig,
+    out: &Path,
+    s: usize,
+    run: TrainConfig,
+    policy: Policy,
+) -> Result<Trainer, TrainError> {
+    let mut t = stages.start(run, config.stage_dir(out, s), policy)?;
+    t.set_checkpoint_metadata("cuco/stage", s.to_string());
     Ok(t)
 }
 
@@ -398,8 +428,7 @@ impl CucoRun {
         let stage0 = config.stage_config(0, BTreeMap::new()).resolved()?;
         let tasks = stage0.task_ids()?;
         let policy = Policy::new(stage0.policy.clone(), stage0.seed, stages.device())?;
-        let mut trainer = stages.start(stage0, config.stage_dir(&out_dir, 0), policy)?;
-        trainer.set_checkpoint_metadata("cuco/stage", "0".into());
+        let trainer = start_stage(&mut *stages, &config, &out_dir, 0, stage0, policy)?;
         write_json(&out_dir.join(CUCO_FILE), &config)?;
         Ok(CucoRun {
             config,
@@ -498,11 +527,13 @@ impl CucoRun {
 
     fn advance(&mut self) -> Result<(), TrainError> {
         let next = self.stage + 1;
-        let (config, policy) = next_stage(&self.config, &self.trainer, next)?;
-        let dir = self.config.stage_dir(&self.out_dir, next);
-        self.trainer = self.stages.start(config, dir, policy)?;
-        self.trainer
-            .set_checkpoint_metadata("cuco/stage", next.to_string());
+        self.trainer = hand_over_with(
+            &mut *self.stages,
+            &self.config,
+            &self.trainer,
+            next,
+            &self.out_dir,
+        )?;
         self.stage = next;
         Ok(())
     }

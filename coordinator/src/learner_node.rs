@@ -366,12 +366,9 @@ async fn start_job(
                         };
                         cuco_job(&job_out, cuco, stages, report)
                     }
-                    (_, None) => {
-                        let stop: crate::remote::StopCheck = Box::new(move || stop());
-                        train_job(
-                            &job_out, config, kind, &job_id, &service, &device, stop, report,
-                        )
-                    }
+                    (_, None) => train_job(
+                        &job_out, config, kind, &job_id, &service, &device, stop, report,
+                    ),
                 }
             })
             .map_err(|source| TrainError::Io {
@@ -495,8 +492,8 @@ impl RunStart {
         })
     }
 
-    /// The run in `out`, its batches from actors through a fresh inbox that
-    /// `service` serves.
+    /// The run in `out` (its `train_config.json` written there), its
+    /// batches from actors through a fresh inbox that `service` serves.
     fn serve(
         self,
         out: &Path,
@@ -504,6 +501,7 @@ impl RunStart {
         service: &LearnerService,
         stop: crate::remote::StopCheck,
     ) -> Result<(Trainer, Arc<Inbox>), TrainError> {
+        write_train_config(out, &self.config)?;
         let (slots, _) = plan(&self.config)?;
         let inbox = Inbox::new(
             job_id.to_string(),
@@ -522,6 +520,13 @@ impl RunStart {
             self.progress,
         )?;
         Ok((trainer, inbox))
+    }
+}
+
+/// A fresh start: nothing of an earlier attempt may stay behind.
+fn clear_artifacts(out: &Path) {
+    for name in TRAIN_ARTIFACTS {
+        let _ = std::fs::remove_file(out.join(name));
     }
 }
 
@@ -548,10 +553,7 @@ fn train_job(
     let start = if checkpoint.exists() {
         RunStart::resumed(&checkpoint, None, device)?
     } else {
-        // A fresh start: nothing of an earlier attempt may stay behind.
-        for name in TRAIN_ARTIFACTS {
-            let _ = std::fs::remove_file(out.join(name));
-        }
+        clear_artifacts(out);
         if kind == v1::JobKind::Finetune {
             let source = TrainedPolicy::load(&out.join(SOURCE_FILE))?;
             let config = finetune_config(config, &source)?;
@@ -565,7 +567,6 @@ fn train_job(
             RunStart::fresh(config, policy, InitialStates::Fresh)?
         }
     };
-    write_train_config(out, &start.config)?;
     let (mut trainer, inbox) = start.serve(out, job_id, service, stop)?;
     let result = trainer.run(report);
     inbox.finish();
@@ -580,7 +581,7 @@ struct RemoteStages {
     job_id: String,
     service: LearnerService,
     device: Device,
-    stop: Arc<dyn Fn() -> Option<String> + Send + Sync>,
+    stop: crate::remote::StopCheck,
     stage_config: Arc<Mutex<String>>,
     inbox: Option<Arc<Inbox>>,
 }
@@ -595,10 +596,7 @@ impl RemoteStages {
         if let Ok(mut held) = self.stage_config.lock() {
             *held = text;
         }
-        write_train_config(&dir, &start.config)?;
-        let stop = self.stop.clone();
-        let (trainer, inbox) =
-            start.serve(&dir, &self.job_id, &self.service, Box::new(move || stop()))?;
+        let (trainer, inbox) = start.serve(&dir, &self.job_id, &self.service, self.stop.clone())?;
         self.inbox = Some(inbox);
         Ok(trainer)
     }
@@ -649,9 +647,7 @@ fn cuco_job(
     let mut run = if CucoRun::exists(out) {
         CucoRun::resume_with(out.to_path_buf(), stages)?
     } else {
-        for name in TRAIN_ARTIFACTS {
-            let _ = std::fs::remove_file(out.join(name));
-        }
+        clear_artifacts(out);
         CucoRun::start_with(config, out.to_path_buf(), stages)?
     };
     // The job's iterations and steps count over all stages.

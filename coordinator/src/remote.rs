@@ -19,7 +19,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// Asked while waiting for batches: a reason to stop (a cancelled job).
-pub type StopCheck = Box<dyn Fn() -> Option<String> + Send + Sync>;
+pub type StopCheck = Arc<dyn Fn() -> Option<String> + Send + Sync>;
 
 /// Where a run's worker states start.
 pub enum InitialStates<'a> {

@@ -718,23 +718,18 @@ pub fn finetune(a: FinetuneArgs) -> Result<ExitCode> {
 
 /// The CuCo run the flags describe.
 fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
-    if a.run.variant.is_some() {
-        bail!("--variant does not apply to --algo cuco (its network is the NCA and a controller)");
-    }
-    if a.run.design_weight.is_some()
-        || a.run.design_weight_iterations.is_some()
-        || a.run.design_entropy_coef.is_some()
-        || a.run.design_lr_scale.is_some()
-        || a.run.design_batch_iterations.is_some()
-        || a.run.design_baseline.is_some()
-    {
-        bail!(
+    let mut spec = run_spec(&a.run, a.robot.as_ref())?;
+    match spec.cuco_refuses() {
+        None => {}
+        Some("variant") => bail!(
+            "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
+        ),
+        Some(_) => bail!(
             "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale, \
              --design-batch-iterations and --design-baseline do not apply to --algo cuco (its loss and optimiser \
              are the reference's, decisions D33, D38, D43, D46, D47)"
-        );
+        ),
     }
-    let mut spec = run_spec(&a.run, a.robot.as_ref())?;
     spec.stage_iterations = a.stage_iterations.clone();
     CucoConfig::from_spec(build_config(a)?, &spec, a.config.is_some()).context("--algo cuco")
 }
