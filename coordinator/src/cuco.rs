@@ -38,6 +38,8 @@ pub const CUCO_FILE: &str = "cuco.json";
 pub const CURRICULUM_STREAM: u64 = UPDATE_STREAM + 1;
 /// CuCo's design steps per episode (`design_iterations = 10`).
 pub const CUCO_DESIGN_STEPS: usize = 10;
+/// The task whose task vector CuCo's reference encodes (D49).
+const THROWER: &str = "Thrower-v0";
 
 /// A CuCo run: the shared run settings and the curriculum.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,6 +107,10 @@ impl CucoConfig {
         // NCA takes 10 design steps in each (decisions D33).
         train.ppo.design_weight = 1.0;
         let p = &train.policy;
+        // CuCo reads Thrower-v0's task vector through task encoders
+        // (`examples/CuCo/run.py`; D49); a run on several tasks does if any
+        // of them is Thrower-v0. A config file may set either option.
+        let thrower = train.tasks.iter().any(|t| t == THROWER);
         train.policy = PolicyConfig {
             layers: p.layers,
             heads: p.heads,
@@ -113,6 +119,8 @@ impl CucoConfig {
             decoder_hidden: p.decoder_hidden,
             action_std: p.action_std,
             critic_output_relu: p.critic_output_relu,
+            learned_action_std: p.learned_action_std,
+            other_encoder: p.other_encoder || thrower,
             ..PolicyConfig::cuco(target * target, p.other_dim)
         };
         let design_steps = train

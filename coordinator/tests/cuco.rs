@@ -15,7 +15,12 @@ use std::path::{Path, PathBuf};
 
 /// A tiny CuCo run on Walker: 3×3 → 5×5, `iters` iterations per stage.
 fn tiny(iters: &[usize]) -> CucoConfig {
-    let mut c = TrainConfig::small(vec!["Walker-v0".into()]);
+    tiny_on(&["Walker-v0"], iters)
+}
+
+/// [`tiny`] on other tasks.
+fn tiny_on(tasks: &[&str], iters: &[usize]) -> CucoConfig {
+    let mut c = TrainConfig::small(tasks.iter().map(|t| t.to_string()).collect());
     c.steps_per_task = 128;
     c.envs_per_task = 4;
     c.eval_interval = 2;
@@ -364,4 +369,67 @@ fn a_cuco_run_gives_the_same_bytes_twice_and_resumes_to_them() {
         resumed.run(|_| {}).unwrap();
         assert_same_run(&a, d);
     }
+}
+
+/// CuCo's Thrower-v0 exception (decisions D49): the task vector reaches the
+/// decoders through task encoders; other tasks keep the plain network, and a
+/// config file's learned σ carries through the curriculum, fresh (σ = 1) for
+/// each stage's positions as the position embeddings are.
+#[test]
+fn cuco_reads_throwers_task_vector_through_task_encoders_and_a_learned_sigma_trains() {
+    let flags = |c: &CucoConfig| {
+        let p = &c.train.policy;
+        (p.learned_action_std, p.other_encoder)
+    };
+    assert_eq!(flags(&tiny(&[1, 1])), (false, false));
+    assert_eq!(
+        flags(&tiny_on(&["Walker-v0", "Thrower-v0"], &[1, 1])),
+        (false, true)
+    );
+
+    let mut train = tiny_on(&["Thrower-v0"], &[2, 1]).train;
+    train.policy.learned_action_std = true;
+    let config = CucoConfig::new(train, Some(&[2, 1])).unwrap();
+    assert_eq!(flags(&config), (true, true));
+    let out = dir("thrower");
+    CucoRun::new(config.clone(), out.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    let ck0 = config.stage_dir(&out, 0).join(CHECKPOINT_FILE);
+    let t0 = Trainer::resume(&ck0, config.stage_dir(&out, 0), None).unwrap();
+    let log_std = values_named(t0.policy(), "control_log_std");
+    assert_eq!(log_std.len(), 1);
+    assert_eq!(log_std[0].len(), 9);
+    assert!(
+        log_std[0].iter().any(|&l| l != 0.0),
+        "two updates leave log σ where it started: {log_std:?}"
+    );
+    let encoders = values_named(t0.policy(), "actor_task_encoder.");
+    assert_eq!(encoders.len(), 4);
+    assert_eq!(values_named(t0.policy(), "critic_task_encoder.").len(), 4);
+    let fresh = Policy::new(
+        t0.config().policy.clone(),
+        t0.config().seed,
+        t0.policy().device(),
+    )
+    .unwrap();
+    assert_ne!(
+        encoders,
+        values_named(&fresh, "actor_task_encoder."),
+        "the task encoder trains"
+    );
+    let next = hand_over(&config, &t0, 1, &dir("thrower-next")).unwrap();
+    assert_eq!(
+        values_named(next.policy(), "control_log_std"),
+        vec![vec![0.0f32; 25]]
+    );
+    assert_eq!(encoders, values_named(next.policy(), "actor_task_encoder."));
+    let done = TrainedPolicy::load(&out.join(CHECKPOINT_FILE)).unwrap();
+    assert!(done.config.policy.other_encoder && done.config.policy.learned_action_std);
+    assert!(done
+        .policy
+        .names()
+        .iter()
+        .any(|n| n == "actor_task_encoder.l1.weight"));
 }

@@ -25,6 +25,8 @@ fn tiny(token_dim: usize, n_cells: usize) -> PolicyConfig {
         decoder_hidden: 16,
         action_std: 0.2,
         critic_output_relu: false,
+        learned_action_std: false,
+        other_encoder: false,
     }
 }
 

@@ -50,6 +50,20 @@ pub struct Evaluation {
 }
 
 impl Policy {
+    /// The control Gaussian's σ at each position: the config's constant, or
+    /// the learned log standard deviation's exponential (D49).
+    fn action_stds(&self, out: &crate::model::PolicyOutput) -> Result<Vec<f64>, PolicyError> {
+        let n = self.config().n_cells;
+        Ok(match &out.control_log_std {
+            None => vec![f64::from(self.config().action_std); n],
+            Some(t) => t
+                .to_vec1::<f32>()?
+                .into_iter()
+                .map(|l| f64::from(l).exp())
+                .collect(),
+        })
+    }
+
     /// Chooses actions for every row of `batch`.
     pub fn act<R: Rng + ?Sized>(
         &self,
@@ -58,9 +72,9 @@ impl Policy {
         rng: &mut R,
     ) -> Result<Acted, PolicyError> {
         let n = self.config().n_cells;
-        let std = f64::from(self.config().action_std);
         let input = PolicyInput::new(batch, None, self.device())?;
         let out = self.forward_detached(&input)?;
+        let stds = self.action_stds(&out)?;
         let logits = out.design_logits.flatten_all()?.to_vec1::<f32>()?;
         let means = out.control_mean.flatten_all()?.to_vec1::<f32>()?;
         let values = out.values.to_vec1::<f32>()?;
@@ -87,7 +101,7 @@ impl Policy {
             } else {
                 let jc = j - input.n_design;
                 let act_mask = batch.row(row).act_mask;
-                for cell in 0..n {
+                for (cell, &std) in stds.iter().enumerate() {
                     let mu = f64::from(means[jc * n + cell]);
                     let a = match mode {
                         ActMode::Sample => mu + std * dist::standard_normal(rng),
@@ -149,20 +163,38 @@ impl Policy {
             parts_ent.push((ls.exp()? * &ls)?.sum((1, 2))?.neg()?);
         }
         if nc > 0 {
-            let std = f64::from(self.config().action_std);
             let a = Tensor::from_slice(&actions[nd * n..], (nc, n), dev)?;
-            let z = ((a - &out.control_mean)? / std)?;
-            let per_cell = ((z.sqr()? * -0.5)? - (std.ln() + 0.918_938_533_204_672_7))?;
-            let chosen = (per_cell * &input.actuators)?;
-            parts_lp.push(chosen.sum(1)?);
-            control_cell_log_probs = Some(chosen);
-            let h = dist::gaussian_entropy(std);
-            let ent: Vec<f32> = input
-                .n_actuators
-                .iter()
-                .map(|&k| (h * k as f64) as f32)
-                .collect();
-            parts_ent.push(Tensor::from_vec(ent, nc, dev)?);
+            match &out.control_log_std {
+                None => {
+                    let std = f64::from(self.config().action_std);
+                    let z = ((a - &out.control_mean)? / std)?;
+                    let per_cell = ((z.sqr()? * -0.5)? - (std.ln() + dist::HALF_LN_2PI))?;
+                    let chosen = (per_cell * &input.actuators)?;
+                    parts_lp.push(chosen.sum(1)?);
+                    control_cell_log_probs = Some(chosen);
+                    let h = dist::gaussian_entropy(std);
+                    let ent: Vec<f32> = input
+                        .n_actuators
+                        .iter()
+                        .map(|&k| (h * k as f64) as f32)
+                        .collect();
+                    parts_ent.push(Tensor::from_vec(ent, nc, dev)?);
+                }
+                Some(log_std) => {
+                    // A learned σ per position (D49): the log-probability
+                    // and the entropy both carry its gradient.
+                    let log_std = log_std.unsqueeze(0)?;
+                    let z = (a - &out.control_mean)?.broadcast_div(&log_std.exp()?)?;
+                    let per_cell =
+                        ((z.sqr()? * -0.5)?.broadcast_sub(&log_std)? - dist::HALF_LN_2PI)?;
+                    let chosen = (per_cell * &input.actuators)?;
+                    parts_lp.push(chosen.sum(1)?);
+                    control_cell_log_probs = Some(chosen);
+                    let h =
+                        ((log_std + (0.5 + dist::HALF_LN_2PI))?.broadcast_mul(&input.actuators))?;
+                    parts_ent.push(h.sum(1)?);
+                }
+            }
         }
         Ok(Evaluation {
             log_probs: Tensor::cat(&parts_lp, 0)?,

@@ -58,6 +58,25 @@ pub struct PolicyConfig {
     /// Keep ModularEvoGym's ReLU after the critic's output (values ≥ 0).
     /// Off by default: normalised returns can be negative (decisions D13).
     pub critic_output_relu: bool,
+    /// A learned, state-independent log standard deviation per sequence
+    /// position (initialised to 0, σ = 1) in place of `action_std`: CuCo's
+    /// setting for Jumper-v0 (`modular-codesign.md` §1.7; decisions D49).
+    /// Off, the default, stays out of configs and files.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub learned_action_std: bool,
+    /// The task vector passes through an MLP `k → 32 → k` (ReLU after both
+    /// layers), one for the actor and one for the critic, before the
+    /// decoders read it: ModularEvoGym's `use_other_obs_encoder`, which CuCo
+    /// sets for Jumper-v0 and Thrower-v0 (§1.6; D49). Off by default.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub other_encoder: bool,
+}
+
+/// Hidden width of the task-vector encoder (`use_other_obs_encoder`).
+pub const OTHER_ENCODER_HIDDEN: usize = 32;
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl PolicyConfig {
@@ -75,6 +94,8 @@ impl PolicyConfig {
             decoder_hidden: 64,
             action_std: 0.2,
             critic_output_relu: false,
+            learned_action_std: false,
+            other_encoder: false,
         }
     }
 
@@ -150,6 +171,9 @@ impl PolicyConfig {
         }
         at_least("d_ff", self.d_ff, 1)?;
         at_least("decoder_hidden", self.decoder_hidden, 1)?;
+        if self.other_encoder {
+            at_least("other_dim (with other_encoder)", self.other_dim, 1)?;
+        }
         if !(self.action_std.is_finite() && self.action_std > 0.0) {
             return Err(ConfigError {
                 field: "action_std",

@@ -202,6 +202,9 @@ impl CustomOp3 for DecoderHeadsOp {
         };
         let mut g_enc = vec![0.0f32; enc.elem_count()];
         let mut gp = vec![0.0f32; pv.len()];
+        // The context is an input (task vector, raw tokens) unless a task
+        // encoder made it (decisions D49): only then its gradient is formed.
+        let mut g_ctx = ctx.track_op().then(|| vec![0.0f32; ctx.elem_count()]);
         let (mut p_off, mut y_off) = (0, 0);
         for (b, (z, hdn)) in self.blocks.iter().zip(&saved) {
             let (m, h, o) = (b.rows, b.hidden, b.out);
@@ -258,8 +261,22 @@ impl CustomOp3 for DecoderHeadsOp {
                 false,
             );
             add_column_sums(&mut gpb[o_b1..o_w2], &ga);
-            // Only the encoder columns of W1 carry a gradient back: the
-            // context (task vector, raw tokens) is input.
+            if let Some(g_ctx) = g_ctx.as_mut() {
+                product(
+                    m,
+                    c,
+                    h,
+                    &mut g_ctx[b.start * c..(b.start + m) * c],
+                    c,
+                    Mat::rows(&ga, h),
+                    Mat {
+                        data: &pb[o_w1 + d..o_b1],
+                        col_stride: 1,
+                        row_stride: k,
+                    },
+                    true,
+                );
+            }
             product(
                 m,
                 d,
@@ -279,7 +296,9 @@ impl CustomOp3 for DecoderHeadsOp {
         Ok((
             Some(Tensor::from_vec(g_enc, enc.shape(), dev)?),
             Some(Tensor::from_vec(gp, params.shape(), dev)?),
-            None,
+            g_ctx
+                .map(|g| Tensor::from_vec(g, ctx.shape(), dev))
+                .transpose()?,
         ))
     }
 }
@@ -287,7 +306,8 @@ impl CustomOp3 for DecoderHeadsOp {
 /// Decoder heads `act(z·W1ᵀ + b1)·W2ᵀ + b2` on the CPU, each on its block of
 /// rows, with `z = [enc | ctx]` built inside (one autograd node for all of
 /// them; no concatenation or row split in the graph): `enc` `[M, d]` (the
-/// encoder output, the only input with a gradient), `ctx` `[M, c]`,
+/// encoder output), `ctx` `[M, c]` (with a gradient only where it tracks
+/// one: a task vector through a task encoder),
 /// `params` each block's W1 `[hidden, d + c]`, b1, W2 `[out, hidden]`, b2
 /// flattened and concatenated in block order. The result is flat: each
 /// block's `[rows, out]` in block order.
@@ -330,7 +350,8 @@ mod tests {
     /// Values and gradients match candle's autograd on the composite heads
     /// (row split, concatenation with the context, two linear layers), for
     /// two blocks with different heads, activations and widths, and rows
-    /// that no head reads (their gradient is 0).
+    /// that no head reads (their gradient is 0); the context's gradient too
+    /// when it tracks one.
     #[test]
     fn fused_heads_match_composite_ops() -> Result<()> {
         let dev = Device::Cpu;
@@ -356,10 +377,11 @@ mod tests {
             },
         ];
         let enc = Var::from_vec(rand_vec(m * d), (m, d), &dev)?;
-        let ctx = Tensor::from_vec(rand_vec(m * c), (m, c), &dev)?;
+        let ctx = Var::from_vec(rand_vec(m * c), (m, c), &dev)?;
+        let ctx = ctx.as_tensor();
         let total: usize = blocks.iter().map(|b| b.params(k)).sum();
         let p = Var::from_vec(rand_vec(total), total, &dev)?;
-        let fused = decoder_heads(enc.as_tensor(), p.as_tensor(), &ctx, blocks.clone())?;
+        let fused = decoder_heads(enc.as_tensor(), p.as_tensor(), ctx, blocks.clone())?;
         let pt = p.as_tensor();
         let mut outs = Vec::new();
         let mut off = 0;
@@ -394,10 +416,15 @@ mod tests {
         let weights = Tensor::from_vec(rand_vec(fused.elem_count()), fused.dims(), &dev)?;
         let gf = (&fused * &weights)?.sum_all()?.backward()?;
         let gr = (&reference * &weights)?.sum_all()?.backward()?;
-        for v in [enc.as_tensor(), p.as_tensor()] {
+        for v in [enc.as_tensor(), p.as_tensor(), ctx] {
             let d = diff(gf.get(v).unwrap(), gr.get(v).unwrap())?;
             assert!(d < 1e-5, "gradient differs by {d}");
         }
+        // A context that tracks no gradient gets none formed.
+        let plain = ctx.detach();
+        let fused = decoder_heads(enc.as_tensor(), p.as_tensor(), &plain, blocks.clone())?;
+        let g = (&fused * &weights)?.sum_all()?.backward()?;
+        assert!(g.get(&plain).is_none());
         // Row 4 is in no block.
         let g_enc = gf.get(enc.as_tensor()).unwrap().to_vec2::<f32>()?;
         assert!(g_enc[4].iter().all(|&g| g == 0.0));

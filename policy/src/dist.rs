@@ -9,7 +9,7 @@
 use rand::Rng;
 
 /// ln(2π)/2.
-const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+pub(crate) const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// A standard normal draw (Box–Muller on two uniform draws).
 pub fn standard_normal<R: Rng + ?Sized>(rng: &mut R) -> f64 {

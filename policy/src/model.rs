@@ -5,7 +5,10 @@
 //! on detached copies (rollouts), and the optimiser and checkpoints see one
 //! flat, named list.
 
-use crate::config::{PolicyConfig, Variant, MODULAR_DIM, NCA_HIDDEN, N_MATERIALS, RAW_DESIGN_DIM};
+use crate::config::{
+    PolicyConfig, Variant, MODULAR_DIM, NCA_HIDDEN, N_MATERIALS, OTHER_ENCODER_HIDDEN,
+    RAW_DESIGN_DIM,
+};
 use crate::decoder_head::{decoder_heads, HeadActivation, HeadRows};
 use crate::encoder_layer;
 use crate::input::PolicyInput;
@@ -17,6 +20,9 @@ use rand::{Rng, SeedableRng};
 
 /// LayerNorm epsilon (PyTorch's default).
 const LN_EPS: f64 = 1e-5;
+
+/// The learned log standard deviation's parameter (one per position).
+const LOG_STD: &str = "control_log_std";
 
 #[derive(Clone, Copy, Debug)]
 struct Linear {
@@ -62,6 +68,14 @@ struct Nca {
     l3: Linear,
 }
 
+/// ModularEvoGym's `use_other_obs_encoder`: `Linear(k→32) → ReLU →
+/// Linear(32→k) → ReLU` on the task vector (decisions D49).
+#[derive(Clone, Copy, Debug)]
+struct TaskEncoder {
+    l1: Linear,
+    l2: Linear,
+}
+
 /// What chooses the materials.
 #[derive(Clone, Copy, Debug)]
 enum Designer {
@@ -82,6 +96,12 @@ struct Layout {
     control_head: Head,
     critic: Encoder,
     value_head: Head,
+    /// The task encoders of the actor's and the critic's decoders
+    /// (`other_encoder`).
+    task_encoders: Option<(TaskEncoder, TaskEncoder)>,
+    /// The learned per-position log standard deviation
+    /// (`learned_action_std`).
+    log_std: Option<usize>,
 }
 
 /// One named parameter's initial values.
@@ -276,6 +296,14 @@ impl Initializer {
 }
 
 impl Initializer {
+    /// The task encoder, PyTorch's default `nn.Linear` initialisation.
+    fn task_encoder(&mut self, name: &str, k: usize) -> TaskEncoder {
+        TaskEncoder {
+            l1: self.linear(&format!("{name}.l1"), k, OTHER_ENCODER_HIDDEN, None, None),
+            l2: self.linear(&format!("{name}.l2"), OTHER_ENCODER_HIDDEN, k, None, None),
+        }
+    }
+
     /// CuCo's `MorphFCNet`, PyTorch's default `nn.Linear` initialisation.
     fn nca(&mut self, name: &str) -> Nca {
         Nca {
@@ -301,6 +329,9 @@ pub struct PolicyOutput {
     pub control_mean: Tensor,
     /// State values `[B]` (masked mean of the per-cell values).
     pub values: Tensor,
+    /// The learned log standard deviation `[N]` (`learned_action_std`);
+    /// `None`: the config's constant `action_std`.
+    pub control_log_std: Option<Tensor>,
 }
 
 /// The actor-critic network with its parameters.
@@ -342,6 +373,17 @@ impl Policy {
         let control_head = init.head("control_head", &config, 1);
         let critic = init.encoder("critic", &config);
         let value_head = init.head("value_head", &config, 1);
+        // Drawn after every other parameter, so a network without them keeps
+        // its initial values (D49).
+        let task_encoders = config.other_encoder.then(|| {
+            (
+                init.task_encoder("actor_task_encoder", config.other_dim),
+                init.task_encoder("critic_task_encoder", config.other_dim),
+            )
+        });
+        let log_std = config
+            .learned_action_std
+            .then(|| init.constant(LOG_STD.into(), vec![config.n_cells], 0.0));
         let layout = Layout {
             actor,
             control,
@@ -349,6 +391,8 @@ impl Policy {
             control_head,
             critic,
             value_head,
+            task_encoders,
+            log_std,
         };
         let mut names = Vec::with_capacity(init.params.len());
         let mut vars = Vec::with_capacity(init.params.len());
@@ -450,13 +494,23 @@ impl Policy {
         let (b, n) = (x.len(), c.n_cells);
 
         // What every decoder reads beside the encoder output: the task
-        // vector and the raw token of each cell (an input, no gradient).
-        let ctx = head_context(&x.other, &x.tokens)?;
+        // vector (through each side's task encoder, if any) and the raw token
+        // of each cell.
+        let (ctx, critic_ctx) = match l.task_encoders {
+            None => {
+                let ctx = head_context(&x.other, &x.tokens)?;
+                (ctx.clone(), ctx)
+            }
+            Some((a, cr)) => (
+                head_context(&task_vector(p, Some(a), &x.other)?, &x.tokens)?,
+                head_context(&task_vector(p, Some(cr), &x.other)?, &x.tokens)?,
+            ),
+        };
         // Critic and actor are independent: run them side by side (candle's
         // CPU kernels are single-threaded, decisions D18).
         let critic = || -> candle_core::Result<Tensor> {
             let critic = encode(p, &l.critic, c, &x.tokens, &x.key_bias)?;
-            let v = heads(p, &critic, &ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
+            let v = heads(p, &critic, &critic_ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
             let mut v = v.reshape((b, n))?;
             if c.critic_output_relu {
                 v = v.relu()?;
@@ -509,6 +563,7 @@ impl Policy {
             design_logits,
             control_mean,
             values,
+            control_log_std: l.log_std.map(|i| p[i].clone()),
         })
     }
 }
@@ -540,6 +595,7 @@ impl Policy {
             let tokens = Tensor::cat(&[&(&windows / 3.0)?, &control], 0)?;
             let zeros = Tensor::zeros((nd, c.other_dim), DType::F32, dev)?;
             let other = Tensor::cat(&[&zeros, &control_other], 0)?;
+            let other = task_vector(p, l.task_encoders.map(|(_, e)| e), &other)?;
             let enc = encode(p, &l.critic, c, &tokens, &x.key_bias)?;
             let ctx = head_context(&other, &tokens)?;
             let v = heads(p, &enc, &ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
@@ -561,7 +617,8 @@ impl Policy {
             let mean = if nc > 0 {
                 let bias = x.key_bias.narrow(0, nd, nc)?.contiguous()?;
                 let enc = encode(p, &l.actor, c, &control, &bias)?;
-                let ctx = head_context(&control_other, &control)?;
+                let other = task_vector(p, l.task_encoders.map(|(e, _)| e), &control_other)?;
+                let ctx = head_context(&other, &control)?;
                 heads(p, &enc, &ctx, &[(l.control_head, 0, nc, Act::Tanh)])?
                     .remove(0)
                     .tanh()?
@@ -577,13 +634,15 @@ impl Policy {
             design_logits,
             control_mean,
             values: values?,
+            control_log_std: l.log_std.map(|i| p[i].clone()),
         })
     }
 
     /// The parameters that depend on the sequence length N: each encoder's
-    /// position embedding (`*.position`).
+    /// position embedding (`*.position`), and the learned per-position log
+    /// standard deviation.
     pub fn is_position_embedding(name: &str) -> bool {
-        name.ends_with(".position")
+        name.ends_with(".position") || name == LOG_STD
     }
 
     /// A policy for `config` (same network, another design space) that keeps
@@ -631,6 +690,14 @@ enum Act {
 
 fn linear(p: &[Tensor], l: Linear, x: &Tensor) -> candle_core::Result<Tensor> {
     kernels::linear(x, &p[l.w], &p[l.b])
+}
+
+/// `x` `[B, k]` through a task encoder, or as it is.
+fn task_vector(p: &[Tensor], e: Option<TaskEncoder>, x: &Tensor) -> candle_core::Result<Tensor> {
+    match e {
+        Some(e) if x.dim(0)? > 0 => linear(p, e.l2, &linear(p, e.l1, x)?.relu()?)?.relu(),
+        _ => Ok(x.clone()),
+    }
 }
 
 fn layer_norm(p: &[Tensor], nrm: Norm, x: &Tensor) -> candle_core::Result<Tensor> {

@@ -345,3 +345,128 @@ fn a_weights_file_with_zero_sizes_in_its_metadata_is_an_error_naming_the_file_an
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// CuCo's Jumper-v0 and Thrower-v0 settings (decisions D49): a learned σ per
+/// position and task encoders are parameters drawn after all the others,
+/// acting and re-evaluation use σᵢ = exp(log σᵢ), and the loss's gradient
+/// reaches both.
+#[test]
+fn a_learned_sigma_and_task_encoders_are_parameters_the_loss_trains() {
+    for variant in [Variant::Shared, Variant::Separate, Variant::Cuco] {
+        let plain = match variant {
+            Variant::Cuco => PolicyConfig {
+                layers: 1,
+                d_model: 16,
+                d_ff: 24,
+                decoder_hidden: 8,
+                ..PolicyConfig::cuco(9, 3)
+            },
+            v => tiny(v),
+        };
+        let text = serde_json::to_string(&plain).unwrap();
+        assert!(!text.contains("learned_action_std") && !text.contains("other_encoder"));
+        let c = PolicyConfig {
+            learned_action_std: true,
+            other_encoder: true,
+            ..plain.clone()
+        };
+        let base = Policy::new(plain.clone(), 5, &Device::Cpu).unwrap();
+        let policy = Policy::new(c.clone(), 5, &Device::Cpu).unwrap();
+        let extra: Vec<&String> = policy.names()[base.names().len()..].iter().collect();
+        assert_eq!(
+            extra,
+            [
+                "actor_task_encoder.l1.weight",
+                "actor_task_encoder.l1.bias",
+                "actor_task_encoder.l2.weight",
+                "actor_task_encoder.l2.bias",
+                "critic_task_encoder.l1.weight",
+                "critic_task_encoder.l1.bias",
+                "critic_task_encoder.l2.weight",
+                "critic_task_encoder.l2.bias",
+                "control_log_std",
+            ]
+        );
+        let (old, new) = (base.values().unwrap(), policy.values().unwrap());
+        assert_eq!(
+            old[..],
+            new[..old.len()],
+            "{variant:?}: other parameters changed"
+        );
+        assert_eq!(policy.shapes()[old.len()], vec![32, 3]);
+        assert_eq!(new.last().unwrap(), &vec![0.0f32; 9], "log σ starts at 0");
+        assert!(Policy::is_position_embedding("control_log_std"));
+        // Give σ a spread so a constant would be caught.
+        let mut values = new.clone();
+        let last = values.len() - 1;
+        values[last] = (0..9).map(|i| -1.5 + 0.3 * i as f32).collect();
+        policy.set_values(&values).unwrap();
+        let log_std = values[last].clone();
+
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut rows = Vec::new();
+        for i in 0..6 {
+            let (mut t, o, p, a) = control_row(&mut rng, &c, &[i % 3, 7]);
+            if variant == Variant::Cuco {
+                // Raw window codes in the design part.
+                for cell in 0..9 {
+                    for k in 0..9 {
+                        t[cell * c.token_dim + k] = f32::from(rng.gen_range(0u8..5));
+                    }
+                }
+            }
+            rows.push((i % 3 == 0, t, o, p, a));
+        }
+        let batch = batch_of(&c, &rows);
+        let acted = policy.act(&batch, ActMode::Sample, &mut rng).unwrap();
+        let input = PolicyInput::new(&batch, None, policy.device()).unwrap();
+        let out = policy.forward_detached(&input).unwrap();
+        let means = out
+            .control_mean
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let actions: Vec<f32> = input
+            .order
+            .iter()
+            .flat_map(|&r| acted.actions[r].clone())
+            .collect();
+        let ev = policy.evaluate(&input, &actions).unwrap();
+        let lp = ev.log_probs.to_vec1::<f32>().unwrap();
+        let ent = ev.entropy.to_vec1::<f32>().unwrap();
+        for (j, &row) in input.order.iter().enumerate().skip(input.n_design) {
+            let jc = j - input.n_design;
+            let (mut want_lp, mut want_ent) = (0.0, 0.0);
+            for cell in 0..9 {
+                if batch.row(row).act_mask[cell] == 0 {
+                    let std = f64::from(log_std[cell]).exp();
+                    let mu = f64::from(means[jc * 9 + cell]);
+                    want_lp +=
+                        dist::gaussian_log_prob(f64::from(acted.actions[row][cell]), mu, std);
+                    want_ent += dist::gaussian_entropy(std);
+                }
+            }
+            assert!(
+                (f64::from(lp[j]) - want_lp).abs() < 1e-4 * (1.0 + want_lp.abs()),
+                "{variant:?} row {row}: {} vs {want_lp}",
+                lp[j]
+            );
+            assert!((f64::from(ent[j]) - want_ent).abs() < 1e-4 * (1.0 + want_ent.abs()));
+            assert!((acted.log_probs[row] - lp[j]).abs() < 1e-4 * (1.0 + lp[j].abs()));
+        }
+        let loss = (ev.log_probs.sum_all().unwrap() + ev.entropy.sum_all().unwrap()).unwrap();
+        let loss = (loss + ev.values.sum_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in policy.names().iter().zip(policy.vars()) {
+            if name.contains("task_encoder.l2.weight") || name == "control_log_std" {
+                let g = grads.get(var.as_tensor()).expect(name);
+                let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert!(
+                    g.iter().any(|&x| x != 0.0),
+                    "{variant:?}: no gradient reaches {name}"
+                );
+            }
+        }
+    }
+}
