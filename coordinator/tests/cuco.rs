@@ -103,16 +103,23 @@ fn values_named(p: &Policy, prefix: &str) -> Vec<Vec<f32>> {
         .collect()
 }
 
-#[test]
-fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
-    let config = tiny(&[1, 1]);
-    let out = dir("handover");
+/// Runs `config` to its end in a fresh directory; returns the directory,
+/// stage 0's last checkpoint and that stage's trainer resumed from it.
+fn run_to_the_end(config: &CucoConfig, name: &str) -> (PathBuf, PathBuf, Trainer) {
+    let out = dir(name);
     CucoRun::new(config.clone(), out.clone())
         .unwrap()
         .run(|_| {})
         .unwrap();
     let ck0 = config.stage_dir(&out, 0).join(CHECKPOINT_FILE);
     let t0 = Trainer::resume(&ck0, config.stage_dir(&out, 0), None).unwrap();
+    (out, ck0, t0)
+}
+
+#[test]
+fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
+    let config = tiny(&[1, 1]);
+    let (_, ck0, t0) = run_to_the_end(&config, "handover");
     assert_eq!(t0.config().width, 3);
     assert_eq!(t0.config().policy.n_cells, 9);
     assert_eq!(t0.iteration(), 1);
@@ -391,13 +398,7 @@ fn cuco_reads_throwers_task_vector_through_task_encoders_and_a_learned_sigma_tra
     train.policy.learned_action_std = true;
     let config = CucoConfig::new(train, Some(&[2, 1])).unwrap();
     assert_eq!(flags(&config), (true, true));
-    let out = dir("thrower");
-    CucoRun::new(config.clone(), out.clone())
-        .unwrap()
-        .run(|_| {})
-        .unwrap();
-    let ck0 = config.stage_dir(&out, 0).join(CHECKPOINT_FILE);
-    let t0 = Trainer::resume(&ck0, config.stage_dir(&out, 0), None).unwrap();
+    let (out, _, t0) = run_to_the_end(&config, "thrower");
     let log_std = values_named(t0.policy(), "control_log_std");
     assert_eq!(log_std.len(), 1);
     assert_eq!(log_std[0].len(), 9);

@@ -2,7 +2,10 @@
 
 use candle_core::Device;
 use preco_policy::config::{DESIGN_DIM, MODULAR_DIM};
-use preco_policy::{dist, ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
+use preco_policy::{
+    dist, ActMode, Acted, Evaluation, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput,
+    PolicyOutput, Variant,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -52,6 +55,68 @@ fn batch_of(c: &PolicyConfig, rows: &[Row]) -> ObsBatch {
         .unwrap();
     }
     b
+}
+
+/// A tensor's values, flattened.
+fn flat(t: &candle_core::Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// Samples actions for `batch`, then re-evaluates them with the graph
+/// recorded; also the input (rows in network order) and the forward pass.
+fn act_and_evaluate(
+    policy: &Policy,
+    batch: &ObsBatch,
+    rng: &mut StdRng,
+) -> (Acted, PolicyInput, PolicyOutput, Evaluation) {
+    let acted = policy.act(batch, ActMode::Sample, rng).unwrap();
+    let input = PolicyInput::new(batch, None, policy.device()).unwrap();
+    let out = policy.forward_detached(&input).unwrap();
+    let actions: Vec<f32> = input
+        .order
+        .iter()
+        .flat_map(|&r| acted.actions[r].clone())
+        .collect();
+    let ev = policy.evaluate(&input, &actions).unwrap();
+    (acted, input, out, ev)
+}
+
+/// A control row's log-probability and entropy in closed form: the actuator
+/// cells (`act_mask` 0) of `actions` under N(`means`, σ(cell)²).
+fn gaussian_row(
+    act_mask: &[u8],
+    actions: &[f32],
+    means: &[f32],
+    std: impl Fn(usize) -> f64,
+) -> (f64, f64) {
+    let (mut lp, mut ent) = (0.0, 0.0);
+    for (cell, &m) in act_mask.iter().enumerate() {
+        if m == 0 {
+            let (mu, s) = (f64::from(means[cell]), std(cell));
+            lp += dist::gaussian_log_prob(f64::from(actions[cell]), mu, s);
+            ent += dist::gaussian_entropy(s);
+        }
+    }
+    (lp, ent)
+}
+
+/// f32 network arithmetic against f64 closed forms: the re-evaluated
+/// log-probability and entropy, and the rollout's stored log-probability.
+fn assert_closed_form(
+    what: &str,
+    (lp, ent, stored): (f32, f32, f32),
+    (want_lp, want_ent): (f64, f64),
+) {
+    let close = |x: f64, y: f64| (x - y).abs() < 1e-4 * (1.0 + y.abs());
+    assert!(close(f64::from(lp), want_lp), "{what}: {lp} vs {want_lp}");
+    assert!(
+        close(f64::from(ent), want_ent),
+        "{what}: entropy {ent} vs {want_ent}"
+    );
+    assert!(
+        close(f64::from(stored), f64::from(lp)),
+        "{what}: stored {stored} vs {lp}"
+    );
 }
 
 #[test]
@@ -130,18 +195,8 @@ fn masked_tokens_change_no_output() {
             o2.values.to_vec1::<f32>().unwrap(),
             "{variant:?}"
         );
-        let m1 = o1
-            .control_mean
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let m2 = o2
-            .control_mean
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let m1 = flat(&o1.control_mean);
+        let m2 = flat(&o2.control_mean);
         for cell in 0..c.n_cells {
             if !empty.contains(&cell) {
                 assert_eq!(m1[cell], m2[cell], "{variant:?} cell {cell}");
@@ -179,29 +234,11 @@ fn log_probs_and_entropies_match_closed_forms() {
             rows.push((i % 3 == 0, t, o, p, a));
         }
         let batch = batch_of(&c, &rows);
-        let acted = policy.act(&batch, ActMode::Sample, &mut rng).unwrap();
-        let input = PolicyInput::new(&batch, None, policy.device()).unwrap();
-        let out = policy.forward_detached(&input).unwrap();
-        let actions: Vec<f32> = input
-            .order
-            .iter()
-            .flat_map(|&r| acted.actions[r].clone())
-            .collect();
-        let ev = policy.evaluate(&input, &actions).unwrap();
+        let (acted, input, out, ev) = act_and_evaluate(&policy, &batch, &mut rng);
         let lp = ev.log_probs.to_vec1::<f32>().unwrap();
         let ent = ev.entropy.to_vec1::<f32>().unwrap();
-        let logits = out
-            .design_logits
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let means = out
-            .control_mean
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let logits = flat(&out.design_logits);
+        let means = flat(&out.control_mean);
         let n = c.n_cells;
         let std = f64::from(c.action_std);
         for (j, &row) in input.order.iter().enumerate() {
@@ -215,23 +252,15 @@ fn log_probs_and_entropies_match_closed_forms() {
                 }
             } else {
                 let jc = j - input.n_design;
-                for cell in 0..n {
-                    if batch.row(row).act_mask[cell] == 0 {
-                        let mu = f64::from(means[jc * n + cell]);
-                        want_lp += dist::gaussian_log_prob(f64::from(act[cell]), mu, std);
-                        want_ent += dist::gaussian_entropy(std);
-                    }
-                }
+                let mask = batch.row(row).act_mask;
+                (want_lp, want_ent) = gaussian_row(mask, act, &means[jc * n..], |_| std);
             }
-            // f32 network arithmetic against f64 closed forms.
-            assert!(
-                (f64::from(lp[j]) - want_lp).abs() < 1e-4 * (1.0 + want_lp.abs()),
-                "{variant:?} row {row}: {} vs {want_lp}",
-                lp[j]
+            let what = format!("{variant:?} row {row}");
+            assert_closed_form(
+                &what,
+                (lp[j], ent[j], acted.log_probs[row]),
+                (want_lp, want_ent),
             );
-            assert!((f64::from(ent[j]) - want_ent).abs() < 1e-4 * (1.0 + want_ent.abs()));
-            // The rollout's stored log-prob agrees with the re-evaluation.
-            assert!((acted.log_probs[row] - lp[j]).abs() < 1e-4 * (1.0 + lp[j].abs()));
         }
         // Deterministic mode: argmax designs and mean actions.
         let det = policy
@@ -418,42 +447,20 @@ fn a_learned_sigma_and_task_encoders_are_parameters_the_loss_trains() {
             rows.push((i % 3 == 0, t, o, p, a));
         }
         let batch = batch_of(&c, &rows);
-        let acted = policy.act(&batch, ActMode::Sample, &mut rng).unwrap();
-        let input = PolicyInput::new(&batch, None, policy.device()).unwrap();
-        let out = policy.forward_detached(&input).unwrap();
-        let means = out
-            .control_mean
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let actions: Vec<f32> = input
-            .order
-            .iter()
-            .flat_map(|&r| acted.actions[r].clone())
-            .collect();
-        let ev = policy.evaluate(&input, &actions).unwrap();
+        let (acted, input, out, ev) = act_and_evaluate(&policy, &batch, &mut rng);
+        let means = flat(&out.control_mean);
         let lp = ev.log_probs.to_vec1::<f32>().unwrap();
         let ent = ev.entropy.to_vec1::<f32>().unwrap();
         for (j, &row) in input.order.iter().enumerate().skip(input.n_design) {
             let jc = j - input.n_design;
-            let (mut want_lp, mut want_ent) = (0.0, 0.0);
-            for cell in 0..9 {
-                if batch.row(row).act_mask[cell] == 0 {
-                    let std = f64::from(log_std[cell]).exp();
-                    let mu = f64::from(means[jc * 9 + cell]);
-                    want_lp +=
-                        dist::gaussian_log_prob(f64::from(acted.actions[row][cell]), mu, std);
-                    want_ent += dist::gaussian_entropy(std);
-                }
-            }
-            assert!(
-                (f64::from(lp[j]) - want_lp).abs() < 1e-4 * (1.0 + want_lp.abs()),
-                "{variant:?} row {row}: {} vs {want_lp}",
-                lp[j]
+            let want = gaussian_row(
+                batch.row(row).act_mask,
+                &acted.actions[row],
+                &means[jc * 9..],
+                |cell| f64::from(log_std[cell]).exp(),
             );
-            assert!((f64::from(ent[j]) - want_ent).abs() < 1e-4 * (1.0 + want_ent.abs()));
-            assert!((acted.log_probs[row] - lp[j]).abs() < 1e-4 * (1.0 + lp[j].abs()));
+            let what = format!("{variant:?} row {row}");
+            assert_closed_form(&what, (lp[j], ent[j], acted.log_probs[row]), want);
         }
         let loss = (ev.log_probs.sum_all().unwrap() + ev.entropy.sum_all().unwrap()).unwrap();
         let loss = (loss + ev.values.sum_all().unwrap()).unwrap();
