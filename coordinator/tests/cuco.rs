@@ -133,7 +133,7 @@ fn the_stage_hand_over_keeps_the_weights_and_pastes_the_body() {
         .iter()
         .zip(p0.values().unwrap().iter().zip(p1.values().unwrap()))
     {
-        if Policy::is_position_embedding(n) {
+        if Policy::depends_on_sequence_length(n) {
             // ...but the position embeddings are new, for 25 tokens.
             assert_eq!(a.len(), 9 * 16, "{n}");
             assert_eq!(b.len(), 25 * 16, "{n}");

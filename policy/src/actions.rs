@@ -164,21 +164,18 @@ impl Policy {
         }
         if nc > 0 {
             let a = Tensor::from_slice(&actions[nd * n..], (nc, n), dev)?;
-            match &out.control_log_std {
+            let (per_cell, entropy) = match &out.control_log_std {
                 None => {
                     let std = f64::from(self.config().action_std);
                     let z = ((a - &out.control_mean)? / std)?;
                     let per_cell = ((z.sqr()? * -0.5)? - (std.ln() + dist::HALF_LN_2PI))?;
-                    let chosen = (per_cell * &input.actuators)?;
-                    parts_lp.push(chosen.sum(1)?);
-                    control_cell_log_probs = Some(chosen);
                     let h = dist::gaussian_entropy(std);
                     let ent: Vec<f32> = input
                         .n_actuators
                         .iter()
                         .map(|&k| (h * k as f64) as f32)
                         .collect();
-                    parts_ent.push(Tensor::from_vec(ent, nc, dev)?);
+                    (per_cell, Tensor::from_vec(ent, nc, dev)?)
                 }
                 Some(log_std) => {
                     // A learned σ per position (D49): the log-probability
@@ -187,14 +184,15 @@ impl Policy {
                     let z = (a - &out.control_mean)?.broadcast_div(&log_std.exp()?)?;
                     let per_cell =
                         ((z.sqr()? * -0.5)?.broadcast_sub(&log_std)? - dist::HALF_LN_2PI)?;
-                    let chosen = (per_cell * &input.actuators)?;
-                    parts_lp.push(chosen.sum(1)?);
-                    control_cell_log_probs = Some(chosen);
                     let h =
                         ((log_std + (0.5 + dist::HALF_LN_2PI))?.broadcast_mul(&input.actuators))?;
-                    parts_ent.push(h.sum(1)?);
+                    (per_cell, h.sum(1)?)
                 }
-            }
+            };
+            let chosen = (per_cell * &input.actuators)?;
+            parts_lp.push(chosen.sum(1)?);
+            control_cell_log_probs = Some(chosen);
+            parts_ent.push(entropy);
         }
         Ok(Evaluation {
             log_probs: Tensor::cat(&parts_lp, 0)?,

@@ -59,15 +59,16 @@ pub struct PolicyConfig {
     /// Off by default: normalised returns can be negative (decisions D13).
     pub critic_output_relu: bool,
     /// A learned, state-independent log standard deviation per sequence
-    /// position (initialised to 0, σ = 1) in place of `action_std`: CuCo's
-    /// setting for Jumper-v0 (`modular-codesign.md` §1.7; decisions D49).
-    /// Off, the default, stays out of configs and files.
+    /// position (initialised to 0, σ = 1) in place of `action_std`, as CuCo
+    /// has it for Jumper-v0, which preco does not ship (`modular-codesign.md`
+    /// §1.7; decisions D49): a config-file option. Off, the default, stays
+    /// out of configs and files.
     #[serde(default, skip_serializing_if = "is_false")]
     pub learned_action_std: bool,
     /// The task vector passes through an MLP `k → 32 → k` (ReLU after both
     /// layers), one for the actor and one for the critic, before the
     /// decoders read it: ModularEvoGym's `use_other_obs_encoder`, which CuCo
-    /// sets for Jumper-v0 and Thrower-v0 (§1.6; D49). Off by default.
+    /// sets for Thrower-v0 (and Jumper-v0; §1.6; D49). Off by default.
     #[serde(default, skip_serializing_if = "is_false")]
     pub other_encoder: bool,
 }

@@ -104,6 +104,16 @@ struct Layout {
     log_std: Option<usize>,
 }
 
+impl Layout {
+    fn actor_task_encoder(&self) -> Option<TaskEncoder> {
+        self.task_encoders.map(|(a, _)| a)
+    }
+
+    fn critic_task_encoder(&self) -> Option<TaskEncoder> {
+        self.task_encoders.map(|(_, c)| c)
+    }
+}
+
 /// One named parameter's initial values.
 struct InitParam {
     name: String,
@@ -496,15 +506,13 @@ impl Policy {
         // What every decoder reads beside the encoder output: the task
         // vector (through each side's task encoder, if any) and the raw token
         // of each cell.
-        let (ctx, critic_ctx) = match l.task_encoders {
-            None => {
-                let ctx = head_context(&x.other, &x.tokens)?;
-                (ctx.clone(), ctx)
-            }
-            Some((a, cr)) => (
-                head_context(&task_vector(p, Some(a), &x.other)?, &x.tokens)?,
-                head_context(&task_vector(p, Some(cr), &x.other)?, &x.tokens)?,
-            ),
+        let ctx = head_context(
+            &task_vector(p, l.actor_task_encoder(), &x.other)?,
+            &x.tokens,
+        )?;
+        let critic_ctx = match l.critic_task_encoder() {
+            None => ctx.clone(),
+            e => head_context(&task_vector(p, e, &x.other)?, &x.tokens)?,
         };
         // Critic and actor are independent: run them side by side (candle's
         // CPU kernels are single-threaded, decisions D18).
@@ -595,7 +603,7 @@ impl Policy {
             let tokens = Tensor::cat(&[&(&windows / 3.0)?, &control], 0)?;
             let zeros = Tensor::zeros((nd, c.other_dim), DType::F32, dev)?;
             let other = Tensor::cat(&[&zeros, &control_other], 0)?;
-            let other = task_vector(p, l.task_encoders.map(|(_, e)| e), &other)?;
+            let other = task_vector(p, l.critic_task_encoder(), &other)?;
             let enc = encode(p, &l.critic, c, &tokens, &x.key_bias)?;
             let ctx = head_context(&other, &tokens)?;
             let v = heads(p, &enc, &ctx, &[(l.value_head, 0, b, Act::Relu)])?.remove(0);
@@ -617,7 +625,7 @@ impl Policy {
             let mean = if nc > 0 {
                 let bias = x.key_bias.narrow(0, nd, nc)?.contiguous()?;
                 let enc = encode(p, &l.actor, c, &control, &bias)?;
-                let other = task_vector(p, l.task_encoders.map(|(e, _)| e), &control_other)?;
+                let other = task_vector(p, l.actor_task_encoder(), &control_other)?;
                 let ctx = head_context(&other, &control)?;
                 heads(p, &enc, &ctx, &[(l.control_head, 0, nc, Act::Tanh)])?
                     .remove(0)
@@ -641,7 +649,7 @@ impl Policy {
     /// The parameters that depend on the sequence length N: each encoder's
     /// position embedding (`*.position`), and the learned per-position log
     /// standard deviation.
-    pub fn is_position_embedding(name: &str) -> bool {
+    pub fn depends_on_sequence_length(name: &str) -> bool {
         name.ends_with(".position") || name == LOG_STD
     }
 
@@ -665,7 +673,7 @@ impl Policy {
             });
         }
         for (i, name) in fresh.names.iter().enumerate() {
-            if Policy::is_position_embedding(name) {
+            if Policy::depends_on_sequence_length(name) {
                 continue;
             }
             if values[i].len() != old[i].len() {

@@ -289,7 +289,7 @@ fn a_new_sequence_length_keeps_every_weight_but_the_position_embeddings() {
     );
     let mut positions = 0;
     for (i, name) in q.names().iter().enumerate() {
-        if Policy::is_position_embedding(name) {
+        if Policy::depends_on_sequence_length(name) {
             positions += 1;
             assert_eq!(q.shapes()[i], vec![25, 64], "{name}");
             assert_eq!(qv[i], fv[i], "{name}: drawn afresh from the new seed");

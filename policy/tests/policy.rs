@@ -424,7 +424,7 @@ fn a_learned_sigma_and_task_encoders_are_parameters_the_loss_trains() {
         );
         assert_eq!(policy.shapes()[old.len()], vec![32, 3]);
         assert_eq!(new.last().unwrap(), &vec![0.0f32; 9], "log σ starts at 0");
-        assert!(Policy::is_position_embedding("control_log_std"));
+        assert!(Policy::depends_on_sequence_length("control_log_std"));
         // Give σ a spread so a constant would be caught.
         let mut values = new.clone();
         let last = values.len() - 1;
