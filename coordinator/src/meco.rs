@@ -34,7 +34,7 @@ use crate::train::{
 use candle_core::Device;
 use preco_actor::EvalResult;
 use preco_envs::TaskId;
-use preco_learner::{linear_lr, Learner, LossStats, UpdateStats};
+use preco_learner::{linear_lr, DesignBaseline, Learner, LossStats, UpdateStats};
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::{Policy, PolicyError};
 use preco_streams::{stream, UPDATE_STREAM};
@@ -643,6 +643,13 @@ fn check_config(config: TrainConfig, settings: &MecoSettings) -> Result<TrainCon
         return Err(TrainError::Config(format!(
             "ppo.design_batch_iterations = {k}: MeCo's inner loops update the design every iteration"
         )));
+    }
+    if config.ppo.design_baseline == DesignBaseline::Episode {
+        // An episode open at the end of an inner loop would never close:
+        // the next loop starts a fresh learner (D51).
+        return Err(TrainError::Config(
+            "ppo.design_baseline = episode: MeCo's inner learners live one outer step, shorter than the episodes they would follow".into(),
+        ));
     }
     Ok(config)
 }

@@ -1116,6 +1116,11 @@ impl Trainer {
                 "design rows' advantages taken against the update's bodies (decisions D47)"
             );
         }
+        if p.design_baseline == DesignBaseline::Episode {
+            tracing::info!(
+                "each body judged by its whole episode's return against the bodies whose episodes ended with it (decisions D51)"
+            );
+        }
         if self.config.invalid_design == InvalidDesign::KeepLargestPart {
             tracing::info!(
                 "an invalid sampled design keeps its largest actuated part (decisions D44)"

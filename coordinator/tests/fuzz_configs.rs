@@ -100,7 +100,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 prop::option::weighted(0.2, wild_f64()),
                 pick(&["", "end", "keep-largest-part"]),
                 wild_count(),
-                pick(&["", "critic", "population", "Population", "pop"]),
+                pick(&["", "critic", "population", "episode", "Population", "pop"]),
                 prop::collection::vec(prop_oneof![4 => 1..5u32, 1 => any::<u32>()], 0..3),
             ),
         ),
@@ -574,6 +574,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 prop::option::of(prop::sample::select(vec![
                     DesignBaseline::Critic,
                     DesignBaseline::Population,
+                    DesignBaseline::Episode,
                 ])),
             ),
         ),

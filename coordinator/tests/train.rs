@@ -4,6 +4,7 @@
 mod common;
 use common::metrics_without_timings;
 use preco_coordinator::{timing_path, TrainConfig, Trainer, CHECKPOINT_FILE};
+use preco_learner::DesignBaseline;
 use preco_policy::store::TensorFile;
 use preco_policy::PolicyConfig;
 use std::path::{Path, PathBuf};
@@ -294,6 +295,68 @@ fn design_rows_wait_for_their_batch_and_a_resumed_run_holds_the_same_ones() {
         &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
     );
     std::fs::remove_dir_all(&whole).ok();
+    std::fs::remove_dir_all(&half).ok();
+}
+
+#[test]
+fn bodies_judged_by_whole_episodes_wait_for_them_and_a_resumed_run_follows_the_same_ones() {
+    // Thrower-v0 with 320 steps per environment: each iteration ends the
+    // episode its first design row opened and opens the next 20 steps
+    // before its end, so every checkpoint holds open episodes.
+    let tasks = ["Thrower-v0"];
+    let config = |iterations, baseline| {
+        let mut c = tiny(&tasks, iterations);
+        c.steps_per_task = 960;
+        c.lr_horizon = Some(4);
+        c.eval_interval = 1;
+        c.ppo.design_baseline = baseline;
+        c
+    };
+    let open_rows = |d: &Path| -> usize {
+        let f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
+        f.meta("learner/open_episodes/rows", d)
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let run = |name: &str, c: TrainConfig| {
+        let d = dir(name);
+        let mut t = Trainer::new(c, d.clone()).unwrap();
+        t.run(|_| {}).unwrap();
+        (t, d)
+    };
+    let (whole, whole_dir) = run("ep-whole", config(4, DesignBaseline::Episode));
+    assert_eq!(open_rows(&whole_dir), 3, "one open episode per environment");
+    let (reference, d) = run("ep-ref", config(4, DesignBaseline::Critic));
+    assert_ne!(
+        whole.policy().values().unwrap(),
+        reference.policy().values().unwrap()
+    );
+    let f = TensorFile::load(&d.join(CHECKPOINT_FILE)).unwrap();
+    assert!(
+        !f.metadata
+            .keys()
+            .any(|k| k.starts_with("learner/open_episodes")),
+        "the reference's checkpoint keeps its bytes"
+    );
+    std::fs::remove_dir_all(&d).ok();
+
+    // Stopped after 2 iterations and resumed, it follows the same episodes
+    // to the same bytes as the run that never stopped.
+    let half = dir("ep-half");
+    Trainer::new(config(2, DesignBaseline::Episode), half.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    assert_eq!(open_rows(&half), 3);
+    let mut rest = Trainer::resume(&half.join(CHECKPOINT_FILE), half.clone(), Some(4)).unwrap();
+    rest.run(|_| {}).unwrap();
+    assert_same_bytes(
+        &whole_dir,
+        &half,
+        &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
+    );
+    std::fs::remove_dir_all(&whole_dir).ok();
     std::fs::remove_dir_all(&half).ok();
 }
 

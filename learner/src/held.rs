@@ -13,6 +13,77 @@ use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::{ObsBatch, PolicyConfig, PolicyError};
 use std::path::Path;
 
+/// One update's rows, column-aligned: observations, actions, the acting
+/// policy's log-probabilities and values, returns, and whether an older
+/// policy than the learner's acted (D20's stale rows).
+#[derive(Debug)]
+pub(crate) struct UpdateRows {
+    pub obs: ObsBatch,
+    pub actions: Vec<f32>,
+    pub old_lp: Vec<f32>,
+    pub old_v: Vec<f32>,
+    pub returns: Vec<f32>,
+    pub stale: Vec<bool>,
+}
+
+impl UpdateRows {
+    /// No rows.
+    pub fn new(config: &PolicyConfig) -> UpdateRows {
+        UpdateRows {
+            obs: ObsBatch::new(config),
+            actions: Vec::new(),
+            old_lp: Vec::new(),
+            old_v: Vec::new(),
+            returns: Vec::new(),
+            stale: Vec::new(),
+        }
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    /// Appends held rows: they acted under older weights, so they are stale.
+    pub fn extend_held(&mut self, held: &HeldDesignRows) -> Result<(), PolicyError> {
+        self.obs.extend(&held.obs)?;
+        self.stale.extend(std::iter::repeat_n(true, held.len()));
+        self.actions.extend_from_slice(&held.actions);
+        self.old_lp.extend_from_slice(&held.log_probs);
+        self.old_v.extend_from_slice(&held.values);
+        self.returns.extend_from_slice(&held.returns);
+        Ok(())
+    }
+
+    /// The rows where `keep` is true, in order.
+    pub fn retain(&self, keep: &[bool]) -> Result<UpdateRows, PolicyError> {
+        let n = self.obs.n_cells;
+        let mut out = UpdateRows {
+            obs: ObsBatch {
+                n_cells: n,
+                token_dim: self.obs.token_dim,
+                other_dim: self.obs.other_dim,
+                ..ObsBatch::default()
+            },
+            actions: Vec::new(),
+            old_lp: Vec::new(),
+            old_v: Vec::new(),
+            returns: Vec::new(),
+            stale: Vec::new(),
+        };
+        for i in (0..self.len()).filter(|&i| keep[i]) {
+            out.obs.push(self.obs.row(i))?;
+            out.actions
+                .extend_from_slice(&self.actions[i * n..(i + 1) * n]);
+            out.old_lp.push(self.old_lp[i]);
+            out.old_v.push(self.old_v[i]);
+            out.returns.push(self.returns[i]);
+            out.stale.push(self.stale[i]);
+        }
+        Ok(out)
+    }
+}
+
 /// Design rows of earlier updates, waiting for their batch.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HeldDesignRows {
@@ -55,36 +126,40 @@ impl HeldDesignRows {
         self.obs.is_empty()
     }
 
-    /// Holds the design rows among `obs` (with their actions, log-probs,
-    /// values and returns, row-aligned with `obs`) and counts one more
-    /// update.
-    pub fn hold(
-        &mut self,
-        obs: &ObsBatch,
-        actions: &[f32],
-        log_probs: &[f32],
-        values: &[f32],
-        returns: &[f32],
-    ) -> Result<(), PolicyError> {
-        let n = obs.n_cells;
-        for i in (0..obs.len()).filter(|&i| obs.design[i]) {
-            self.obs.push(obs.row(i))?;
-            self.actions.extend_from_slice(&actions[i * n..(i + 1) * n]);
-            self.log_probs.push(log_probs[i]);
-            self.values.push(values[i]);
-            self.returns.push(returns[i]);
+    /// Holds the design rows among `rows` and counts one more update.
+    pub(crate) fn hold(&mut self, rows: &UpdateRows) -> Result<(), PolicyError> {
+        for i in (0..rows.obs.len()).filter(|&i| rows.obs.design[i]) {
+            self.push_row(rows, i)?;
         }
         self.iterations += 1;
         Ok(())
     }
 
+    /// Holds row `i` of `rows`.
+    pub(crate) fn push_row(&mut self, rows: &UpdateRows, i: usize) -> Result<(), PolicyError> {
+        let n = rows.obs.n_cells;
+        self.obs.push(rows.obs.row(i))?;
+        self.actions
+            .extend_from_slice(&rows.actions[i * n..(i + 1) * n]);
+        self.log_probs.push(rows.old_lp[i]);
+        self.values.push(rows.old_v[i]);
+        self.returns.push(rows.returns[i]);
+        Ok(())
+    }
+
     /// Writes the held rows into the learner's checkpoint namespace.
     pub fn write(&self, f: &mut TensorFile) {
+        self.write_at(PREFIX, f);
+    }
+
+    /// Writes the rows under `prefix` (`{prefix}/iterations`, `/rows`, and
+    /// one array per field).
+    pub(crate) fn write_at(&self, prefix: &str, f: &mut TensorFile) {
         f.metadata
-            .insert(format!("{PREFIX}/iterations"), self.iterations.to_string());
+            .insert(format!("{prefix}/iterations"), self.iterations.to_string());
         let rows = self.len();
         f.metadata
-            .insert(format!("{PREFIX}/rows"), rows.to_string());
+            .insert(format!("{prefix}/rows"), rows.to_string());
         if rows == 0 {
             return;
         }
@@ -92,7 +167,7 @@ impl HeldDesignRows {
         let (n, fd, k) = (o.n_cells, o.token_dim, o.other_dim);
         let f32s = |f: &mut TensorFile, name: &str, shape: Vec<usize>, v: &[f32]| {
             f.insert(
-                format!("{PREFIX}/{name}"),
+                format!("{prefix}/{name}"),
                 shape,
                 ArrayData::F32(v.to_vec()),
             );
@@ -100,9 +175,9 @@ impl HeldDesignRows {
         let flags = |v: &[u8]| ArrayData::I64(v.iter().map(|&x| i64::from(x)).collect());
         f32s(f, "tokens", vec![rows, n, fd], &o.tokens);
         f32s(f, "other", vec![rows, k], &o.other);
-        f.insert(format!("{PREFIX}/pad"), vec![rows, n], flags(&o.pad));
+        f.insert(format!("{prefix}/pad"), vec![rows, n], flags(&o.pad));
         f.insert(
-            format!("{PREFIX}/act_mask"),
+            format!("{prefix}/act_mask"),
             vec![rows, n],
             flags(&o.act_mask),
         );
@@ -120,6 +195,16 @@ impl HeldDesignRows {
         config: &PolicyConfig,
         path: &Path,
     ) -> Result<HeldDesignRows, LearnerError> {
+        HeldDesignRows::read_at(PREFIX, f, config, path)
+    }
+
+    /// Reads rows written by `write_at(prefix, ..)`.
+    pub(crate) fn read_at(
+        prefix: &str,
+        f: &TensorFile,
+        config: &PolicyConfig,
+        path: &Path,
+    ) -> Result<HeldDesignRows, LearnerError> {
         let mut held = HeldDesignRows::new(config);
         let bad = |message: String| {
             LearnerError::Policy(PolicyError::File {
@@ -128,7 +213,7 @@ impl HeldDesignRows {
             })
         };
         let count = |key: &str| -> Result<Option<usize>, LearnerError> {
-            let key = format!("{PREFIX}/{key}");
+            let key = format!("{prefix}/{key}");
             match f.metadata.get(&key) {
                 None => Ok(None),
                 Some(v) => v
@@ -145,7 +230,7 @@ impl HeldDesignRows {
             return Ok(held);
         }
         let (n, fd, k) = (held.obs.n_cells, held.obs.token_dim, held.obs.other_dim);
-        let name = |s: &str| format!("{PREFIX}/{s}");
+        let name = |s: &str| format!("{prefix}/{s}");
         let flags = |s: &str| -> Result<Vec<u8>, LearnerError> {
             f.i64(&name(s), &[rows, n], path)?
                 .iter()

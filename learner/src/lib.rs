@@ -23,6 +23,7 @@
 //! [`TrajectoryBatch`]: preco_policy::trajectory::TrajectoryBatch
 
 pub mod adam;
+pub mod episodes;
 pub mod held;
 pub mod inbox;
 pub mod ppo;

@@ -6,7 +6,8 @@
 //! control steps ([`ActionRatio`], decisions D20).
 
 use crate::adam::{clip_grad_norm, Adam};
-use crate::held::HeldDesignRows;
+use crate::episodes::OpenEpisodes;
+use crate::held::{HeldDesignRows, UpdateRows};
 use crate::LearnerError;
 use candle_core::{Tensor, Var};
 use preco_policy::store::TensorFile;
@@ -118,6 +119,13 @@ pub enum DesignBaseline {
     /// it. The critic's error at the design state, common to every body of
     /// an iteration, no longer pushes the body distribution (D47).
     Population,
+    /// A body is judged by its whole episode: a design row's advantage is
+    /// the undiscounted sum of the rewards its episode earned (the
+    /// evaluation's measure, where GAE's γλ weighs the first few dozen
+    /// steps), normalised among the design rows whose episodes ended in the
+    /// same update. A design row waits, untrained, for the update in which
+    /// its episode ends (D51).
+    Episode,
 }
 
 impl DesignBaseline {
@@ -132,6 +140,7 @@ impl DesignBaseline {
         match self {
             DesignBaseline::Critic => "critic",
             DesignBaseline::Population => "population",
+            DesignBaseline::Episode => "episode",
         }
     }
 }
@@ -145,13 +154,15 @@ impl std::fmt::Display for DesignBaseline {
 impl std::str::FromStr for DesignBaseline {
     type Err = String;
 
-    /// `critic` or `population`; the CLI and the wire read the same words.
+    /// `critic`, `population` or `episode`; the CLI and the wire read the
+    /// same words.
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "critic" => Ok(DesignBaseline::Critic),
             "population" => Ok(DesignBaseline::Population),
+            "episode" => Ok(DesignBaseline::Episode),
             _ => Err(format!(
-                "{s:?} is not a design baseline (critic, population)"
+                "{s:?} is not a design baseline (critic, population, episode)"
             )),
         }
     }
@@ -334,6 +345,17 @@ impl PpoConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, v.to_string(), "must be a number ≥ 0");
             }
+        }
+        if let (DesignBaseline::Episode, Some(k)) =
+            (self.design_baseline, self.design_batch_iterations)
+        {
+            // A design row trains in the update its episode ends in (D51),
+            // not in a batch of K updates (D46).
+            return bad(
+                "design_batch_iterations",
+                k.to_string(),
+                "does not combine with design_baseline = episode",
+            );
         }
         if let ValueClip::Range(c) = self.value_clip {
             if !ValueClip::valid_range(c) {
@@ -734,6 +756,9 @@ pub struct Learner {
     /// Design rows waiting for their design batch (D46; empty without
     /// `design_batch_iterations`).
     pub held_design: HeldDesignRows,
+    /// Design rows whose episodes have not ended (D51; empty unless
+    /// `design_baseline` is `episode`).
+    pub open_episodes: OpenEpisodes,
 }
 
 impl Learner {
@@ -742,12 +767,14 @@ impl Learner {
         let sizes: Vec<usize> = policy.vars().iter().map(|v| v.elem_count()).collect();
         let adam = Adam::new(&sizes, config.adam_eps);
         let held_design = HeldDesignRows::new(policy.config());
+        let open_episodes = OpenEpisodes::new(policy.config());
         Learner {
             policy,
             adam,
             config,
             version: 0,
             held_design,
+            open_episodes,
         }
     }
 
@@ -787,10 +814,7 @@ impl Learner {
             ..self.config.clone()
         };
         cfg.validate()?;
-        let mut obs = ObsBatch::new(self.policy.config());
-        let (mut actions, mut old_lp, mut old_v, mut returns) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let mut stale = Vec::new();
+        let mut rows = UpdateRows::new(self.policy.config());
         for t in batches {
             t.validate().map_err(LearnerError::Trajectory)?;
             if t.policy_version != self.version {
@@ -801,15 +825,16 @@ impl Learner {
                     "off-policy trajectory (stale version)"
                 );
             }
-            obs.extend(&t.obs)?;
-            stale.extend(std::iter::repeat_n(
+            rows.obs.extend(&t.obs)?;
+            rows.stale.extend(std::iter::repeat_n(
                 t.policy_version != self.version,
                 t.len(),
             ));
-            actions.extend_from_slice(&t.actions);
-            old_lp.extend_from_slice(&t.log_probs);
-            old_v.extend_from_slice(&t.values);
-            returns.extend(compute_returns(t, cfg.gamma, cfg.gae_lambda));
+            rows.actions.extend_from_slice(&t.actions);
+            rows.old_lp.extend_from_slice(&t.log_probs);
+            rows.old_v.extend_from_slice(&t.values);
+            rows.returns
+                .extend(compute_returns(t, cfg.gamma, cfg.gae_lambda));
         }
         if cfg.design_batch_iterations.is_some() {
             if design_update {
@@ -819,17 +844,48 @@ impl Learner {
                     &mut self.held_design,
                     HeldDesignRows::new(self.policy.config()),
                 );
-                obs.extend(&held.obs)?;
-                stale.extend(std::iter::repeat_n(true, held.len()));
-                actions.extend_from_slice(&held.actions);
-                old_lp.extend_from_slice(&held.log_probs);
-                old_v.extend_from_slice(&held.values);
-                returns.extend_from_slice(&held.returns);
+                rows.extend_held(&held)?;
             } else {
-                self.held_design
-                    .hold(&obs, &actions, &old_lp, &old_v, &returns)?;
+                self.held_design.hold(&rows)?;
             }
         }
+        // D51: design rows train in the update their episode ends in.
+        let mut episode_returns = None;
+        if cfg.design_baseline == DesignBaseline::Episode {
+            let open = std::mem::replace(
+                &mut self.open_episodes,
+                OpenEpisodes::new(self.policy.config()),
+            );
+            let carried_from = rows.len();
+            rows.extend_held(&open.rows)?;
+            let followed = open.follow(batches, carried_from);
+            for (row, column, earned) in followed.still_open {
+                self.open_episodes.push(&rows, row, column, earned)?;
+            }
+            tracing::debug!(
+                carried = open.len(),
+                open = self.open_episodes.len(),
+                "design rows waiting for their episodes"
+            );
+            rows = rows.retain(&followed.trains)?;
+            episode_returns = Some(
+                followed
+                    .episode_returns
+                    .into_iter()
+                    .zip(&followed.trains)
+                    .filter(|(_, &t)| t)
+                    .map(|(r, _)| r)
+                    .collect::<Vec<Option<f32>>>(),
+            );
+        }
+        let UpdateRows {
+            obs,
+            actions,
+            old_lp,
+            old_v,
+            returns,
+            stale,
+        } = rows;
         let rows = obs.len();
         let mb_size = rows / cfg.minibatches.max(1);
         if mb_size == 0 {
@@ -859,8 +915,20 @@ impl Learner {
             .iter()
             .map(|a| ((a - mean) / (std + 1e-5)) as f32)
             .collect();
-        if cfg.design_baseline == DesignBaseline::Population {
-            population_design_advantages(&raw_adv, &obs.design, &mut adv);
+        match (cfg.design_baseline, &episode_returns) {
+            (DesignBaseline::Population, _) => {
+                population_design_advantages(&raw_adv, &obs.design, &mut adv);
+            }
+            (DesignBaseline::Episode, Some(episode_returns)) => {
+                // Every design row left here has its episode's return.
+                let fitness: Vec<f64> = raw_adv
+                    .iter()
+                    .zip(episode_returns)
+                    .map(|(&a, r)| r.map_or(a, f64::from))
+                    .collect();
+                population_design_advantages(&fitness, &obs.design, &mut adv);
+            }
+            _ => {}
         }
 
         let mut stats = UpdateStats {
@@ -1067,6 +1135,9 @@ impl Learner {
         if self.config.design_batch_iterations.is_some() {
             self.held_design.write(f);
         }
+        if self.config.design_baseline == DesignBaseline::Episode {
+            self.open_episodes.write(f)?;
+        }
         Ok(())
     }
 
@@ -1093,6 +1164,7 @@ impl Learner {
             .adam
             .read(learner.policy.names(), &learner.policy.shapes(), f, path)?;
         learner.held_design = HeldDesignRows::read(f, learner.policy.config(), path)?;
+        learner.open_episodes = OpenEpisodes::read(f, learner.policy.config(), path)?;
         let version = f.meta("learner/version", path)?;
         learner.version = version.parse().map_err(|_| {
             LearnerError::Policy(preco_policy::PolicyError::File {

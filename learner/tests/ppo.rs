@@ -1012,14 +1012,18 @@ fn a_population_baseline_changes_only_updates_that_hold_design_rows() {
 }
 
 #[test]
-fn a_design_baseline_reads_and_writes_critic_or_population_and_names_a_bad_one() {
-    for b in [DesignBaseline::Critic, DesignBaseline::Population] {
+fn a_design_baseline_reads_and_writes_critic_population_or_episode_and_names_a_bad_one() {
+    for b in [
+        DesignBaseline::Critic,
+        DesignBaseline::Population,
+        DesignBaseline::Episode,
+    ] {
         assert_eq!(b.name().parse::<DesignBaseline>(), Ok(b));
         assert_eq!(b.to_string(), b.name());
     }
     let e = "pop".parse::<DesignBaseline>().unwrap_err();
     assert!(
-        e.contains("\"pop\"") && e.contains("critic, population"),
+        e.contains("\"pop\"") && e.contains("critic, population, episode"),
         "{e}"
     );
     // The reference's setting stays out of a config's bytes.
@@ -1036,4 +1040,164 @@ fn a_design_baseline_reads_and_writes_critic_or_population_and_names_a_bad_one()
     );
     let back: PpoConfig = serde_json::from_str(&text).unwrap();
     assert_eq!(back.design_baseline, DesignBaseline::Population);
+    // A body's episode ends in one update, not in a batch of K (D46, D51).
+    let e = PpoConfig {
+        design_baseline: DesignBaseline::Episode,
+        design_batch_iterations: Some(2),
+        ..PpoConfig::default()
+    }
+    .validate()
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("ppo.design_batch_iterations = 2")
+            && e.contains("does not combine with design_baseline = episode"),
+        "{e}"
+    );
+}
+
+/// The design head's parameters, in order.
+fn design_head(learner: &Learner) -> Vec<Vec<f32>> {
+    let values = learner.policy.values().unwrap();
+    learner
+        .policy
+        .names()
+        .iter()
+        .zip(values)
+        .filter(|(n, _)| n.starts_with("design_head."))
+        .map(|(_, v)| v)
+        .collect()
+}
+
+/// A learner judging bodies by their whole episodes, and two 8-step
+/// batches of four toy environments: the first holds their design rows and
+/// the first 7 control steps of each episode (11 steps long), the second
+/// ends those episodes at its step 2 and designs again at step 3.
+fn episode_learner_and_batches() -> (Learner, [TrajectoryBatch; 2]) {
+    let c = tiny(10, 4);
+    let learner = Learner::new(
+        Policy::new(c, 8, &Device::Cpu).unwrap(),
+        PpoConfig {
+            design_baseline: DesignBaseline::Episode,
+            ..PpoConfig::default()
+        },
+    );
+    let mut rng = StdRng::seed_from_u64(1);
+    let mut envs = toy_envs(4);
+    let first = collect(&learner, &mut envs, 8, &mut rng);
+    let second = collect(&learner, &mut envs, 8, &mut rng);
+    (learner, [first, second])
+}
+
+/// The reward each of `t`'s columns earned from step `from` on, summed in
+/// step order.
+fn column_earnings(t: &TrajectoryBatch, from: usize) -> Vec<f32> {
+    (0..t.n_envs)
+        .map(|env| {
+            (from..t.horizon)
+                .map(|step| t.rewards[step * t.n_envs + env])
+                .fold(0.0f32, |a, r| a + r)
+        })
+        .collect()
+}
+
+#[test]
+fn an_episode_baseline_trains_each_design_row_in_the_update_its_episode_ends_in() {
+    let (mut learner, [first, second]) = episode_learner_and_batches();
+    assert_eq!(first.obs.design.iter().filter(|&&d| d).count(), 4);
+    let initial = design_head(&learner);
+    let mut rng = StdRng::seed_from_u64(2);
+
+    // The first update's episodes go on: its design rows wait, and the
+    // design head gets no gradient (Adam has no momentum yet).
+    let s = learner
+        .update(std::slice::from_ref(&first), 1e-3, &mut rng)
+        .unwrap();
+    assert_eq!((s.samples, s.design_samples), (28, 0));
+    assert_eq!(design_head(&learner), initial);
+    let open = &learner.open_episodes;
+    assert_eq!(open.len(), 4);
+    assert_eq!(open.earned, column_earnings(&first, 0));
+    let envs: Vec<(String, usize, usize)> = open
+        .columns
+        .iter()
+        .map(|c| (c.task.clone(), c.shard, c.env))
+        .collect();
+    assert_eq!(
+        envs,
+        (0..4)
+            .map(|e| ("toy".to_string(), 0, e))
+            .collect::<Vec<_>>()
+    );
+
+    // The second ends them: the four carried rows train (the batch's own
+    // four new design rows wait in their turn), and the design moves.
+    let s = learner
+        .update(std::slice::from_ref(&second), 1e-3, &mut rng)
+        .unwrap();
+    assert_eq!((s.samples, s.design_samples), (32, 4));
+    assert_ne!(design_head(&learner), initial);
+    assert_eq!(learner.open_episodes.len(), 4);
+    assert_eq!(learner.open_episodes.earned, column_earnings(&second, 3));
+
+    // The reference's baseline trains the first batch's design rows at once.
+    let (reference, _) = episode_learner_and_batches();
+    let mut reference = Learner {
+        config: PpoConfig::default(),
+        ..reference
+    };
+    let s = reference
+        .update(&[first], 1e-3, &mut StdRng::seed_from_u64(2))
+        .unwrap();
+    assert_eq!((s.samples, s.design_samples), (32, 4));
+    assert_ne!(design_head(&reference), initial);
+}
+
+#[test]
+fn open_episodes_round_trip_through_a_checkpoint_and_a_resumed_learner_follows_them_to_the_same_weights(
+) {
+    let (mut learner, [first, second]) = episode_learner_and_batches();
+    learner
+        .update(&[first], 1e-3, &mut StdRng::seed_from_u64(2))
+        .unwrap();
+    let (f, path, back) = through_a_file(&learner, "preco-open-episodes");
+    assert_eq!(back.open_episodes, learner.open_episodes);
+    let (mut a, mut b) = (learner, back);
+    a.update(
+        std::slice::from_ref(&second),
+        1e-3,
+        &mut StdRng::seed_from_u64(3),
+    )
+    .unwrap();
+    b.update(&[second], 1e-3, &mut StdRng::seed_from_u64(3))
+        .unwrap();
+    assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
+    assert_eq!(a.open_episodes, b.open_episodes);
+
+    let refused = |f: &TensorFile| {
+        Learner::read(f, &path, &Device::Cpu)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    let mut bad = f.clone();
+    bad.metadata
+        .insert("learner/open_episodes/columns".into(), "[]".into());
+    let e = refused(&bad);
+    assert!(
+        e.contains("learner/open_episodes/columns") && e.contains("0 columns for 4 open rows"),
+        "{e}"
+    );
+    let mut bad = f.clone();
+    bad.metadata
+        .insert("learner/open_episodes/columns".into(), "{".into());
+    assert!(refused(&bad).contains("learner/open_episodes/columns"));
+    let mut bad = f;
+    bad.insert(
+        "learner/open_episodes/earned",
+        vec![3],
+        ArrayData::F32(vec![0.0; 3]),
+    );
+    assert!(refused(&bad).contains("learner/open_episodes/earned"));
+    std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }

@@ -183,8 +183,10 @@ pub struct RunFlags {
     design_batch_iterations: Option<usize>,
     /// What a design row's advantage is measured against: `critic` (the
     /// critic's value of the design state, normalised with every row; the
-    /// reference and the default) or `population` (each body against the
-    /// mean and std of the bodies in its update; decisions D47).
+    /// reference and the default), `population` (each body against the
+    /// mean and std of the bodies in its update; decisions D47) or
+    /// `episode` (each body's whole-episode return against the bodies whose
+    /// episodes ended in its update; decisions D51).
     #[arg(long)]
     design_baseline: Option<DesignBaseline>,
     /// What a sampled design that breaks EvoGym's validity rule (one

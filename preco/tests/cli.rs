@@ -787,10 +787,40 @@ fn a_population_design_baseline_shows_in_the_settings_and_a_bad_one_or_one_for_c
     let e = walker_refusal(out, "--design-baseline", "pop");
     assert!(
         e.contains("--design-baseline")
-            && e.contains("\"pop\" is not a design baseline (critic, population)"),
+            && e.contains("\"pop\" is not a design baseline (critic, population, episode)"),
         "{e}"
     );
     refused_for_algorithms(out, &["cuco", "ga"], "--design-baseline", "population");
+}
+
+#[test]
+fn an_episode_design_baseline_shows_in_the_settings_and_one_for_meco_cuco_ga_or_a_design_batch_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-episode-baseline");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    assert_eq!(
+        ppo_option_setting(out, "design_baseline", &["--design-baseline", "episode"]),
+        "episode"
+    );
+    refused_for_algorithms(out, &["meco", "cuco", "ga"], "--design-baseline", "episode");
+    let o = walker_train(
+        out,
+        &[
+            "--design-baseline",
+            "episode",
+            "--design-batch-iterations",
+            "2",
+        ],
+    );
+    assert_ne!(o.status.code(), Some(0));
+    let e = stderr(&o);
+    assert!(
+        e.contains(
+            "ppo.design_batch_iterations = 2: does not combine with design_baseline = episode"
+        ) && !e.contains("panicked"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -164,7 +164,10 @@ fn an_actor_killed_mid_job_loses_nothing() {
 #[test]
 fn a_learner_killed_and_restarted_resumes_to_the_same_bytes() {
     let mut c = Cluster::start("learner-kill", 2);
-    let flags = job_flags("10", "256");
+    let mut flags = job_flags("10", "256");
+    // Bodies judged by whole episodes (decisions D51): the learner's open
+    // episodes, which span iterations, survive its restart.
+    flags.extend(["--design-baseline", "episode"].map(String::from));
     let job = submit(&c, "pretrain", &flags);
     restart_learner_at(&mut c, &job, 3);
     watch(&c, &job);

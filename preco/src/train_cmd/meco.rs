@@ -6,6 +6,7 @@ use super::{build_config, fmt_score, refuse_settings_on_resume, train_settings_g
 use anyhow::{bail, Result};
 use preco_coordinator::meco::{MecoSettings, MecoTrainer};
 use preco_coordinator::{fmt_lr, TrainConfig, CHECKPOINT_FILE};
+use preco_learner::DesignBaseline;
 use std::process::ExitCode;
 
 /// Starts the MeCo run in `--out`, or resumes it.
@@ -76,6 +77,11 @@ pub(super) fn new_run_config(a: &TrainArgs) -> Result<(TrainConfig, MecoSettings
     if a.run.design_batch_iterations.is_some() {
         bail!(
             "--design-batch-iterations does not apply to --algo meco (an inner loop's learner lives one outer step, decisions D46)"
+        );
+    }
+    if a.run.design_baseline == Some(DesignBaseline::Episode) {
+        bail!(
+            "--design-baseline episode does not apply to --algo meco (an inner loop's learner lives one outer step, decisions D51)"
         );
     }
     let mut config = build_config(a)?;
