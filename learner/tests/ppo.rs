@@ -755,6 +755,14 @@ fn learner_state_round_trips_exactly() {
     std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }
 
+/// Why `f`, saved at `path`, is not a learner checkpoint.
+fn refused_read(f: &TensorFile, path: &std::path::Path) -> String {
+    Learner::read(f, path, &Device::Cpu)
+        .map(|_| ())
+        .unwrap_err()
+        .to_string()
+}
+
 #[test]
 fn held_design_rows_round_trip_through_a_checkpoint_and_malformed_ones_are_refused_by_name() {
     let c = tiny(10, 4);
@@ -776,12 +784,7 @@ fn held_design_rows_round_trip_through_a_checkpoint_and_malformed_ones_are_refus
     let (f, path, back) = through_a_file(&learner, "preco-held");
     assert_eq!(back.held_design, learner.held_design);
 
-    let refused = |f: &TensorFile| {
-        Learner::read(f, &path, &Device::Cpu)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string()
-    };
+    let refused = |f: &TensorFile| refused_read(f, &path);
     let mut bad = f.clone();
     bad.insert(
         "learner/held_design/pad",
@@ -1174,12 +1177,7 @@ fn open_episodes_round_trip_through_a_checkpoint_and_a_resumed_learner_follows_t
     assert_eq!(a.policy.values().unwrap(), b.policy.values().unwrap());
     assert_eq!(a.open_episodes, b.open_episodes);
 
-    let refused = |f: &TensorFile| {
-        Learner::read(f, &path, &Device::Cpu)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string()
-    };
+    let refused = |f: &TensorFile| refused_read(f, &path);
     let mut bad = f.clone();
     bad.metadata
         .insert("learner/open_episodes/columns".into(), "[]".into());
