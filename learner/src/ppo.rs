@@ -795,7 +795,9 @@ impl Learner {
     /// iteration's value of the config's schedule,
     /// [`PpoConfig::design_weight_at`]; decisions D36). With
     /// `design_batch_iterations` (D46) the design rows are held until their
-    /// batch is full, and weigh 0 in the updates that hold them.
+    /// batch is full, and weigh 0 in the updates that hold them. With
+    /// `design_baseline = episode` (D51) a design row waits, untrained, for
+    /// the update in which its episode ends.
     pub fn update_weighted<R: Rng>(
         &mut self,
         batches: &[TrajectoryBatch],
