@@ -34,6 +34,14 @@ fn dir(name: &str) -> PathBuf {
     d
 }
 
+/// `c` run to its end in the fresh folder `name`: the trainer and the folder.
+fn run(name: &str, c: TrainConfig) -> (Trainer, PathBuf) {
+    let d = dir(name);
+    let mut t = Trainer::new(c, d.clone()).unwrap();
+    t.run(|_| {}).unwrap();
+    (t, d)
+}
+
 /// Asserts that `files` have the same bytes in both run folders; a
 /// difference names the checkpoint arrays or metadata that differ.
 fn assert_same_bytes(a: &Path, b: &Path, files: &[&str]) {
@@ -223,12 +231,6 @@ fn design_rows_wait_for_their_batch_and_a_resumed_run_holds_the_same_ones() {
         c.ppo.design_batch_iterations = k;
         c
     };
-    let run = |name: &str, c: TrainConfig| {
-        let d = dir(name);
-        let mut t = Trainer::new(c, d.clone()).unwrap();
-        t.run(|_| {}).unwrap();
-        (t, d)
-    };
     let design_head = |t: &Trainer| -> Vec<Vec<f32>> {
         let p = t.policy();
         let values = p.values().unwrap();
@@ -318,12 +320,6 @@ fn bodies_judged_by_whole_episodes_wait_for_them_and_a_resumed_run_follows_the_s
             .unwrap()
             .parse()
             .unwrap()
-    };
-    let run = |name: &str, c: TrainConfig| {
-        let d = dir(name);
-        let mut t = Trainer::new(c, d.clone()).unwrap();
-        t.run(|_| {}).unwrap();
-        (t, d)
     };
     let (whole, whole_dir) = run("ep-whole", config(4, DesignBaseline::Episode));
     assert_eq!(open_rows(&whole_dir), 3, "one open episode per environment");

@@ -29,8 +29,13 @@ pub(crate) struct UpdateRows {
 impl UpdateRows {
     /// No rows.
     pub fn new(config: &PolicyConfig) -> UpdateRows {
+        UpdateRows::starting(ObsBatch::new(config))
+    }
+
+    /// No rows, starting from the empty observation batch `obs`.
+    fn starting(obs: ObsBatch) -> UpdateRows {
         UpdateRows {
-            obs: ObsBatch::new(config),
+            obs,
             actions: Vec::new(),
             old_lp: Vec::new(),
             old_v: Vec::new(),
@@ -58,19 +63,12 @@ impl UpdateRows {
     /// The rows where `keep` is true, in order.
     pub fn retain(&self, keep: &[bool]) -> Result<UpdateRows, PolicyError> {
         let n = self.obs.n_cells;
-        let mut out = UpdateRows {
-            obs: ObsBatch {
-                n_cells: n,
-                token_dim: self.obs.token_dim,
-                other_dim: self.obs.other_dim,
-                ..ObsBatch::default()
-            },
-            actions: Vec::new(),
-            old_lp: Vec::new(),
-            old_v: Vec::new(),
-            returns: Vec::new(),
-            stale: Vec::new(),
-        };
+        let mut out = UpdateRows::starting(ObsBatch {
+            n_cells: n,
+            token_dim: self.obs.token_dim,
+            other_dim: self.obs.other_dim,
+            ..ObsBatch::default()
+        });
         for i in (0..self.len()).filter(|&i| keep[i]) {
             out.obs.push(self.obs.row(i))?;
             out.actions
