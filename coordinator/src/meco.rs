@@ -28,8 +28,8 @@
 
 use crate::sides::{EmbeddedRollouts, RolloutSide};
 use crate::train::{
-    resume_config, timing_path, IterationReport, RunProgress, TrainConfig, TrainError,
-    CHECKPOINT_FORMAT,
+    check_weights_config, resume_config, timing_path, IterationReport, RunProgress, TrainConfig,
+    TrainError, CHECKPOINT_FORMAT,
 };
 use candle_core::Device;
 use preco_actor::EvalResult;
@@ -320,12 +320,7 @@ impl MecoTrainer {
         let config = resume_config(&f, checkpoint, iterations)?;
         let config = check_config(config, &settings)?;
         let pc = preco_policy::weights::config_from_file(&f, checkpoint)?;
-        if pc != config.policy {
-            return Err(TrainError::Policy(PolicyError::File {
-                path: checkpoint.to_path_buf(),
-                message: "the weights' config differs from `train/config`".into(),
-            }));
-        }
+        check_weights_config(&pc, &config, checkpoint)?;
         let theta = Policy::new(pc, 0, device)?;
         theta.load_tensor_file(&f, checkpoint)?;
         let rollouts = config

@@ -731,6 +731,22 @@ pub fn resume_config(
     Ok(config)
 }
 
+/// Refuses a checkpoint whose weights were built for another network than
+/// its own `train/config` names.
+pub(crate) fn check_weights_config(
+    weights: &PolicyConfig,
+    config: &TrainConfig,
+    path: &Path,
+) -> Result<(), TrainError> {
+    if weights == &config.policy {
+        return Ok(());
+    }
+    Err(TrainError::Policy(PolicyError::File {
+        path: path.to_path_buf(),
+        message: "the weights' config differs from `train/config`".into(),
+    }))
+}
+
 /// A fine-tune run's config: `config` with the trained policy's network and
 /// design space, resolved.
 pub fn finetune_config(
@@ -909,12 +925,7 @@ impl Trainer {
         let f = TensorFile::load(checkpoint)?;
         let config = resume_config(&f, checkpoint, iterations)?;
         let learner = Learner::read(&f, checkpoint, device)?;
-        if learner.policy.config() != &config.policy {
-            return Err(TrainError::Policy(PolicyError::File {
-                path: checkpoint.to_path_buf(),
-                message: "the weights' config differs from `train/config`".into(),
-            }));
-        }
+        check_weights_config(learner.policy.config(), &config, checkpoint)?;
         let mut rollouts = EmbeddedRollouts::restore(
             config.worker_configs()?,
             config.seed,

@@ -1,7 +1,8 @@
 //! MeCo runs: a tiny run adapts every task, a small one raises every task's
 //! deterministic return, a seeded run gives the same bytes twice, a
 //! resumed run equals the uninterrupted one, one task at meta-lr 1 is plain
-//! PPO, and the checkpoint loads as a trained policy.
+//! PPO, the checkpoint loads as a trained policy, and a checkpoint whose
+//! weights are not its config's network is refused.
 
 mod common;
 use common::{metrics_without_timings, walker_body};
@@ -253,6 +254,48 @@ fn bad_meco_runs_are_refused_naming_the_setting() {
     assert!(e.to_string().contains("inner_iterations"), "{e}");
     let e = MecoTrainer::new(tiny(&["Walker-v9"], 1), inner(1), dir("bad")).unwrap_err();
     assert!(e.to_string().contains("Walker-v9"), "{e}");
+}
+
+#[test]
+fn a_checkpoint_whose_weights_are_not_the_network_its_config_names_is_refused() {
+    // `train/config` says d_ff 48; the weights were built with 32.
+    let widen = |ckpt: &Path| {
+        let mut f = TensorFile::load(ckpt).unwrap();
+        let mut config: serde_json::Value =
+            serde_json::from_str(&f.metadata["train/config"]).unwrap();
+        assert_eq!(config["policy"]["d_ff"], 32);
+        config["policy"]["d_ff"] = 48.into();
+        f.metadata.insert("train/config".into(), config.to_string());
+        f.save(ckpt).unwrap();
+    };
+    let refused = |e: String| {
+        assert!(
+            e.contains("differs from `train/config`") && e.contains(CHECKPOINT_FILE),
+            "{e}"
+        );
+    };
+    let (m, p) = (dir("mismatch-meco"), dir("mismatch-ppo"));
+    run(tiny(&TASKS, 1), inner(1), &m);
+    widen(&m.join(CHECKPOINT_FILE));
+    let e = MecoTrainer::resume(&m.join(CHECKPOINT_FILE), m.clone(), Some(2)).err();
+    refused(
+        e.expect("a MeCo checkpoint with other weights resumed")
+            .to_string(),
+    );
+
+    Trainer::new(tiny(&TASKS, 1), p.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    widen(&p.join(CHECKPOINT_FILE));
+    let e = Trainer::resume(&p.join(CHECKPOINT_FILE), p.clone(), Some(2)).err();
+    refused(
+        e.expect("a PPO checkpoint with other weights resumed")
+            .to_string(),
+    );
+    for d in [m, p] {
+        std::fs::remove_dir_all(d).ok();
+    }
 }
 
 /// One column of a metrics file, by header name.
