@@ -1,6 +1,6 @@
 //! `preco bench …`: throughput benchmarks with a summary a person can act on.
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use preco_envs::{sample_robot, TaskEnv, TaskId};
 use preco_sim::bench::{bench25, run_sine, sine_action, walker_bench25};
@@ -12,8 +12,11 @@ use serde_json::json;
 use std::process::ExitCode;
 use std::time::Instant;
 
-/// EvoGym's C++ engine on this machine kind, one core, same workload (issue 2).
-const EVOGYM_STEPS_PER_SEC: f64 = 610.0;
+/// EvoGym's engine on the same workload (`bench/evogym_twin/sim_steps.py`).
+const EVOGYM_TWIN: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../bench/evogym_twin/sim_steps.py"
+);
 
 /// Benchmark subcommands.
 #[derive(Subcommand)]
@@ -32,6 +35,14 @@ pub enum BenchCommand {
         /// Repetitions; the best is reported (these machines are noisy).
         #[arg(long, default_value_t = 5)]
         repeats: usize,
+        /// Also run EvoGym's own engine on the same workload with this Python
+        /// (bench/evogym_twin/setup.sh makes one), alternating with ours, and
+        /// report the single-core ratio measured in this run (decisions D52).
+        #[arg(long)]
+        evogym: Option<String>,
+        /// Environment steps of each EvoGym timed run.
+        #[arg(long, default_value_t = 2000)]
+        evogym_steps: usize,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -112,8 +123,17 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             batch,
             batch_steps,
             repeats,
+            evogym,
+            evogym_steps,
             json,
-        } => bench_sim(steps, batch, batch_steps, repeats.max(1), json),
+        } => bench_sim(SimBench {
+            steps,
+            batch,
+            batch_steps,
+            repeats: repeats.max(1),
+            evogym: evogym.map(|python| (python, evogym_steps.max(1))),
+            json,
+        }),
         BenchCommand::Env { steps, seed, json } => bench_env(steps, seed, json),
         BenchCommand::Train {
             iterations,
@@ -151,38 +171,56 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     }
 }
 
-fn bench_sim(
+/// `preco bench sim`'s settings.
+struct SimBench {
     steps: usize,
     batch: usize,
     batch_steps: usize,
     repeats: usize,
-    as_json: bool,
-) -> Result<ExitCode> {
+    /// EvoGym's Python and its steps per timed run, when it runs beside ours.
+    evogym: Option<(String, usize)>,
+    json: bool,
+}
+
+fn bench_sim(b: SimBench) -> Result<ExitCode> {
     let (proto, robot) = walker_bench25();
     let model = proto.model();
     let (n_points, n_springs) = (model.n_points(), model.n_edges());
-    // Warm-up, then the best of `repeats` single-core runs.
+    // Warm-up, then the best of `repeats` single-core runs, each followed by
+    // one of EvoGym's where it runs: alternating, the two see the same
+    // machine load, so their ratio holds on a noisy machine (D52).
     let mut sim = proto.clone();
     run_sine(&mut sim, robot, 200, 500);
     let mut single = 0.0f64;
-    for _ in 0..repeats {
+    let mut evogym: Option<EvogymRun> = None;
+    for _ in 0..b.repeats {
         let mut sim = proto.clone();
         let t = Instant::now();
-        run_sine(&mut sim, robot, steps, 500);
-        single = single.max(steps as f64 / t.elapsed().as_secs_f64());
+        run_sine(&mut sim, robot, b.steps, 500);
+        single = single.max(b.steps as f64 / t.elapsed().as_secs_f64());
+        if let Some((python, steps)) = &b.evogym {
+            let run = evogym_run(python, *steps)?;
+            if evogym
+                .as_ref()
+                .is_none_or(|e| run.steps_per_sec > e.steps_per_sec)
+            {
+                evogym = Some(run);
+            }
+        }
     }
     let threads = rayon::current_num_threads();
     let mut batch_rate = 0.0f64;
-    for _ in 0..repeats {
-        let mut sims: Vec<_> = (0..batch).map(|_| proto.clone()).collect();
+    for _ in 0..b.repeats {
+        let mut sims: Vec<_> = (0..b.batch).map(|_| proto.clone()).collect();
         let t = Instant::now();
         sims.par_iter_mut().for_each(|s| {
-            run_sine(s, robot, batch_steps, 500);
+            run_sine(s, robot, b.batch_steps, 500);
         });
-        batch_rate = batch_rate.max((batch * batch_steps) as f64 / t.elapsed().as_secs_f64());
+        batch_rate = batch_rate.max((b.batch * b.batch_steps) as f64 / t.elapsed().as_secs_f64());
     }
-    let ratio = single / EVOGYM_STEPS_PER_SEC;
-    if as_json {
+    let evogym_rate = evogym.as_ref().map(|e| e.steps_per_sec);
+    let ratio = evogym_rate.map(|e| single / e);
+    if b.json {
         println!(
             "{}",
             json!({
@@ -191,18 +229,77 @@ fn bench_sim(
                 "springs_total": n_springs,
                 "single_core_steps_per_sec": single,
                 "batch_steps_per_sec": batch_rate,
-                "batch_envs": batch,
+                "batch_envs": b.batch,
                 "threads": threads,
-                "evogym_single_core_steps_per_sec": EVOGYM_STEPS_PER_SEC,
+                "evogym_single_core_steps_per_sec": evogym_rate,
+                "evogym_engine": evogym.as_ref().map(|e| e.engine.clone()),
                 "speedup_vs_evogym_single_core": ratio,
             })
         );
     } else {
         println!("workload: bench25 in Walker-v0 ({n_points} points, {n_springs} springs), sine schedule, 30 substeps/step");
-        println!("single core : {single:>10.0} env steps/s  ({ratio:.1}x EvoGym's {EVOGYM_STEPS_PER_SEC} steps/s)");
-        println!("batch of {batch:<3}: {batch_rate:>10.0} env steps/s on {threads} threads");
+        match (&evogym, ratio) {
+            (Some(e), Some(r)) => println!(
+                "single core : {single:>10.0} env steps/s  ({r:.1}x {}'s {:.0} steps/s, measured alternately in this run)",
+                e.engine, e.steps_per_sec
+            ),
+            _ => println!(
+                "single core : {single:>10.0} env steps/s  (EvoGym not run: --evogym PYTHON measures it beside this)"
+            ),
+        }
+        println!(
+            "batch of {:<3}: {batch_rate:>10.0} env steps/s on {threads} threads",
+            b.batch
+        );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// One timed run of EvoGym's engine on the same workload.
+struct EvogymRun {
+    engine: String,
+    steps_per_sec: f64,
+}
+
+/// Runs `bench/evogym_twin/sim_steps.py` once with `python`.
+fn evogym_run(python: &str, steps: usize) -> Result<EvogymRun> {
+    let out = std::process::Command::new(python)
+        .arg(EVOGYM_TWIN)
+        .args(["--steps", &steps.to_string(), "--repeats", "1", "--json"])
+        .output()
+        .with_context(|| format!("--evogym: cannot start `{python} {EVOGYM_TWIN}`"))?;
+    if !out.status.success() {
+        bail!(
+            "--evogym {python}: {EVOGYM_TWIN} failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    parse_evogym_line(&String::from_utf8_lossy(&out.stdout))
+        .with_context(|| format!("--evogym {python}: the output of {EVOGYM_TWIN}"))
+}
+
+/// The JSON line the EvoGym script prints (it may print other lines first).
+fn parse_evogym_line(stdout: &str) -> Result<EvogymRun> {
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .context("no JSON line")?;
+    let v: serde_json::Value = serde_json::from_str(line).context("not JSON")?;
+    let steps_per_sec = v["steps_per_sec"]
+        .as_f64()
+        .filter(|x| x.is_finite() && *x > 0.0)
+        .with_context(|| {
+            format!(
+                "`steps_per_sec` is {}, not a positive number",
+                v["steps_per_sec"]
+            )
+        })?;
+    let engine = v["engine"].as_str().unwrap_or("EvoGym").to_string();
+    Ok(EvogymRun {
+        engine,
+        steps_per_sec,
+    })
 }
 
 /// One task and robot: env steps/s; the time the task adds to the physics
@@ -317,4 +414,37 @@ fn bench_env(steps: usize, seed: u64, as_json: bool) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_evogym_line;
+
+    #[test]
+    fn the_evogym_line_is_read_after_the_simulators_banner() {
+        let out = "Using Evolution Gym Simulator v2.2.5\n{\"engine\": \"evogym 2.0.0\", \"steps_per_sec\": 712.5}\n";
+        let run = parse_evogym_line(out).unwrap();
+        assert_eq!(run.engine, "evogym 2.0.0");
+        assert_eq!(run.steps_per_sec, 712.5);
+    }
+
+    #[test]
+    fn an_evogym_output_without_a_positive_rate_is_refused_naming_the_field() {
+        for out in [
+            "",
+            "Using Evolution Gym Simulator v2.2.5\n",
+            "{\"steps_per_sec\": 0}",
+            "{\"steps_per_sec\": \"fast\"}",
+            "{not json",
+        ] {
+            let e = parse_evogym_line(out).err().expect(out);
+            let text = format!("{e:#}");
+            assert!(
+                ["no JSON line", "not JSON", "`steps_per_sec`"]
+                    .iter()
+                    .any(|w| text.contains(w)),
+                "{out:?}: {text}"
+            );
+        }
+    }
 }

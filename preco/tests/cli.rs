@@ -1571,3 +1571,37 @@ fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
     assert_code(&o, 2, "a GA flag without --algo ga");
     assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));
 }
+
+#[test]
+fn bench_sim_without_evogym_prints_no_ratio_and_a_python_that_cannot_start_is_named() {
+    let small = [
+        "bench",
+        "sim",
+        "--steps",
+        "20",
+        "--batch",
+        "1",
+        "--batch-steps",
+        "5",
+    ];
+    let o = preco(small.iter().chain(&["--repeats", "1", "--json"]));
+    assert_code(&o, 0, "bench sim --json");
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert!(v["single_core_steps_per_sec"].as_f64().unwrap() > 0.0);
+    assert!(v["speedup_vs_evogym_single_core"].is_null(), "{v}");
+    assert!(v["evogym_single_core_steps_per_sec"].is_null(), "{v}");
+
+    let o = preco(
+        small
+            .iter()
+            .chain(&["--repeats", "1", "--evogym", "/nonexistent/python3.10"]),
+    );
+    assert_code(&o, 2, "bench sim --evogym with a missing Python");
+    let e = stderr(&o);
+    assert!(
+        e.contains("--evogym")
+            && e.contains("/nonexistent/python3.10")
+            && e.contains("sim_steps.py"),
+        "{e}"
+    );
+}
