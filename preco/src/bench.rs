@@ -238,12 +238,12 @@ fn bench_sim(b: SimBench) -> Result<ExitCode> {
         );
     } else {
         println!("workload: bench25 in Walker-v0 ({n_points} points, {n_springs} springs), sine schedule, 30 substeps/step");
-        match (&evogym, ratio) {
-            (Some(e), Some(r)) => println!(
-                "single core : {single:>10.0} env steps/s  ({r:.1}x {}'s {:.0} steps/s, measured alternately in this run)",
-                e.engine, e.steps_per_sec
+        match &evogym {
+            Some(e) => println!(
+                "single core : {single:>10.0} env steps/s  ({:.1}x {}'s {:.0} steps/s, measured alternately in this run)",
+                single / e.steps_per_sec, e.engine, e.steps_per_sec
             ),
-            _ => println!(
+            None => println!(
                 "single core : {single:>10.0} env steps/s  (EvoGym not run: --evogym PYTHON measures it beside this)"
             ),
         }
@@ -278,14 +278,20 @@ fn evogym_run(python: &str, steps: usize) -> Result<EvogymRun> {
         .with_context(|| format!("--evogym {python}: the output of {EVOGYM_TWIN}"))
 }
 
-/// The JSON line the EvoGym script prints (it may print other lines first).
-fn parse_evogym_line(stdout: &str) -> Result<EvogymRun> {
+/// The last JSON line a twin script printed (the simulator or a library may
+/// print other lines before it); `bench train --torch` reads its twin the same way.
+pub(crate) fn last_json_line(stdout: &str) -> Result<serde_json::Value> {
     let line = stdout
         .lines()
         .rev()
         .find(|l| l.trim_start().starts_with('{'))
         .context("no JSON line")?;
-    let v: serde_json::Value = serde_json::from_str(line).context("not JSON")?;
+    serde_json::from_str(line).context("not JSON")
+}
+
+/// The EvoGym script's JSON line as a run.
+fn parse_evogym_line(stdout: &str) -> Result<EvogymRun> {
+    let v = last_json_line(stdout)?;
     let steps_per_sec = v["steps_per_sec"]
         .as_f64()
         .filter(|x| x.is_finite() && *x > 0.0)

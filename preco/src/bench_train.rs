@@ -196,12 +196,7 @@ fn torch_twin(
         bail!("{script} failed: {}", String::from_utf8_lossy(&out.stderr));
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.trim_start().starts_with('{'))
-        .unwrap_or("");
-    serde_json::from_str(line).with_context(|| format!("{script} printed no JSON: {text}"))
+    crate::bench::last_json_line(&text).with_context(|| format!("{script} printed no JSON: {text}"))
 }
 
 pub fn bench_train(
