@@ -1,7 +1,8 @@
 //! One task's rollout worker and the deterministic evaluation.
 
 use preco_envs::{
-    BatchEnv, CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskId, CONTROL_TOKEN_DIM,
+    BatchEnv, CodesignConfig, CodesignEnv, CodesignObs, EnvError, Stage, TaskEnv, TaskId,
+    CONTROL_TOKEN_DIM,
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
@@ -739,11 +740,26 @@ pub fn evaluate(
     config: &WorkerConfig,
     obs_stats: &RunningMeanStd,
 ) -> Result<EvalResult, WorkerError> {
+    evaluate_watched(policy, config, obs_stats, |_| {})
+}
+
+/// [`evaluate`], calling `watch` with the task environment once the body is
+/// built (its first state) and after every control step: to render the
+/// episode, which it cannot change.
+pub fn evaluate_watched(
+    policy: &Policy,
+    config: &WorkerConfig,
+    obs_stats: &RunningMeanStd,
+    mut watch: impl FnMut(&TaskEnv),
+) -> Result<EvalResult, WorkerError> {
     let task = config.task.name();
     let mut env = config.make_env()?;
     let mut obs = env.observation();
     let mut rng = rand::rngs::mock::StepRng::new(0, 0);
     let (mut total, mut steps) = (0.0, 0);
+    if let Some(task_env) = env.task_env() {
+        watch(task_env); // a fixed body starts in the control stage
+    }
     loop {
         let mut batch = ObsBatch::new(policy.config());
         encode(&obs, obs_stats, config, &mut batch)?;
@@ -754,6 +770,9 @@ pub fn evaluate(
             .map_err(|source| WorkerError::Env { task, source })?;
         total += s.reward;
         steps += 1;
+        if let Some(task_env) = env.task_env() {
+            watch(task_env);
+        }
         if s.terminated || s.truncated {
             return Ok(EvalResult {
                 task,

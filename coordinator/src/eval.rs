@@ -2,8 +2,8 @@
 
 use crate::train::{TrainConfig, TrainError};
 use candle_core::Device;
-use preco_actor::{evaluate, read_stats, EvalResult};
-use preco_envs::{TaskId, CONTROL_TOKEN_DIM};
+use preco_actor::{evaluate_watched, read_stats, EvalResult};
+use preco_envs::{TaskEnv, TaskId, CONTROL_TOKEN_DIM};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, RunningMeanStd};
 use std::path::Path;
@@ -106,6 +106,17 @@ impl TrainedPolicy {
 
     /// One deterministic episode on `task` (argmax design, mean actions).
     pub fn evaluate(&self, task: TaskId) -> Result<(EvalResult, StatsSource), TrainError> {
+        self.evaluate_watched(task, |_| {})
+    }
+
+    /// [`TrainedPolicy::evaluate`], showing `watch` the task environment
+    /// once the body is built and after every control step
+    /// ([`preco_actor::evaluate_watched`]): the same episode, to render it.
+    pub fn evaluate_watched(
+        &self,
+        task: TaskId,
+        watch: impl FnMut(&TaskEnv),
+    ) -> Result<(EvalResult, StatsSource), TrainError> {
         let pc = self.policy.config();
         let k = task.task_observation_len();
         if k > pc.other_dim {
@@ -120,6 +131,6 @@ impl TrainedPolicy {
         let mut w = self.config.worker_config(task);
         w.n_envs = 1;
         let (stats, source) = self.stats_for(task);
-        Ok((evaluate(&self.policy, &w, &stats)?, source))
+        Ok((evaluate_watched(&self.policy, &w, &stats, watch)?, source))
     }
 }

@@ -348,6 +348,12 @@ impl CodesignEnv {
         &self.canvas
     }
 
+    /// The task environment of the control stage (its simulator holds the
+    /// robot as it moves); `None` while the body is being designed.
+    pub fn task_env(&self) -> Option<&TaskEnv> {
+        self.env.as_ref()
+    }
+
     /// Back to the design stage with the initial canvas (all empty, or the
     /// rigid centre seed with the growth gate).
     pub fn reset(&mut self) -> CodesignObs {

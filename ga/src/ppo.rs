@@ -6,12 +6,16 @@ use crate::mlp::{standard_normal, Mlp};
 use crate::GaError;
 use candle_core::Tensor;
 use preco_envs::{TaskEnv, TaskId};
+pub use preco_policy::RunningMeanStd;
 use preco_sim::Body;
 use preco_streams::stream;
 use rand::seq::SliceRandom;
 use rand::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Observations are clipped to ±10 after normalising (baselines' `VecNormalize`).
+const OBS_CLIP: f64 = 10.0;
 
 /// Stream ids of the GA (D29); chosen above the learner's
 /// [`preco_streams::UPDATE_STREAM`] and every rollout id.
@@ -135,53 +139,6 @@ impl InnerConfig {
     }
 }
 
-/// Running mean and variance (baselines' `RunningMeanStd`: count starts at
-/// 1e-4, batches merged with Chan's formula, population variance).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RunningMeanStd {
-    /// Means.
-    pub mean: Vec<f64>,
-    /// Variances.
-    pub var: Vec<f64>,
-    /// Samples seen (plus 1e-4).
-    pub count: f64,
-}
-
-impl RunningMeanStd {
-    /// Mean 0, variance 1, count 1e-4.
-    pub fn new(dim: usize) -> Self {
-        RunningMeanStd {
-            mean: vec![0.0; dim],
-            var: vec![1.0; dim],
-            count: 1e-4,
-        }
-    }
-
-    /// Merges a batch of rows.
-    pub fn update(&mut self, rows: &[&[f64]]) {
-        let n = rows.len() as f64;
-        let tot = self.count + n;
-        for k in 0..self.mean.len() {
-            let bm = rows.iter().map(|r| r[k]).sum::<f64>() / n;
-            let bv = rows.iter().map(|r| (r[k] - bm).powi(2)).sum::<f64>() / n;
-            let delta = bm - self.mean[k];
-            let m2 = self.var[k] * self.count + bv * n + delta * delta * self.count * n / tot;
-            self.mean[k] += delta * n / tot;
-            self.var[k] = m2 / tot;
-        }
-        self.count = tot;
-    }
-
-    /// `clip((x − mean)/√(var + 1e-8), −10, 10)` as f32.
-    pub fn normalize(&self, x: &[f64], out: &mut Vec<f32>) {
-        out.extend(
-            x.iter()
-                .zip(self.mean.iter().zip(&self.var))
-                .map(|(x, (m, v))| ((x - m) / (v + 1e-8).sqrt()).clamp(-10.0, 10.0) as f32),
-        );
-    }
-}
-
 /// An environment with the run's episode limit and auto-reset.
 struct Env {
     env: TaskEnv,
@@ -248,7 +205,7 @@ pub fn evaluate(
     let (mut total, mut steps) = (0.0, 0);
     loop {
         let mut x = Vec::with_capacity(obs.len());
-        obs_rms.normalize(&obs, &mut x);
+        obs_rms.normalize(&obs, OBS_CLIP, &mut x);
         let t = Mlp::tensor(x, 1, obs.len())?;
         let mean = net.forward(&t)?.mean.flatten_all()?.to_vec1::<f32>()?;
         let action: Vec<f64> = mean.iter().map(|&m| m as f64).collect();
@@ -300,7 +257,7 @@ pub fn train_robot(
     obs_rms.update(&raw.iter().map(Vec::as_slice).collect::<Vec<_>>());
     let mut cur = Vec::with_capacity(e * obs_dim);
     for o in &raw {
-        obs_rms.normalize(o, &mut cur);
+        obs_rms.normalize(o, OBS_CLIP, &mut cur);
     }
     let mut cur_mask = vec![1.0f32; e];
 
@@ -356,7 +313,7 @@ pub fn train_robot(
             ret_rms.update(&rets.iter().map(|r| r.as_slice()).collect::<Vec<_>>());
             cur.clear();
             for (k, (o, r, done)) in results.iter().enumerate() {
-                obs_rms.normalize(o, &mut cur);
+                obs_rms.normalize(o, OBS_CLIP, &mut cur);
                 let scaled = (r / (ret_rms.var[0] + 1e-8).sqrt()).clamp(-10.0, 10.0);
                 reward_buf.push(scaled as f32);
                 cur_mask[k] = if *done { 0.0 } else { 1.0 };

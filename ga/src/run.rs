@@ -500,22 +500,7 @@ impl GaRun {
         for ((name, shape), p) in PARAM_NAMES.iter().zip(&t.shapes).zip(&t.params) {
             f.insert(*name, shape.clone(), ArrayData::F32(p.clone()));
         }
-        let n = t.obs_rms.mean.len();
-        f.insert(
-            "obs_rms/mean",
-            vec![n],
-            ArrayData::F64(t.obs_rms.mean.clone()),
-        );
-        f.insert(
-            "obs_rms/var",
-            vec![n],
-            ArrayData::F64(t.obs_rms.var.clone()),
-        );
-        f.insert(
-            "obs_rms/count",
-            vec![1],
-            ArrayData::F64(vec![t.obs_rms.count]),
-        );
+        t.obs_rms.write(&mut f, "obs_rms");
         f.metadata.insert("format/ga_policy".into(), FORMAT.into());
         f.metadata
             .insert("task".into(), self.config.inner.task.clone());

@@ -12,6 +12,7 @@ mod client_cmd;
 mod env_cmd;
 mod experiment_cmd;
 mod node_cmd;
+mod render_cmd;
 mod serve;
 mod sim_cmd;
 mod train_cmd;
@@ -44,6 +45,8 @@ enum Command {
     Finetune(Box<train_cmd::FinetuneArgs>),
     /// Deterministic evaluation of a checkpoint on trained or unseen tasks.
     Eval(train_cmd::EvalArgs),
+    /// An animated GIF of a checkpoint's evaluation episode on a task.
+    Render(render_cmd::RenderArgs),
     /// A table of the PreCo paper: all its runs at a budget and seeds,
     /// resumable, and results.md/results.csv with plots.
     Experiment(Box<experiment_cmd::ExperimentArgs>),
@@ -115,6 +118,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Train(a) => train_cmd::train(*a),
         Command::Finetune(a) => train_cmd::finetune(*a),
         Command::Eval(a) => train_cmd::eval(a),
+        Command::Render(a) => render_cmd::render(a),
         Command::Experiment(a) => experiment_cmd::experiment(*a),
         Command::Coordinator(a) => node_cmd::coordinator(a),
         Command::Learner(a) => node_cmd::learner(a),

@@ -590,6 +590,128 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
 }
 
 #[test]
+fn render_draws_the_episode_eval_scores_and_refuses_a_bad_view_or_task_by_name() {
+    let tmp = TempDir::new("render");
+    let robot = tmp.path("robot.json");
+    let body = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
+    std::fs::write(&robot, serde_json::json!({ "body": body }).to_string()).unwrap();
+    let out = tmp.path("run");
+    let o = preco([
+        "train",
+        "--tasks",
+        "Walker-v0",
+        "--robot",
+        robot.to_str().unwrap(),
+        "--iterations",
+        "1",
+        "--steps-per-task",
+        "64",
+        "--envs-per-task",
+        "2",
+        "--layers",
+        "1",
+        "--d-model",
+        "16",
+        "--d-ff",
+        "32",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "control-only train");
+    let checkpoint = out.join("checkpoint.safetensors");
+    let checkpoint = checkpoint.to_str().unwrap();
+    let o = preco([
+        "eval",
+        "--checkpoint",
+        checkpoint,
+        "--task",
+        "Walker-v0",
+        "--json",
+    ]);
+    assert_code(&o, 0, "eval");
+    let eval: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let gif_path = tmp.path("walk.gif");
+    let render = |extra: &[&str]| {
+        let mut args = vec![
+            "render",
+            "--checkpoint",
+            checkpoint,
+            "--task",
+            "Walker-v0",
+            "--out",
+            gif_path.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        preco(args)
+    };
+    let o = render(&["--every", "7", "--cell-px", "4"]);
+    assert_code(&o, 0, "render");
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    // The same episode as eval's, to the bit.
+    assert_eq!(v["return"], eval["results"][0]["return"], "{v}");
+    assert_eq!(v["steps"], eval["results"][0]["steps"], "{v}");
+    assert_eq!(v["body"], serde_json::json!(body), "{v}");
+    // The first state, every 7th control step after it, and the last.
+    let steps = v["steps"].as_u64().unwrap();
+    let frames = v["frames"].as_u64().unwrap();
+    let expected = steps / 7 + 1 + u64::from(steps % 7 != 0);
+    assert_eq!(frames, expected, "{v}");
+    let bytes = std::fs::read(&gif_path).unwrap();
+    assert_eq!(v["bytes"].as_u64().unwrap(), bytes.len() as u64);
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let mut decoder = options.read_info(bytes.as_slice()).unwrap();
+    assert_eq!((decoder.width(), decoder.height()), (160, 80));
+    let mut decoded = 0;
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert_eq!(frame.delay, 4);
+        decoded += 1;
+    }
+    assert_eq!(decoded, frames);
+    // The same command writes the same bytes.
+    assert_code(
+        &render(&["--every", "7", "--cell-px", "4"]),
+        0,
+        "render again",
+    );
+    assert_eq!(std::fs::read(&gif_path).unwrap(), bytes);
+
+    let o = render(&["--view", "40by20"]);
+    assert_code(&o, 2, "bad view");
+    assert!(
+        stderr(&o).contains("--view \"40by20\": expected WIDTHxHEIGHT"),
+        "{}",
+        stderr(&o)
+    );
+    let o = render(&["--view", "0x20"]);
+    assert_code(&o, 2, "empty view");
+    assert!(stderr(&o).contains("at least 1 voxel"), "{}", stderr(&o));
+    let o = render(&["--cell-px", "1000"]);
+    assert_code(&o, 2, "huge frame");
+    assert!(
+        stderr(&o).contains("40000x20000 pixels is too large"),
+        "{}",
+        stderr(&o)
+    );
+    let o = preco([
+        "render",
+        "--checkpoint",
+        checkpoint,
+        "--task",
+        "Walker-v9",
+        "--out",
+        tmp.path("x.gif").to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "unknown task");
+    assert!(stderr(&o).contains("Walker-v9"), "{}", stderr(&o));
+    assert!(!tmp.path("x.gif").exists());
+    // What was written stays when a later render fails.
+    assert_eq!(std::fs::read(&gif_path).unwrap(), bytes);
+}
+
+#[test]
 fn train_with_a_negative_or_nan_design_weight_or_design_entropy_coefficient_is_an_error_naming_the_setting(
 ) {
     let tmp = TempDir::new("train-design-weight");

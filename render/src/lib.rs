@@ -1,5 +1,8 @@
 //! # preco-render
 //!
+//! Animated episodes ([`episode`]: a simulation's voxels frame by frame as a
+//! GIF, the camera on the robot) and pictures of designs.
+//!
 //! Pictures of voxel robot designs: a [`Body`] drawn as an RGB PNG in Evolution
 //! Gym's colours (see [`material_rgb`]), one square of `cell_px` × `cell_px`
 //! pixels per voxel, with 1-pixel light grid lines ([`GRID_LINE_RGB`]) between
@@ -25,6 +28,9 @@
 
 #![warn(missing_docs)]
 
+pub mod episode;
+
+pub use episode::{EpisodeGif, View};
 use preco_sim::{Body, Material};
 use std::io;
 use std::path::{Path, PathBuf};
@@ -65,6 +71,28 @@ pub enum RenderError {
     /// The PNG encoder failed.
     #[error("PNG encoding failed: {0}")]
     Encode(#[from] png::EncodingError),
+    /// The GIF encoder failed.
+    #[error("GIF encoding failed: {0}")]
+    EncodeGif(#[from] gif::EncodingError),
+    /// An episode view of no voxels.
+    #[error("a view must be at least 1x1 voxels (got {width_cells}x{height_cells})")]
+    EmptyView {
+        /// Width asked for, in voxels.
+        width_cells: u32,
+        /// Height asked for, in voxels.
+        height_cells: u32,
+    },
+    /// The camera was to follow an object the simulator does not have.
+    #[error("object {object} does not exist (the simulator has {objects})")]
+    NoSuchObject {
+        /// The index asked for.
+        object: usize,
+        /// How many objects there are.
+        objects: usize,
+    },
+    /// An episode GIF was finished before any frame was added.
+    #[error("the episode has no frame to draw (the body never reached the control stage)")]
+    NoFrames,
     /// Reading or writing a file failed.
     #[error("{action} {}: {source}", path.display())]
     Io {
@@ -202,9 +230,13 @@ pub fn write_design_png(
     path: impl AsRef<Path>,
     cell_px: u32,
 ) -> Result<(), RenderError> {
-    let path = path.as_ref();
-    let bytes = design_png(body, cell_px)?;
-    preco_fsio::write_atomic(path, &bytes).map_err(|e| RenderError::Io {
+    write_picture(path, &design_png(body, cell_px)?)
+}
+
+/// Writes a finished GIF (or any picture's bytes) to `path` atomically: a
+/// reader sees the old file or the whole new one.
+pub fn write_picture(path: impl AsRef<Path>, bytes: &[u8]) -> Result<(), RenderError> {
+    preco_fsio::write_atomic(path.as_ref(), bytes).map_err(|e| RenderError::Io {
         action: e.action.to_string(),
         path: e.path,
         source: e.source,

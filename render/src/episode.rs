@@ -1,0 +1,310 @@
+//! Animated GIFs of simulated episodes: every voxel of every object drawn as
+//! the quadrilateral its four corner points make at that step, in
+//! [`material_rgb`]'s colours, on a white background with light grid lines
+//! every [`GRID_CELLS`] voxels of the world (so motion shows).
+//!
+//! The camera follows one object (the robot): its centre of mass (the mean of
+//! its points) sits at the middle of the frame horizontally and at
+//! [`View::FOLLOW_HEIGHT`] of the frame's height from the bottom. World `y`
+//! points up; pixel row 0 is the top of the frame. Terrain and other objects
+//! are drawn first, robots over them, each object's voxels in its own order.
+//!
+//! Frames are palette images, drawn straight into palette indices with no
+//! anti-aliasing, so the GIF holds exactly the colours drawn and the same
+//! episode gives the same bytes.
+
+use crate::{material_rgb, RenderError};
+use preco_sim::{Material, Simulator, VOXEL_SIZE};
+use std::borrow::Cow;
+
+/// What a frame shows: `width_cells` × `height_cells` voxels of the world at
+/// `cell_px` pixels per voxel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct View {
+    /// Pixels per voxel edge.
+    pub cell_px: u32,
+    /// Frame width in voxels.
+    pub width_cells: u32,
+    /// Frame height in voxels.
+    pub height_cells: u32,
+}
+
+impl Default for View {
+    /// 40 × 20 voxels at 12 pixels each: 480 × 240 pixels.
+    fn default() -> View {
+        View {
+            cell_px: 12,
+            width_cells: 40,
+            height_cells: 20,
+        }
+    }
+}
+
+impl View {
+    /// Where the followed object's centre of mass sits, as a fraction of the
+    /// frame's height from its bottom.
+    pub const FOLLOW_HEIGHT: f64 = 0.35;
+
+    /// Frame size in pixels, refused when 0 or beyond GIF's 65,535 or
+    /// [`crate::MAX_PIXELS`].
+    pub fn size_px(&self) -> Result<(u16, u16), RenderError> {
+        if self.cell_px == 0 {
+            return Err(RenderError::ZeroCellSize);
+        }
+        let (w, h) = (
+            u64::from(self.cell_px) * u64::from(self.width_cells),
+            u64::from(self.cell_px) * u64::from(self.height_cells),
+        );
+        if w == 0 || h == 0 {
+            return Err(RenderError::EmptyView {
+                width_cells: self.width_cells,
+                height_cells: self.height_cells,
+            });
+        }
+        match (u16::try_from(w), u16::try_from(h)) {
+            (Ok(wp), Ok(hp)) if w * h <= crate::MAX_PIXELS => Ok((wp, hp)),
+            _ => Err(RenderError::TooLarge {
+                width_px: w,
+                height_px: h,
+            }),
+        }
+    }
+}
+
+/// Palette index of the background.
+pub const BACKGROUND: u8 = 0;
+const BACKGROUND_RGB: [u8; 3] = [255, 255, 255];
+/// The materials a voxel can have, in palette order after the background.
+const PALETTE_MATERIALS: [Material; 5] = [
+    Material::Rigid,
+    Material::Soft,
+    Material::HorizontalActuator,
+    Material::VerticalActuator,
+    Material::Fixed,
+];
+
+/// Palette index of the world grid's lines.
+pub const GRID: u8 = PALETTE_MATERIALS.len() as u8 + 1;
+const GRID_RGB: [u8; 3] = [225, 225, 225];
+/// The world grid's spacing in voxels: lines behind everything, fixed to the
+/// world, so that motion shows while the camera follows the robot.
+pub const GRID_CELLS: f64 = 5.0;
+
+/// The GIF's global palette: the background, then [`PALETTE_MATERIALS`],
+/// then the grid, padded with black to 8 entries (a GIF palette holds a
+/// power of two).
+pub fn palette() -> Vec<u8> {
+    let mut p = BACKGROUND_RGB.to_vec();
+    for m in PALETTE_MATERIALS {
+        p.extend(material_rgb(m));
+    }
+    p.extend(GRID_RGB);
+    p.resize(8 * 3, 0);
+    p
+}
+
+/// Palette index of a voxel's material.
+pub fn palette_index(material: Material) -> u8 {
+    PALETTE_MATERIALS
+        .iter()
+        .position(|m| *m == material)
+        .map_or(BACKGROUND, |i| i as u8 + 1)
+}
+
+/// Draws the simulator's current state into `pixels` (palette indices, row
+/// major, `view.size_px()`), the camera on object `follow`.
+pub fn draw_frame(
+    sim: &Simulator,
+    follow: usize,
+    view: &View,
+    pixels: &mut Vec<u8>,
+) -> Result<(), RenderError> {
+    let (w, h) = view.size_px()?;
+    let (w, h) = (usize::from(w), usize::from(h));
+    pixels.clear();
+    pixels.resize(w * h, BACKGROUND);
+    let model = sim.model();
+    let points = sim.point_state();
+    let followed = model.objects.get(follow).ok_or(RenderError::NoSuchObject {
+        object: follow,
+        objects: model.objects.len(),
+    })?;
+    let n = followed.points.len().max(1) as f64;
+    let cx = points.x[followed.points.clone()].iter().sum::<f64>() / n;
+    let cy = points.y[followed.points.clone()].iter().sum::<f64>() / n;
+    let scale = f64::from(view.cell_px) / VOXEL_SIZE;
+    let left = cx - w as f64 / scale / 2.0;
+    let bottom = cy - h as f64 / scale * View::FOLLOW_HEIGHT;
+    let to_px = |p: usize| {
+        (
+            (points.x[p] - left) * scale,
+            h as f64 - (points.y[p] - bottom) * scale,
+        )
+    };
+    draw_grid(left, bottom, scale, w, h, pixels);
+    let robots_last = model
+        .objects
+        .iter()
+        .filter(|o| !o.is_robot)
+        .chain(model.objects.iter().filter(|o| o.is_robot));
+    for object in robots_last {
+        for voxel in &object.voxels {
+            let corners = voxel.points.map(to_px);
+            fill_quad(&corners, palette_index(voxel.material), w, h, pixels);
+        }
+    }
+    Ok(())
+}
+
+/// One-pixel lines at every [`GRID_CELLS`] voxels of world x and y: the
+/// pixel column (row) whose span holds such a line.
+fn draw_grid(left: f64, bottom: f64, scale: f64, w: usize, h: usize, pixels: &mut [u8]) {
+    let step = GRID_CELLS * VOXEL_SIZE;
+    // The pixel holding world coordinate v, if inside [0, n).
+    let line_pixels = |origin: f64, n: usize| {
+        let first = (origin / step).ceil() as i64;
+        let last = ((origin + n as f64 / scale) / step).floor() as i64;
+        (first..=last)
+            .map(move |k| ((k as f64 * step - origin) * scale).floor())
+            .filter(move |p| *p >= 0.0 && *p < n as f64)
+            .map(|p| p as usize)
+    };
+    for x in line_pixels(left, w) {
+        for row in 0..h {
+            pixels[row * w + x] = GRID;
+        }
+    }
+    for y in line_pixels(bottom, h) {
+        let row = h - 1 - y;
+        pixels[row * w..(row + 1) * w].fill(GRID);
+    }
+}
+
+/// Fills the polygon `corners` (pixel coordinates) by the even-odd rule,
+/// sampling pixel centres; what lies outside the frame is clipped.
+fn fill_quad(corners: &[(f64, f64); 4], colour: u8, w: usize, h: usize, pixels: &mut [u8]) {
+    let (mut y_lo, mut y_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x_lo, mut x_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, y) in corners {
+        y_lo = y_lo.min(y);
+        y_hi = y_hi.max(y);
+        x_lo = x_lo.min(x);
+        x_hi = x_hi.max(x);
+    }
+    if !(y_hi >= 0.0 && y_lo < h as f64 && x_hi >= 0.0 && x_lo < w as f64) {
+        return; // off the frame, or not finite
+    }
+    // Rows whose centre `row + 0.5` lies in [y_lo, y_hi], within the frame.
+    let first_row = (y_lo - 0.5).ceil().max(0.0);
+    let last_row = (y_hi - 0.5).floor().min(h as f64 - 1.0);
+    if first_row > last_row {
+        return;
+    }
+    let mut crossings = [0.0f64; 4];
+    for row in first_row as usize..=last_row as usize {
+        let yc = row as f64 + 0.5;
+        let mut n = 0;
+        for i in 0..4 {
+            let (x0, y0) = corners[i];
+            let (x1, y1) = corners[(i + 1) % 4];
+            // Half-open in y, so a vertex on the scanline counts once.
+            if (y0 <= yc) != (y1 <= yc) {
+                crossings[n] = x0 + (yc - y0) / (y1 - y0) * (x1 - x0);
+                n += 1;
+            }
+        }
+        let xs = &mut crossings[..n];
+        xs.sort_by(f64::total_cmp);
+        for pair in xs.chunks_exact(2) {
+            let start = (pair[0] - 0.5).ceil().max(0.0) as usize;
+            let end = (pair[1] - 0.5).ceil().min(w as f64) as usize;
+            if start < end {
+                pixels[row * w + start..row * w + end].fill(colour);
+            }
+        }
+    }
+}
+
+/// An animated GIF being recorded, frame by frame, in memory.
+pub struct EpisodeGif {
+    view: View,
+    size: (u16, u16),
+    delay_cs: u16,
+    encoder: gif::Encoder<Vec<u8>>,
+    pixels: Vec<u8>,
+    /// `pixels` holds a frame drawn but not yet in the GIF.
+    pending: bool,
+    frames: usize,
+}
+
+impl EpisodeGif {
+    /// A GIF of `view`'s frames, each shown for `delay_cs` hundredths of a
+    /// second, looping forever.
+    pub fn new(view: View, delay_cs: u16) -> Result<EpisodeGif, RenderError> {
+        let size = view.size_px()?;
+        let mut encoder = gif::Encoder::new(Vec::new(), size.0, size.1, &palette())?;
+        encoder.set_repeat(gif::Repeat::Infinite)?;
+        Ok(EpisodeGif {
+            view,
+            size,
+            delay_cs,
+            encoder,
+            pixels: Vec::new(),
+            pending: false,
+            frames: 0,
+        })
+    }
+
+    /// Adds the simulator's current state as the next frame, the camera on
+    /// object `follow` ([`EpisodeGif::draw`], then [`EpisodeGif::keep`]).
+    pub fn push(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
+        self.draw(sim, follow)?;
+        self.keep()
+    }
+
+    /// Draws the simulator's current state as the pending frame, replacing
+    /// one not kept; it joins the GIF only through [`EpisodeGif::keep`]
+    /// (so a caller drawing every Nth step can still end on the last one).
+    pub fn draw(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
+        draw_frame(sim, follow, &self.view, &mut self.pixels)?;
+        self.pending = true;
+        Ok(())
+    }
+
+    /// Appends the pending frame; nothing when it was kept already or none
+    /// was drawn.
+    pub fn keep(&mut self) -> Result<(), RenderError> {
+        if !self.pending {
+            return Ok(());
+        }
+        let frame = gif::Frame {
+            width: self.size.0,
+            height: self.size.1,
+            delay: self.delay_cs,
+            buffer: Cow::Borrowed(&self.pixels),
+            ..gif::Frame::default()
+        };
+        self.encoder.write_frame(&frame)?;
+        self.pending = false;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Frames added so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// The finished GIF's bytes (a pending frame not kept is left out);
+    /// refused when no frame was added.
+    pub fn finish(self) -> Result<Vec<u8>, RenderError> {
+        if self.frames == 0 {
+            return Err(RenderError::NoFrames);
+        }
+        self.encoder.into_inner().map_err(|source| RenderError::Io {
+            action: "finish".into(),
+            path: "the GIF in memory".into(),
+            source,
+        })
+    }
+}

@@ -1,0 +1,166 @@
+//! Episode GIFs: where a frame draws each voxel, what the GIF holds, and
+//! what is refused.
+
+use preco_render::episode::{draw_frame, palette, palette_index, BACKGROUND, GRID};
+use preco_render::{EpisodeGif, RenderError, View};
+use preco_sim::{Body, Material, Simulator, World};
+
+/// Walker-v0's world (a fixed ground row at y = 0, x 0–99) with a 2×2 robot
+/// at (1, 1): horizontal and vertical actuators on top, rigid and soft below.
+fn walker_sim() -> (Simulator, usize) {
+    let mut world = World::builtin("Walker-v0").unwrap();
+    let body = Body::from_codes(&[vec![3, 4], vec![1, 2]]).unwrap();
+    world.add_object("robot", body, None, 1, 1).unwrap();
+    let sim = Simulator::new(&world).unwrap();
+    let robot = sim.object_index("robot").unwrap();
+    (sim, robot)
+}
+
+fn at(pixels: &[u8], view: &View, x: usize, y: usize) -> u8 {
+    let w = (view.cell_px * view.width_cells) as usize;
+    pixels[y * w + x]
+}
+
+#[test]
+fn a_frame_puts_the_followed_robot_at_its_centre_in_its_materials_colours() {
+    let (sim, robot) = walker_sim();
+    let view = View::default(); // 480 x 240, 12 px per voxel
+    let mut px = Vec::new();
+    draw_frame(&sim, robot, &view, &mut px).unwrap();
+    assert_eq!(px.len(), 480 * 240);
+    // The robot spans x 0.1-0.3, y 0.1-0.3 (COM 0.2, 0.2): the frame's left
+    // edge is at 0.2 - 2.0 and its bottom at 0.2 - 0.35 * 2.0, 120 px per
+    // unit, so the robot covers columns 228-252 and rows 144-168.
+    let h = palette_index(Material::HorizontalActuator);
+    let v = palette_index(Material::VerticalActuator);
+    let r = palette_index(Material::Rigid);
+    let s = palette_index(Material::Soft);
+    let f = palette_index(Material::Fixed);
+    assert_eq!(at(&px, &view, 234, 150), h, "top-left voxel");
+    assert_eq!(at(&px, &view, 246, 150), v, "top-right voxel");
+    assert_eq!(at(&px, &view, 234, 162), r, "bottom-left voxel");
+    assert_eq!(at(&px, &view, 246, 162), s, "bottom-right voxel");
+    // Each voxel fills its 12 x 12 square exactly.
+    for (x, y) in [(228, 144), (239, 155)] {
+        assert_eq!(at(&px, &view, x, y), h, "corner pixel ({x}, {y})");
+    }
+    assert_eq!(at(&px, &view, 227, 150), BACKGROUND, "left of the robot");
+    assert_eq!(at(&px, &view, 240, 143), BACKGROUND, "above the robot");
+    // The ground row (y 0-0.1, from x = 0) under it, nothing below it or
+    // left of the world's edge.
+    assert_eq!(at(&px, &view, 300, 174), f, "ground");
+    assert_eq!(at(&px, &view, 300, 190), BACKGROUND, "below the ground");
+    assert_eq!(at(&px, &view, 200, 174), BACKGROUND, "left of x = 0");
+    // Grid lines every 5 voxels of the world, behind the voxels: x = 0 is
+    // column 216, y = 0.5 row 119; y = 0 (row 179) is under the ground.
+    assert_eq!(at(&px, &view, 216, 100), GRID, "the line x = 0");
+    assert_eq!(
+        at(&px, &view, 276, 119),
+        GRID,
+        "the lines x = 0.5 and y = 0.5"
+    );
+    assert_eq!(
+        at(&px, &view, 400, 179),
+        f,
+        "the line y = 0 behind the ground"
+    );
+    assert_eq!(at(&px, &view, 215, 100), BACKGROUND);
+    let colours: std::collections::BTreeSet<u8> = px.iter().copied().collect();
+    assert_eq!(
+        colours,
+        [BACKGROUND, r, s, h, v, f, GRID].into_iter().collect()
+    );
+}
+
+#[test]
+fn the_camera_follows_the_robot_as_it_moves() {
+    let (mut sim, robot) = walker_sim();
+    let view = View::default();
+    let (mut before, mut after) = (Vec::new(), Vec::new());
+    draw_frame(&sim, robot, &view, &mut before).unwrap();
+    for _ in 0..30 {
+        sim.set_action(robot, &[1.6, 0.6]).unwrap();
+        sim.step();
+    }
+    draw_frame(&sim, robot, &view, &mut after).unwrap();
+    assert_ne!(before, after, "the body deformed");
+    // Still centred: the middle column crosses the robot in both frames.
+    let robot_colours = [3, 4, 1, 2].map(|c| palette_index(Material::from_code(c).unwrap()));
+    let middle = |px: &[u8]| (0..240).any(|y| robot_colours.contains(&at(px, &view, 240, y)));
+    assert!(middle(&before) && middle(&after));
+}
+
+#[test]
+fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
+    let record = || {
+        let (mut sim, robot) = walker_sim();
+        let view = View {
+            cell_px: 4,
+            width_cells: 30,
+            height_cells: 10,
+        };
+        let mut gif = EpisodeGif::new(view, 3).unwrap();
+        let mut frames = Vec::new();
+        for _ in 0..5 {
+            let mut px = Vec::new();
+            draw_frame(&sim, robot, &view, &mut px).unwrap();
+            frames.push(px);
+            gif.push(&sim, robot).unwrap();
+            sim.set_action(robot, &[0.6, 1.6]).unwrap();
+            sim.step();
+        }
+        assert_eq!(gif.frames(), 5);
+        (gif.finish().unwrap(), frames)
+    };
+    let (bytes, drawn) = record();
+    assert_eq!(record().0, bytes, "same episode, same bytes");
+    assert_eq!(&bytes[..6], b"GIF89a");
+
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let mut decoder = options.read_info(bytes.as_slice()).unwrap();
+    assert_eq!((decoder.width(), decoder.height()), (120, 40));
+    assert_eq!(decoder.global_palette().unwrap(), palette().as_slice());
+    let mut decoded = Vec::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert_eq!(frame.delay, 3);
+        assert_eq!((frame.width, frame.height), (120, 40));
+        decoded.push(frame.buffer.to_vec());
+    }
+    assert_eq!(decoded, drawn);
+}
+
+#[test]
+fn a_view_or_object_that_cannot_be_drawn_is_refused_by_name() {
+    let (sim, robot) = walker_sim();
+    let mut px = Vec::new();
+    let bad = |view: View| EpisodeGif::new(view, 2).err().unwrap();
+    let zero = View {
+        cell_px: 0,
+        ..View::default()
+    };
+    assert!(matches!(bad(zero), RenderError::ZeroCellSize));
+    let empty = View {
+        width_cells: 0,
+        ..View::default()
+    };
+    let e = bad(empty);
+    assert!(e.to_string().contains("0x20"), "{e}");
+    let huge = View {
+        cell_px: 1000,
+        ..View::default()
+    };
+    let e = bad(huge);
+    assert!(e.to_string().contains("40000x20000"), "{e}");
+    let e = draw_frame(&sim, robot + 7, &View::default(), &mut px).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("object 7 does not exist (the simulator has 2)"),
+        "{e}"
+    );
+    let e = EpisodeGif::new(View::default(), 2)
+        .unwrap()
+        .finish()
+        .unwrap_err();
+    assert!(matches!(e, RenderError::NoFrames), "{e}");
+}
