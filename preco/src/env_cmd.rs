@@ -4,6 +4,7 @@ use crate::sim_cmd::read_json;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use preco_envs::{TaskEnv, TaskId};
+use preco_render::{EpisodeGif, View};
 use preco_replay::env::replay_env;
 use preco_sim::bench::sine_action;
 use preco_sim::Robot;
@@ -34,6 +35,10 @@ pub enum EnvCommand {
         /// with one action vector per step.
         #[arg(long, default_value = "sine")]
         actions: String,
+        /// Also write the episode as an animated GIF here (every second
+        /// step and the last, the camera on the robot; decisions D53).
+        #[arg(long)]
+        gif: Option<PathBuf>,
     },
 }
 
@@ -50,6 +55,7 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
             task,
             robot,
             actions,
+            gif,
         } => {
             let task = TaskId::from_name(&task)?;
             let r = Robot::read(&robot)?;
@@ -65,6 +71,13 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
                 ),
             };
             env.reset();
+            let mut recording = match gif {
+                Some(_) => Some(EpisodeGif::new(View::default(), 4, 2)?),
+                None => None,
+            };
+            if let Some(g) = &mut recording {
+                g.record(env.sim(), env.robot())?;
+            }
             let started = Instant::now();
             let (mut total, mut steps) = (0.0, 0);
             loop {
@@ -85,11 +98,19 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
                 let s = env.step(&a)?;
                 total += s.reward;
                 steps += 1;
+                if let Some(g) = &mut recording {
+                    g.record(env.sim(), env.robot())?;
+                }
                 if s.terminated || s.truncated {
                     break;
                 }
             }
             let secs = started.elapsed().as_secs_f64();
+            if let (Some(g), Some(path)) = (recording, &gif) {
+                let (bytes, frames) = g.finish()?;
+                preco_render::write_picture(path, &bytes)?;
+                println!("{frames} frames in {}", path.display());
+            }
             println!(
                 "task {}: return {total:.6}, {steps} steps, {:.0} steps/s",
                 task.name(),

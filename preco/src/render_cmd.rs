@@ -59,21 +59,15 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
         width_cells: a.view.0,
         height_cells: a.view.1,
     };
-    let mut gif = EpisodeGif::new(view, a.delay_cs).context("--cell-px / --view")?;
+    let mut gif = EpisodeGif::new(view, a.delay_cs, a.every).context("--cell-px / --view")?;
     let trained = TrainedPolicy::load(&a.checkpoint)?;
     // The watcher cannot fail the episode: it keeps the first error and
-    // stops drawing. Every step is drawn, every Nth kept, and the last kept
-    // after the episode.
-    let (mut seen, mut failed) = (0u64, None::<RenderError>);
+    // stops drawing.
+    let mut failed = None::<RenderError>;
     let (r, source) = trained.evaluate_watched(task, |env| {
         if failed.is_none() {
-            let kept = seen % u64::from(a.every) == 0;
-            failed = gif
-                .draw(env.sim(), env.robot())
-                .and_then(|()| if kept { gif.keep() } else { Ok(()) })
-                .err();
+            failed = gif.record(env.sim(), env.robot()).err();
         }
-        seen += 1;
     })?;
     if !r.design_success {
         bail!(
@@ -85,9 +79,7 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
     if let Some(e) = failed {
         return Err(e).context("drawing the episode");
     }
-    gif.keep()?;
-    let frames = gif.frames();
-    let bytes = gif.finish()?;
+    let (bytes, frames) = gif.finish()?;
     preco_render::write_picture(&a.out, &bytes)?;
     let source = match source {
         StatsSource::Own => "own".to_string(),

@@ -356,6 +356,29 @@ fn env_run_reports_an_episode_and_rejects_bad_input() {
     ]);
     assert_code(&o, 0, "env run");
     assert!(stdout(&o).contains("500 steps"), "{}", stdout(&o));
+    // --gif: the start, every second step and the last, 251 frames.
+    let gif_path = tmp.path("walk.gif");
+    let o = preco([
+        "env",
+        "run",
+        "--task",
+        "Walker-v0",
+        "--robot",
+        robot.to_str().unwrap(),
+        "--gif",
+        gif_path.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "env run --gif");
+    assert!(stdout(&o).contains("251 frames in"), "{}", stdout(&o));
+    let bytes = std::fs::read(&gif_path).unwrap();
+    let mut decoder = gif::DecodeOptions::new()
+        .read_info(bytes.as_slice())
+        .unwrap();
+    let mut frames = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    assert_eq!(frames, 251);
     let o = preco([
         "env",
         "run",
@@ -656,7 +679,7 @@ fn render_draws_the_episode_eval_scores_and_refuses_a_bad_view_or_task_by_name()
     // The first state, every 7th control step after it, and the last.
     let steps = v["steps"].as_u64().unwrap();
     let frames = v["frames"].as_u64().unwrap();
-    let expected = steps / 7 + 1 + u64::from(steps % 7 != 0);
+    let expected = steps / 7 + 1 + u64::from(!steps.is_multiple_of(7));
     assert_eq!(frames, expected, "{v}");
     let bytes = std::fs::read(&gif_path).unwrap();
     assert_eq!(v["bytes"].as_u64().unwrap(), bytes.len() as u64);

@@ -225,22 +225,27 @@ fn fill_quad(corners: &[(f64, f64); 4], colour: u8, w: usize, h: usize, pixels: 
     }
 }
 
-/// An animated GIF being recorded, frame by frame, in memory.
+/// An animated GIF being recorded, state by state, in memory: the first
+/// state, every `every`th after it and the last become frames.
 pub struct EpisodeGif {
     view: View,
     size: (u16, u16),
     delay_cs: u16,
+    every: u32,
     encoder: gif::Encoder<Vec<u8>>,
     pixels: Vec<u8>,
-    /// `pixels` holds a frame drawn but not yet in the GIF.
+    /// States recorded so far.
+    seen: u64,
+    /// `pixels` holds a state drawn but not yet in the GIF.
     pending: bool,
     frames: usize,
 }
 
 impl EpisodeGif {
     /// A GIF of `view`'s frames, each shown for `delay_cs` hundredths of a
-    /// second, looping forever.
-    pub fn new(view: View, delay_cs: u16) -> Result<EpisodeGif, RenderError> {
+    /// second, looping forever, keeping every `every`th state (0 is read as
+    /// 1).
+    pub fn new(view: View, delay_cs: u16, every: u32) -> Result<EpisodeGif, RenderError> {
         let size = view.size_px()?;
         let mut encoder = gif::Encoder::new(Vec::new(), size.0, size.1, &palette())?;
         encoder.set_repeat(gif::Repeat::Infinite)?;
@@ -248,32 +253,30 @@ impl EpisodeGif {
             view,
             size,
             delay_cs,
+            every: every.max(1),
             encoder,
             pixels: Vec::new(),
+            seen: 0,
             pending: false,
             frames: 0,
         })
     }
 
-    /// Adds the simulator's current state as the next frame, the camera on
-    /// object `follow` ([`EpisodeGif::draw`], then [`EpisodeGif::keep`]).
-    pub fn push(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
-        self.draw(sim, follow)?;
-        self.keep()
-    }
-
-    /// Draws the simulator's current state as the pending frame, replacing
-    /// one not kept; it joins the GIF only through [`EpisodeGif::keep`]
-    /// (so a caller drawing every Nth step can still end on the last one).
-    pub fn draw(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
+    /// Records the simulator's current state, the camera on object
+    /// `follow`. Every state is drawn, so that [`EpisodeGif::finish`] can end
+    /// on the last one whatever `every` is.
+    pub fn record(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
         draw_frame(sim, follow, &self.view, &mut self.pixels)?;
         self.pending = true;
+        if self.seen.is_multiple_of(u64::from(self.every)) {
+            self.keep()?;
+        }
+        self.seen += 1;
         Ok(())
     }
 
-    /// Appends the pending frame; nothing when it was kept already or none
-    /// was drawn.
-    pub fn keep(&mut self) -> Result<(), RenderError> {
+    /// Appends the pending state as a frame.
+    fn keep(&mut self) -> Result<(), RenderError> {
         if !self.pending {
             return Ok(());
         }
@@ -290,21 +293,27 @@ impl EpisodeGif {
         Ok(())
     }
 
-    /// Frames added so far.
+    /// Frames in the GIF so far (the last state joins in `finish`).
     pub fn frames(&self) -> usize {
         self.frames
     }
 
-    /// The finished GIF's bytes (a pending frame not kept is left out);
-    /// refused when no frame was added.
-    pub fn finish(self) -> Result<Vec<u8>, RenderError> {
+    /// The finished GIF's bytes, the last state recorded included, and its
+    /// frame count; refused when nothing was recorded.
+    pub fn finish(mut self) -> Result<(Vec<u8>, usize), RenderError> {
+        self.keep()?;
         if self.frames == 0 {
             return Err(RenderError::NoFrames);
         }
-        self.encoder.into_inner().map_err(|source| RenderError::Io {
-            action: "finish".into(),
-            path: "the GIF in memory".into(),
-            source,
-        })
+        let frames = self.frames;
+        let bytes = self
+            .encoder
+            .into_inner()
+            .map_err(|source| RenderError::Io {
+                action: "finish".into(),
+                path: "the GIF in memory".into(),
+                source,
+            })?;
+        Ok((bytes, frames))
     }
 }

@@ -99,18 +99,20 @@ fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
             width_cells: 30,
             height_cells: 10,
         };
-        let mut gif = EpisodeGif::new(view, 3).unwrap();
+        let mut gif = EpisodeGif::new(view, 3, 1).unwrap();
         let mut frames = Vec::new();
         for _ in 0..5 {
             let mut px = Vec::new();
             draw_frame(&sim, robot, &view, &mut px).unwrap();
             frames.push(px);
-            gif.push(&sim, robot).unwrap();
+            gif.record(&sim, robot).unwrap();
             sim.set_action(robot, &[0.6, 1.6]).unwrap();
             sim.step();
         }
         assert_eq!(gif.frames(), 5);
-        (gif.finish().unwrap(), frames)
+        let (bytes, n) = gif.finish().unwrap();
+        assert_eq!(n, 5);
+        (bytes, frames)
     };
     let (bytes, drawn) = record();
     assert_eq!(record().0, bytes, "same episode, same bytes");
@@ -134,7 +136,7 @@ fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
 fn a_view_or_object_that_cannot_be_drawn_is_refused_by_name() {
     let (sim, robot) = walker_sim();
     let mut px = Vec::new();
-    let bad = |view: View| EpisodeGif::new(view, 2).err().unwrap();
+    let bad = |view: View| EpisodeGif::new(view, 2, 1).err().unwrap();
     let zero = View {
         cell_px: 0,
         ..View::default()
@@ -158,9 +160,43 @@ fn a_view_or_object_that_cannot_be_drawn_is_refused_by_name() {
             .contains("object 7 does not exist (the simulator has 2)"),
         "{e}"
     );
-    let e = EpisodeGif::new(View::default(), 2)
+    let e = EpisodeGif::new(View::default(), 2, 1)
         .unwrap()
         .finish()
         .unwrap_err();
     assert!(matches!(e, RenderError::NoFrames), "{e}");
+}
+
+#[test]
+fn every_nth_state_and_the_last_become_frames() {
+    let count = |states: usize, every: u32| {
+        let (mut sim, robot) = walker_sim();
+        let mut gif = EpisodeGif::new(View::default(), 2, every).unwrap();
+        let mut last = Vec::new();
+        for _ in 0..states {
+            gif.record(&sim, robot).unwrap();
+            draw_frame(&sim, robot, &View::default(), &mut last).unwrap();
+            sim.set_action(robot, &[1.6, 0.6]).unwrap();
+            sim.step();
+        }
+        let (bytes, frames) = gif.finish().unwrap();
+        let mut options = gif::DecodeOptions::new();
+        options.set_color_output(gif::ColorOutput::Indexed);
+        let mut decoder = options.read_info(bytes.as_slice()).unwrap();
+        let mut decoded = Vec::new();
+        while let Some(frame) = decoder.read_next_frame().unwrap() {
+            decoded.push(frame.buffer.to_vec());
+        }
+        assert_eq!(decoded.len(), frames);
+        assert_eq!(
+            decoded.last(),
+            Some(&last),
+            "the last state is the last frame"
+        );
+        frames
+    };
+    assert_eq!(count(7, 3), 3, "states 0, 3 and 6");
+    assert_eq!(count(8, 3), 4, "states 0, 3, 6 and the last, 7");
+    assert_eq!(count(1, 5), 1);
+    assert_eq!(count(4, 0), 4, "0 is read as every state");
 }
