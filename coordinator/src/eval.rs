@@ -6,6 +6,7 @@ use preco_actor::{evaluate_watched, read_stats, EvalResult};
 use preco_envs::{TaskEnv, TaskId, CONTROL_TOKEN_DIM};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, RunningMeanStd};
+use preco_render::EpisodeGif;
 use std::path::Path;
 
 /// A policy loaded from a checkpoint, with each training task's observation
@@ -29,6 +30,18 @@ pub enum StatsSource {
     Own,
     /// Zero-shot: pooled from these training tasks (decisions D17).
     Pooled(Vec<&'static str>),
+}
+
+/// An evaluation episode and its animated GIF ([`TrainedPolicy::render_episode`]).
+pub struct RenderedEpisode {
+    /// The episode's score, as [`TrainedPolicy::evaluate`] gives it.
+    pub result: EvalResult,
+    /// Where its observation statistics came from.
+    pub source: StatsSource,
+    /// The GIF's bytes.
+    pub gif: Vec<u8>,
+    /// Its frame count.
+    pub frames: usize,
 }
 
 impl TrainedPolicy {
@@ -107,6 +120,41 @@ impl TrainedPolicy {
     /// One deterministic episode on `task` (argmax design, mean actions).
     pub fn evaluate(&self, task: TaskId) -> Result<(EvalResult, StatsSource), TrainError> {
         self.evaluate_watched(task, |_| {})
+    }
+
+    /// The episode [`TrainedPolicy::evaluate`] scores, drawn into `gif`
+    /// (decisions D53): its first state, every Nth and the last. An invalid
+    /// body never moves, so it is an error naming the body.
+    pub fn render_episode(
+        &self,
+        task: TaskId,
+        mut gif: EpisodeGif,
+    ) -> Result<RenderedEpisode, TrainError> {
+        // The watcher cannot fail the episode: it keeps the first error and
+        // stops drawing.
+        let mut failed = None::<preco_render::RenderError>;
+        let (result, source) = self.evaluate_watched(task, |env| {
+            if failed.is_none() {
+                failed = gif.record(env.sim(), env.robot()).err();
+            }
+        })?;
+        if !result.design_success {
+            return Err(TrainError::Config(format!(
+                "{}: the evaluation's body is invalid (no actuator, or not one connected part: {:?}), so it never moves and there is nothing to render",
+                result.task,
+                result.design.to_codes()
+            )));
+        }
+        if let Some(e) = failed {
+            return Err(e.into());
+        }
+        let (gif, frames) = gif.finish()?;
+        Ok(RenderedEpisode {
+            result,
+            source,
+            gif,
+            frames,
+        })
     }
 
     /// [`TrainedPolicy::evaluate`], showing `watch` the task environment

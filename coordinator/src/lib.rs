@@ -26,7 +26,7 @@ pub mod store;
 mod train;
 pub mod wire;
 
-pub use eval::{StatsSource, TrainedPolicy};
+pub use eval::{RenderedEpisode, StatsSource, TrainedPolicy};
 pub use sides::{EmbeddedRollouts, RolloutSide, UpdateSide};
 pub use spec::{Preset, RunSpec, SMALL_LR_HORIZON};
 pub use train::{

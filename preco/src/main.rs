@@ -9,6 +9,7 @@ mod bench;
 mod bench_cluster;
 mod bench_train;
 mod client_cmd;
+mod dashboard_cmd;
 mod env_cmd;
 mod experiment_cmd;
 mod node_cmd;
@@ -47,6 +48,8 @@ enum Command {
     Eval(train_cmd::EvalArgs),
     /// An animated GIF of a checkpoint's evaluation episode on a task.
     Render(render_cmd::RenderArgs),
+    /// A web page over a directory of runs: curves, bodies, episodes.
+    Dashboard(dashboard_cmd::DashboardArgs),
     /// A table of the PreCo paper: all its runs at a budget and seeds,
     /// resumable, and results.md/results.csv with plots.
     Experiment(Box<experiment_cmd::ExperimentArgs>),
@@ -119,6 +122,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Finetune(a) => train_cmd::finetune(*a),
         Command::Eval(a) => train_cmd::eval(a),
         Command::Render(a) => render_cmd::render(a),
+        Command::Dashboard(a) => dashboard_cmd::dashboard(a),
         Command::Experiment(a) => experiment_cmd::experiment(*a),
         Command::Coordinator(a) => node_cmd::coordinator(a),
         Command::Learner(a) => node_cmd::learner(a),

@@ -1,11 +1,11 @@
 //! `preco render`: an animated GIF of a checkpoint's deterministic
 //! evaluation episode, the same episode `preco eval` scores (decisions D53).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
-use preco_coordinator::{StatsSource, TrainedPolicy};
+use preco_coordinator::{RenderedEpisode, StatsSource, TrainedPolicy};
 use preco_envs::TaskId;
-use preco_render::{EpisodeGif, RenderError, View};
+use preco_render::{EpisodeGif, View};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -59,27 +59,14 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
         width_cells: a.view.0,
         height_cells: a.view.1,
     };
-    let mut gif = EpisodeGif::new(view, a.delay_cs, a.every).context("--cell-px / --view")?;
+    let gif = EpisodeGif::new(view, a.delay_cs, a.every).context("--cell-px / --view")?;
     let trained = TrainedPolicy::load(&a.checkpoint)?;
-    // The watcher cannot fail the episode: it keeps the first error and
-    // stops drawing.
-    let mut failed = None::<RenderError>;
-    let (r, source) = trained.evaluate_watched(task, |env| {
-        if failed.is_none() {
-            failed = gif.record(env.sim(), env.robot()).err();
-        }
-    })?;
-    if !r.design_success {
-        bail!(
-            "{}: the evaluation's body is invalid (no actuator, or not one connected part: {:?}), so it never moves and there is nothing to render",
-            r.task,
-            r.design.to_codes()
-        );
-    }
-    if let Some(e) = failed {
-        return Err(e).context("drawing the episode");
-    }
-    let (bytes, frames) = gif.finish()?;
+    let RenderedEpisode {
+        result: r,
+        source,
+        gif: bytes,
+        frames,
+    } = trained.render_episode(task, gif)?;
     preco_render::write_picture(&a.out, &bytes)?;
     let source = match source {
         StatsSource::Own => "own".to_string(),

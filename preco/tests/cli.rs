@@ -613,7 +613,7 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
 }
 
 #[test]
-fn render_draws_the_episode_eval_scores_and_refuses_a_bad_view_or_task_by_name() {
+fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_or_task_by_name() {
     let tmp = TempDir::new("render");
     let robot = tmp.path("robot.json");
     let body = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
@@ -732,6 +732,111 @@ fn render_draws_the_episode_eval_scores_and_refuses_a_bad_view_or_task_by_name()
     assert!(!tmp.path("x.gif").exists());
     // What was written stays when a later render fails.
     assert_eq!(std::fs::read(&gif_path).unwrap(), bytes);
+
+    // The dashboard over the same folder draws the same episode, to the
+    // byte, as `preco render` at its defaults, and stops on SIGTERM.
+    let default_gif = tmp.path("default.gif");
+    let o = preco([
+        "render",
+        "--checkpoint",
+        checkpoint,
+        "--task",
+        "Walker-v0",
+        "--out",
+        default_gif.to_str().unwrap(),
+    ]);
+    assert_code(&o, 0, "render at the defaults");
+    /// Kills the server if an assertion fails first.
+    struct Server(std::process::Child);
+    impl Drop for Server {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut server = Server(
+        Command::new(env!("CARGO_BIN_EXE_preco"))
+            .args([
+                "dashboard",
+                "--runs",
+                tmp.0.to_str().unwrap(),
+                "--listen",
+                "127.0.0.1:0",
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let child = &mut server.0;
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let addr = line
+        .split("http://")
+        .nth(1)
+        .and_then(|r| r.split('/').next())
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    let http_get = |target: &str| {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(&addr).unwrap();
+        write!(
+            s,
+            "GET {target} HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n"
+        )
+        .unwrap();
+        let mut raw = Vec::new();
+        s.read_to_end(&mut raw).unwrap();
+        let split = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+        (
+            String::from_utf8_lossy(&raw[..split]).to_string(),
+            raw[split + 4..].to_vec(),
+        )
+    };
+    let (head, page) = http_get("/");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    assert!(String::from_utf8_lossy(&page).contains("href=\"run?path=run\""));
+    let (head, page) = http_get("/run?path=run");
+    assert!(
+        String::from_utf8_lossy(&page).contains("episode.gif?path=run&amp;task=Walker-v0"),
+        "{head}"
+    );
+    let (head, episode) = http_get("/episode.gif?path=run&task=Walker-v0");
+    assert!(head.contains("image/gif"), "{head}");
+    assert_eq!(episode, std::fs::read(&default_gif).unwrap());
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    assert_eq!(
+        child.wait().unwrap().code(),
+        Some(0),
+        "a clean stop on SIGTERM"
+    );
+    let o = preco([
+        "dashboard",
+        "--runs",
+        tmp.0.to_str().unwrap(),
+        "--listen",
+        "0.0.0.0:0",
+    ]);
+    assert_code(&o, 2, "a dashboard beyond loopback");
+    assert!(stderr(&o).contains("loopback only"), "{}", stderr(&o));
+    let o = preco([
+        "dashboard",
+        "--runs",
+        tmp.path("nope").to_str().unwrap(),
+        "--listen",
+        "127.0.0.1:0",
+    ]);
+    assert_code(&o, 2, "a missing runs folder");
+    assert!(stderr(&o).contains("nope"), "{}", stderr(&o));
 }
 
 #[test]

@@ -129,6 +129,114 @@ impl CsvLog {
     }
 }
 
+/// A metrics CSV read back: its columns and numeric rows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CsvTable {
+    /// Column names, in order.
+    pub columns: Vec<String>,
+    /// Rows, each one value per column.
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl CsvTable {
+    /// The values of column `name`, row by row; `None` if there is no such
+    /// column.
+    pub fn column(&self, name: &str) -> Option<Vec<f64>> {
+        let k = self.columns.iter().position(|c| c == name)?;
+        Some(self.rows.iter().map(|r| r[k]).collect())
+    }
+}
+
+/// Reads a file [`CsvLog`] wrote. A last line without its line break (cut
+/// off by a crash, or being written now) is left out; any other row that is
+/// not one number per column is an error naming its line and column.
+pub fn read_csv(path: impl AsRef<Path>) -> Result<CsvTable> {
+    let path = path.as_ref();
+    let text = std::fs::read_to_string(path).map_err(io_error("read", path))?;
+    let malformed = |line: usize, why: String| TelemetryError::Malformed {
+        path: path.to_path_buf(),
+        line,
+        why,
+    };
+    let mut lines = text.split_terminator('\n');
+    let header = lines
+        .next()
+        .ok_or_else(|| malformed(1, "the file is empty (no header)".into()))?;
+    let columns = parse_header(header.trim_end_matches('\r'))
+        .ok_or_else(|| malformed(1, format!("header {header:?} is not a CSV line")))?;
+    let mut lines: Vec<&str> = lines.collect();
+    if !text.ends_with('\n') {
+        // Every row is written as one whole line: one without its line
+        // break was cut off (or is being written).
+        lines.pop();
+    }
+    let mut rows = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        let cells: Vec<&str> = line.trim_end_matches('\r').split(',').collect();
+        if cells.len() != columns.len() {
+            return Err(malformed(
+                i + 2,
+                format!("{} values under {} columns", cells.len(), columns.len()),
+            ));
+        }
+        let row: std::result::Result<Vec<f64>, String> = cells
+            .iter()
+            .zip(&columns)
+            .map(|(c, name)| {
+                c.trim()
+                    .parse::<f64>()
+                    .map_err(|_| format!("column {name:?}: {c:?} is not a number"))
+            })
+            .collect();
+        rows.push(row.map_err(|why| malformed(i + 2, why))?);
+    }
+    Ok(CsvTable { columns, rows })
+}
+
+/// The names of a header line [`header_line`] wrote: fields split at
+/// commas, a quoted field's doubled quotes undone.
+fn parse_header(line: &str) -> Option<Vec<String>> {
+    let mut out = Vec::new();
+    let mut chars = line.chars().peekable();
+    loop {
+        let mut field = String::new();
+        if chars.peek() == Some(&'"') {
+            chars.next();
+            loop {
+                match chars.next()? {
+                    '"' if chars.peek() == Some(&'"') => {
+                        chars.next();
+                        field.push('"');
+                    }
+                    '"' => break,
+                    c => field.push(c),
+                }
+            }
+            match chars.next() {
+                None => {
+                    out.push(field);
+                    return Some(out);
+                }
+                Some(',') => out.push(field),
+                Some(_) => return None,
+            }
+        } else {
+            let mut comma = false;
+            for c in chars.by_ref() {
+                if c == ',' {
+                    comma = true;
+                    break;
+                }
+                field.push(c);
+            }
+            out.push(field);
+            if !comma {
+                return Some(out);
+            }
+        }
+    }
+}
+
 /// Checks the column list and returns its CSV header line (no line break).
 pub(crate) fn header_line(columns: &[&str]) -> Result<String> {
     if columns.is_empty() {
@@ -166,6 +274,53 @@ mod tests {
         let p = std::env::temp_dir().join(format!("preco-csv-{}-{name}", std::process::id()));
         let _ = fs::remove_file(&p);
         p
+    }
+
+    #[test]
+    fn what_a_log_wrote_reads_back_with_quoted_names_and_non_finite_values() {
+        let path = temp_path("read.csv");
+        let names = ["step", "eval/Walker-v0", "a,b", "say \"hi\""];
+        let mut log = CsvLog::open(&path, &names).unwrap();
+        log.write_row(&[0.0, f64::NAN, 1.5, -2.0]).unwrap();
+        log.write_row(&[1.0, 0.25, f64::INFINITY, 1e-300]).unwrap();
+        drop(log);
+        let t = read_csv(&path).unwrap();
+        assert_eq!(t.columns, names);
+        assert_eq!(t.rows.len(), 2);
+        assert!(t.rows[0][1].is_nan());
+        assert_eq!(t.rows[1], vec![1.0, 0.25, f64::INFINITY, 1e-300]);
+        assert_eq!(t.column("a,b"), Some(vec![1.5, f64::INFINITY]));
+        assert_eq!(t.column("nope"), None);
+        fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn a_row_cut_off_at_the_end_is_left_out_and_a_bad_row_elsewhere_is_named() {
+        let path = temp_path("cut.csv");
+        fs::write(&path, "step,loss\n0,0.5\n1,0.2\n2,0.").unwrap();
+        assert_eq!(
+            read_csv(&path).unwrap().rows,
+            vec![vec![0.0, 0.5], vec![1.0, 0.2]]
+        );
+        fs::write(&path, "step,loss\n0,0.5\n1\n2,0.1\n").unwrap();
+        let e = read_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3: 1 values under 2 columns"), "{e}");
+        fs::write(&path, "step,loss\n0,x\n").unwrap();
+        let e = read_csv(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("line 2: column \"loss\": \"x\" is not a number"),
+            "{e}"
+        );
+        fs::write(&path, "").unwrap();
+        let e = read_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("line 1: the file is empty"), "{e}");
+        fs::write(&path, "step,loss\n0,0.5").unwrap();
+        assert_eq!(read_csv(&path).unwrap().rows, Vec::<Vec<f64>>::new());
+        fs::write(&path, "\"unclosed,loss\n").unwrap();
+        assert!(read_csv(&path).is_err());
+        fs::write(&path, "a,\n1,2\n").unwrap();
+        assert_eq!(read_csv(&path).unwrap().columns, ["a", ""]);
+        fs::remove_file(&path).unwrap();
     }
 
     #[test]

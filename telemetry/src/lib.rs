@@ -37,7 +37,7 @@ mod sink;
 mod tensorboard;
 pub mod tfrecord;
 
-pub use csv::CsvLog;
+pub use csv::{read_csv, CsvLog, CsvTable};
 pub use sink::{MetricsSink, CSV_FILE_NAME};
 pub use tensorboard::{read_events, TensorBoardWriter, FILE_VERSION};
 
@@ -78,6 +78,16 @@ pub enum TelemetryError {
         expected: usize,
         /// Number of values given.
         got: usize,
+    },
+    /// A metrics file read back is not what [`CsvLog`] writes.
+    #[error("{}: line {line}: {why}", path.display())]
+    Malformed {
+        /// The file.
+        path: PathBuf,
+        /// Its 1-based line.
+        line: usize,
+        /// What is wrong.
+        why: String,
     },
     /// No columns were given.
     #[error("a metrics log needs at least one column")]

@@ -1,0 +1,250 @@
+//! # preco-dashboard
+//!
+//! A web page over a directory of runs (`preco train` outputs, an
+//! experiment's `seedN/…` tree, fetched job artifacts): every run with its
+//! progress and evaluations, each run's learning curves and best body, and
+//! its evaluation episode as an animated GIF drawn on request by the code
+//! `preco render` uses (decisions D54). It reads the files the runs write
+//! and writes nothing.
+//!
+//! Routes: `/` (the runs), `/run?path=REL`, `/file?path=REL&name=best_design.png`,
+//! `/episode.gif?path=REL&task=T`, `/healthz`.
+
+#![warn(missing_docs)]
+
+mod pages;
+pub mod runs;
+
+use axum::extract::{Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
+use preco_coordinator::TrainedPolicy;
+use preco_envs::TaskId;
+use preco_render::{EpisodeGif, View};
+use serde::Deserialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use thiserror::Error;
+use tokio::sync::Semaphore;
+
+/// Why a request or the server failed.
+#[derive(Debug, Error)]
+pub enum DashboardError {
+    /// A file-system operation failed.
+    #[error("{action} {}: {source}", path.display())]
+    Io {
+        /// What was being done.
+        action: &'static str,
+        /// The path concerned.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A path that leaves the runs directory.
+    #[error("path {0:?} is outside the runs directory")]
+    OutsideRoot(String),
+    /// A path that names no run.
+    #[error("no run at {0:?} (no metrics.csv there)")]
+    NoSuchRun(String),
+    /// A file the dashboard does not serve, or one the run does not have.
+    #[error("{0}")]
+    NoSuchFile(String),
+    /// A query parameter that is missing or wrong.
+    #[error("{0}")]
+    BadRequest(String),
+    /// A metrics file that cannot be read.
+    #[error(transparent)]
+    Metrics(#[from] preco_telemetry::TelemetryError),
+    /// Loading the checkpoint or rendering its episode failed.
+    #[error(transparent)]
+    Render(#[from] preco_coordinator::TrainError),
+}
+
+impl IntoResponse for DashboardError {
+    fn into_response(self) -> Response {
+        let status = match &self {
+            DashboardError::OutsideRoot(_) | DashboardError::BadRequest(_) => {
+                StatusCode::BAD_REQUEST
+            }
+            DashboardError::NoSuchRun(_) | DashboardError::NoSuchFile(_) => StatusCode::NOT_FOUND,
+            DashboardError::Render(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            DashboardError::Io { .. } | DashboardError::Metrics(_) => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
+        };
+        (status, format!("{self}\n")).into_response()
+    }
+}
+
+/// How the dashboard serves a directory.
+#[derive(Clone, Debug)]
+pub struct DashboardConfig {
+    /// The directory whose runs it shows.
+    pub root: PathBuf,
+    /// Seconds between a page's reloads.
+    pub refresh_s: u32,
+    /// How many episodes may be drawn at once (each runs a whole episode on
+    /// a blocking thread); later requests wait.
+    pub max_renders: usize,
+}
+
+impl DashboardConfig {
+    /// Serves `root`, reloading pages every 15 s, one episode drawn at a time.
+    pub fn new(root: PathBuf) -> DashboardConfig {
+        DashboardConfig {
+            root,
+            refresh_s: 15,
+            max_renders: 1,
+        }
+    }
+}
+
+struct AppState {
+    config: DashboardConfig,
+    renders: Semaphore,
+}
+
+type Shared = State<Arc<AppState>>;
+
+/// The dashboard's routes; refused when `root` is not a readable directory.
+pub fn router(config: DashboardConfig) -> Result<Router, DashboardError> {
+    std::fs::read_dir(&config.root).map_err(|source| DashboardError::Io {
+        action: "list",
+        path: config.root.clone(),
+        source,
+    })?;
+    let state = Arc::new(AppState {
+        renders: Semaphore::new(config.max_renders.max(1)),
+        config,
+    });
+    Ok(Router::new()
+        .route("/", get(index))
+        .route("/run", get(run))
+        .route("/file", get(file))
+        .route("/episode.gif", get(episode))
+        .route("/healthz", get(|| async { "ok\n" }))
+        .with_state(state))
+}
+
+/// Serves `router` on `listener` until `shutdown` resolves, then lets
+/// requests in flight finish.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    router: Router,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, router)
+        .with_graceful_shutdown(shutdown)
+        .await
+}
+
+/// Runs blocking file or simulation work off the async threads.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, DashboardError> + Send + 'static,
+) -> Result<T, DashboardError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| DashboardError::BadRequest(format!("the request's worker failed: {e}")))?
+}
+
+async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
+    let config = s.config.clone();
+    blocking(move || {
+        let mut summaries = Vec::new();
+        let mut unreadable = Vec::new();
+        for rel in runs::discover(&config.root)? {
+            match runs::summarise(&config.root.join(&rel), &rel) {
+                Ok((summary, _)) => summaries.push(summary),
+                Err(e) => unreadable.push((rel.display().to_string(), e.to_string())),
+            }
+        }
+        Ok(Html(pages::index(
+            &config.root,
+            &summaries,
+            &unreadable,
+            config.refresh_s,
+        )))
+    })
+    .await
+}
+
+#[derive(Deserialize)]
+struct RunQuery {
+    path: Option<String>,
+    name: Option<String>,
+    task: Option<String>,
+}
+
+fn required<'a>(v: &'a Option<String>, name: &str) -> Result<&'a str, DashboardError> {
+    v.as_deref()
+        .ok_or_else(|| DashboardError::BadRequest(format!("the query needs {name}=")))
+}
+
+async fn run(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Html<String>, DashboardError> {
+    let config = s.config.clone();
+    blocking(move || {
+        let rel = required(&q.path, "path")?;
+        let dir = runs::resolve(&config.root, rel)?;
+        let (summary, table) = runs::summarise(&dir, std::path::Path::new(rel))?;
+        Ok(Html(pages::run(&summary, &table, config.refresh_s)))
+    })
+    .await
+}
+
+async fn file(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response, DashboardError> {
+    let config = s.config.clone();
+    blocking(move || {
+        let rel = required(&q.path, "path")?;
+        let name = required(&q.name, "name")?;
+        if name != runs::DESIGN_PNG {
+            return Err(DashboardError::NoSuchFile(format!(
+                "{name:?} is not served (only {})",
+                runs::DESIGN_PNG
+            )));
+        }
+        let path = runs::resolve(&config.root, rel)?.join(name);
+        let bytes = std::fs::read(&path)
+            .map_err(|_| DashboardError::NoSuchFile(format!("run {rel:?} has no {name}")))?;
+        Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
+    })
+    .await
+}
+
+async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response, DashboardError> {
+    let config = s.config.clone();
+    let rel = required(&q.path, "path")?.to_string();
+    let task = required(&q.task, "task")?;
+    let task = TaskId::from_name(task).map_err(|e| DashboardError::BadRequest(e.to_string()))?;
+    let dir = runs::resolve(&config.root, &rel)?;
+    let checkpoint = dir.join(runs::CHECKPOINT);
+    if !checkpoint.is_file() {
+        return Err(DashboardError::NoSuchFile(format!(
+            "run {rel:?} has no {}",
+            runs::CHECKPOINT
+        )));
+    }
+    let _permit = s
+        .renders
+        .acquire()
+        .await
+        .map_err(|e| DashboardError::BadRequest(e.to_string()))?;
+    let span = tracing::info_span!("episode", run = %rel, task = task.name());
+    let bytes = blocking(move || {
+        let _entered = span.enter();
+        let trained = TrainedPolicy::load(&checkpoint)?;
+        let gif =
+            EpisodeGif::new(View::default(), 4, 2).map_err(|e| DashboardError::Render(e.into()))?;
+        let episode = trained.render_episode(task, gif)?;
+        tracing::info!(
+            frames = episode.frames,
+            return_ = episode.result.total_return,
+            "episode drawn"
+        );
+        Ok(episode.gif)
+    })
+    .await?;
+    Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())
+}
