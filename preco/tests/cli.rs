@@ -567,11 +567,14 @@ fn train_rejects_bad_input_and_resumes_a_run() {
     );
 }
 
-#[test]
-fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
-    let tmp = TempDir::new("eval-fixed");
+/// The fixed body of [`train_control_only_walker`].
+const FIXED_WALKER: [[i64; 3]; 3] = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
+
+/// A one-iteration control-only Walker-v0 run of a tiny network on
+/// [`FIXED_WALKER`] in `tmp/run`; its checkpoint's path.
+fn train_control_only_walker(tmp: &TempDir) -> PathBuf {
     let robot = tmp.path("robot.json");
-    let body = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
+    let body = FIXED_WALKER;
     std::fs::write(&robot, serde_json::json!({ "body": body }).to_string()).unwrap();
     let out = tmp.path("run");
     let o = preco([
@@ -597,7 +600,14 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
         out.to_str().unwrap(),
     ]);
     assert_code(&o, 0, "control-only train");
-    let checkpoint = out.join("checkpoint.safetensors");
+    out.join("checkpoint.safetensors")
+}
+
+#[test]
+fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
+    let tmp = TempDir::new("eval-fixed");
+    let body = FIXED_WALKER;
+    let checkpoint = train_control_only_walker(&tmp);
     let o = preco([
         "eval",
         "--checkpoint",
@@ -615,34 +625,8 @@ fn eval_of_a_control_only_run_evaluates_its_fixed_body() {
 #[test]
 fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_or_task_by_name() {
     let tmp = TempDir::new("render");
-    let robot = tmp.path("robot.json");
-    let body = [[0, 0, 0], [3, 3, 3], [3, 1, 3]];
-    std::fs::write(&robot, serde_json::json!({ "body": body }).to_string()).unwrap();
-    let out = tmp.path("run");
-    let o = preco([
-        "train",
-        "--tasks",
-        "Walker-v0",
-        "--robot",
-        robot.to_str().unwrap(),
-        "--iterations",
-        "1",
-        "--steps-per-task",
-        "64",
-        "--envs-per-task",
-        "2",
-        "--layers",
-        "1",
-        "--d-model",
-        "16",
-        "--d-ff",
-        "32",
-        "--quiet",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    assert_code(&o, 0, "control-only train");
-    let checkpoint = out.join("checkpoint.safetensors");
+    let body = FIXED_WALKER;
+    let checkpoint = train_control_only_walker(&tmp);
     let checkpoint = checkpoint.to_str().unwrap();
     let o = preco([
         "eval",
