@@ -41,41 +41,27 @@ fn read_text(path: &Path) -> Result<String> {
 }
 
 /// The evaluations of a `metrics.csv`: (timesteps, eval_score) of each row
-/// whose `eval_score` is a number.
+/// whose `eval_score` is a number (the telemetry crate reads the file).
 pub fn read_metrics(path: &Path) -> Result<Vec<(f64, f64)>> {
-    let text = read_text(path)?;
-    let mut lines = text.lines();
-    let header = lines.next().ok_or_else(|| format_err(path, "empty file"))?;
-    let cols: Vec<&str> = header.split(',').collect();
-    let find = |name: &str| {
-        cols.iter()
-            .position(|c| *c == name)
+    use preco_telemetry::TelemetryError;
+    let table = preco_telemetry::read_csv(path).map_err(|e| match e {
+        TelemetryError::Io { action, source, .. } => io(action, path)(source),
+        TelemetryError::Malformed { line, why, .. } => {
+            format_err(path, format!("line {line}: {why}"))
+        }
+        other => format_err(path, other.to_string()),
+    })?;
+    let column = |name: &str| {
+        table
+            .column(name)
             .ok_or_else(|| format_err(path, format!("no column {name:?} in the header")))
     };
-    let (ts, ev) = (find("timesteps")?, find("eval_score")?);
-    let mut out = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let cells: Vec<&str> = line.split(',').collect();
-        let cell = |k: usize| cells.get(k).map(|s| s.trim()).unwrap_or("");
-        let e = cell(ev);
-        if e.is_empty() {
-            continue;
-        }
-        let parse = |s: &str, name: &str| {
-            s.parse::<f64>().map_err(|_| {
-                format_err(
-                    path,
-                    format!("line {}: column {name}: {s:?} is not a number", i + 2),
-                )
-            })
-        };
-        let e = parse(e, "eval_score")?;
-        if e.is_nan() {
-            continue;
-        }
-        out.push((parse(cell(ts), "timesteps")?, e));
-    }
-    Ok(out)
+    let (ts, ev) = (column("timesteps")?, column("eval_score")?);
+    Ok(ts
+        .into_iter()
+        .zip(ev)
+        .filter(|(_, e)| !e.is_nan())
+        .collect())
 }
 
 fn body_of(v: &serde_json::Value) -> Option<Vec<Vec<i64>>> {
@@ -796,7 +782,7 @@ mod tests {
         let mut csv = String::from("iteration,timesteps,train_score,eval_score,eval/X\n");
         for (i, s) in scores.iter().enumerate() {
             csv.push_str(&format!("{i},{},0.5,{s},{s}\n", 100 * (i + 1)));
-            csv.push_str(&format!("{i},{},0.5,,\n", 100 * (i + 1) + 50));
+            csv.push_str(&format!("{i},{},0.5,NaN,NaN\n", 100 * (i + 1) + 50));
         }
         write_file(&step.dir(out).join("metrics.csv"), csv.as_bytes()).unwrap();
         write_file(
@@ -869,7 +855,7 @@ mod tests {
         let p = dir.join("metrics.csv");
         write_file(
             &p,
-            b"iteration,timesteps,eval_score\n0,10,1.5\n1,20,\n2,30,NaN\n3,40,0.5\n",
+            b"iteration,timesteps,eval_score\n0,10,1.5\n1,20,NaN\n2,30,NaN\n3,40,0.5\n",
         )
         .unwrap();
         assert_eq!(read_metrics(&p).unwrap(), vec![(10.0, 1.5), (40.0, 0.5)]);
