@@ -139,11 +139,11 @@ impl TrainedPolicy {
             }
         })?;
         if !result.design_success {
-            return Err(TrainError::Config(format!(
-                "{}: the evaluation's body is invalid (no actuator, or not one connected part: {:?}), so it never moves and there is nothing to render",
-                result.task,
-                result.design.to_codes()
-            )));
+            return Err(preco_render::RenderError::InvalidBody {
+                task: result.task.to_string(),
+                body: format!("{:?}", result.design.to_codes()),
+            }
+            .into());
         }
         if let Some(e) = failed {
             return Err(e.into());

@@ -90,6 +90,15 @@ pub enum RenderError {
         /// How many objects there are.
         objects: usize,
     },
+    /// The evaluation's body is invalid, so its episode never reaches the
+    /// control stage and has nothing to draw.
+    #[error("{task}: the evaluation's body is invalid (no actuator, or not one connected part: {body}), so it never moves and there is nothing to render")]
+    InvalidBody {
+        /// The task.
+        task: String,
+        /// The body's material codes, row by row.
+        body: String,
+    },
     /// An episode GIF was finished before any frame was added.
     #[error("the episode has no frame to draw (the body never reached the control stage)")]
     NoFrames,
