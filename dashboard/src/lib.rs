@@ -27,7 +27,7 @@ use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::Arc;
 use thiserror::Error;
-use tokio::sync::Semaphore;
+use tokio::sync::{Semaphore, SemaphorePermit};
 
 /// Why a request or the server failed.
 #[derive(Debug, Error)]
@@ -55,6 +55,9 @@ pub enum DashboardError {
     /// A query parameter that is missing or wrong.
     #[error("{0}")]
     BadRequest(String),
+    /// Too many episodes are being drawn or waiting; the client should retry.
+    #[error("busy: {0} episodes are being drawn or waiting; retry shortly")]
+    Busy(usize),
     /// A metrics file that cannot be read.
     #[error(transparent)]
     Metrics(#[from] preco_telemetry::TelemetryError),
@@ -71,6 +74,7 @@ impl IntoResponse for DashboardError {
             }
             DashboardError::NoSuchRun(_) | DashboardError::NoSuchFile(_) => StatusCode::NOT_FOUND,
             DashboardError::Render(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            DashboardError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
             DashboardError::Io { .. } | DashboardError::Metrics(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
@@ -89,6 +93,9 @@ pub struct DashboardConfig {
     /// How many episodes may be drawn at once (each runs a whole episode on
     /// a blocking thread); later requests wait.
     pub max_renders: usize,
+    /// How many more may wait; beyond that a request is refused as busy
+    /// (503), so waiting requests stay bounded.
+    pub max_waiting: usize,
 }
 
 impl DashboardConfig {
@@ -98,13 +105,47 @@ impl DashboardConfig {
             root,
             refresh_s: 15,
             max_renders: 1,
+            max_waiting: 4,
         }
     }
 }
 
 struct AppState {
     config: DashboardConfig,
-    renders: Semaphore,
+    renders: EpisodeQueue,
+}
+
+/// Admission to drawing episodes: at most `drawing` at once, and at most
+/// `drawing + waiting` admitted in all.
+struct EpisodeQueue {
+    admitted: Semaphore,
+    drawing: Semaphore,
+    capacity: usize,
+}
+
+impl EpisodeQueue {
+    fn new(drawing: usize, waiting: usize) -> EpisodeQueue {
+        let drawing = drawing.max(1);
+        EpisodeQueue {
+            admitted: Semaphore::new(drawing + waiting),
+            drawing: Semaphore::new(drawing),
+            capacity: drawing + waiting,
+        }
+    }
+
+    /// Waits for a turn to draw; refused at once when the queue is full.
+    async fn enter(&self) -> Result<(SemaphorePermit<'_>, SemaphorePermit<'_>), DashboardError> {
+        let admitted = self
+            .admitted
+            .try_acquire()
+            .map_err(|_| DashboardError::Busy(self.capacity))?;
+        let drawing = self
+            .drawing
+            .acquire()
+            .await
+            .map_err(|e| DashboardError::BadRequest(e.to_string()))?;
+        Ok((admitted, drawing))
+    }
 }
 
 type Shared = State<Arc<AppState>>;
@@ -117,7 +158,7 @@ pub fn router(config: DashboardConfig) -> Result<Router, DashboardError> {
         source,
     })?;
     let state = Arc::new(AppState {
-        renders: Semaphore::new(config.max_renders.max(1)),
+        renders: EpisodeQueue::new(config.max_renders, config.max_waiting),
         config,
     });
     Ok(Router::new()
@@ -226,11 +267,7 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
             runs::CHECKPOINT
         )));
     }
-    let _permit = s
-        .renders
-        .acquire()
-        .await
-        .map_err(|e| DashboardError::BadRequest(e.to_string()))?;
+    let _turn = s.renders.enter().await?;
     let span = tracing::info_span!("episode", run = %rel, task = task.name());
     let bytes = blocking(move || {
         let _entered = span.enter();
@@ -247,4 +284,29 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[tokio::test]
+    async fn the_episode_queue_lets_one_draw_one_wait_and_refuses_the_next_as_busy() {
+        let q = EpisodeQueue::new(1, 1);
+        let first = q.enter().await.unwrap();
+        // The second is admitted, and waits for the first to finish drawing.
+        let second = q.enter();
+        tokio::pin!(second);
+        let waited = tokio::time::timeout(Duration::from_millis(50), &mut second).await;
+        assert!(waited.is_err(), "it waits its turn");
+        // Full: a third is refused at once.
+        let e = q.enter().await.err().unwrap();
+        assert!(matches!(e, DashboardError::Busy(2)), "{e}");
+        assert!(e.to_string().contains("retry"), "{e}");
+        drop(first);
+        let turn = second.await.unwrap();
+        drop(turn);
+        assert!(q.enter().await.is_ok(), "free again");
+    }
 }
