@@ -22,7 +22,7 @@ use axum::routing::get;
 use axum::Router;
 use preco_coordinator::TrainedPolicy;
 use preco_envs::TaskId;
-use preco_render::{EpisodeGif, View};
+use preco_render::EpisodeGif;
 use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -151,12 +151,16 @@ impl EpisodeQueue {
 type Shared = State<Arc<AppState>>;
 
 /// The dashboard's routes; refused when `root` is not a readable directory.
-pub fn router(config: DashboardConfig) -> Result<Router, DashboardError> {
-    std::fs::read_dir(&config.root).map_err(|source| DashboardError::Io {
+/// The root is resolved to its canonical path here, once, so that every
+/// request's path is checked against it without resolving it again.
+pub fn router(mut config: DashboardConfig) -> Result<Router, DashboardError> {
+    let unreadable = |source| DashboardError::Io {
         action: "list",
         path: config.root.clone(),
         source,
-    })?;
+    };
+    std::fs::read_dir(&config.root).map_err(unreadable)?;
+    config.root = config.root.canonicalize().map_err(unreadable)?;
     let state = Arc::new(AppState {
         renders: EpisodeQueue::new(config.max_renders, config.max_waiting),
         config,
@@ -272,8 +276,7 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     let bytes = blocking(move || {
         let _entered = span.enter();
         let trained = TrainedPolicy::load(&checkpoint)?;
-        let gif =
-            EpisodeGif::new(View::default(), 4, 2).map_err(|e| DashboardError::Render(e.into()))?;
+        let gif = EpisodeGif::with_defaults().map_err(|e| DashboardError::Render(e.into()))?;
         let episode = trained.render_episode(task, gif)?;
         tracing::info!(
             frames = episode.frames,

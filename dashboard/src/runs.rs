@@ -57,8 +57,8 @@ pub fn discover(root: &Path) -> Result<Vec<PathBuf>, DashboardError> {
     Ok(found)
 }
 
-/// The folder `rel` names below `root`, refused when it is absolute, climbs
-/// out (`..`), or leads outside `root` through a link.
+/// The folder `rel` names below `root` (a canonical path), refused when it
+/// is absolute, climbs out (`..`), or leads outside `root` through a link.
 pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, DashboardError> {
     let outside = || DashboardError::OutsideRoot(rel.to_string());
     let relative = Path::new(rel);
@@ -72,12 +72,7 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, DashboardError> {
     let canonical = path
         .canonicalize()
         .map_err(|_| DashboardError::NoSuchRun(rel.to_string()))?;
-    let root = root.canonicalize().map_err(|source| DashboardError::Io {
-        action: "resolve",
-        path: root.to_path_buf(),
-        source,
-    })?;
-    if !canonical.starts_with(&root) {
+    if !canonical.starts_with(root) {
         return Err(outside());
     }
     if !canonical.join(CSV_FILE_NAME).is_file() {

@@ -4,7 +4,7 @@ use crate::sim_cmd::read_json;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use preco_envs::{TaskEnv, TaskId};
-use preco_render::{EpisodeGif, View};
+use preco_render::EpisodeGif;
 use preco_replay::env::replay_env;
 use preco_sim::bench::sine_action;
 use preco_sim::Robot;
@@ -72,7 +72,7 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
             };
             env.reset();
             let mut recording = match gif {
-                Some(_) => Some(EpisodeGif::new(View::default(), 4, 2)?),
+                Some(_) => Some(EpisodeGif::with_defaults()?),
                 None => None,
             };
             if let Some(g) = &mut recording {

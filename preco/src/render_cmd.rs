@@ -22,16 +22,16 @@ pub struct RenderArgs {
     #[arg(long, default_value = "episode.gif")]
     out: PathBuf,
     /// Pixels per voxel.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = View::default().cell_px)]
     cell_px: u32,
     /// Frame size in voxels, WIDTHxHEIGHT; the camera follows the robot.
     #[arg(long, default_value = "40x20", value_parser = parse_view_cells)]
     view: (u32, u32),
     /// Draw every Nth control step (the first and the last always).
-    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, default_value_t = EpisodeGif::DEFAULT_EVERY, value_parser = clap::value_parser!(u32).range(1..))]
     every: u32,
     /// How long each frame shows, in hundredths of a second.
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u16).range(1..))]
+    #[arg(long, default_value_t = EpisodeGif::DEFAULT_DELAY_CS, value_parser = clap::value_parser!(u16).range(1..))]
     delay_cs: u16,
     /// Print JSON.
     #[arg(long)]

@@ -242,6 +242,17 @@ pub struct EpisodeGif {
 }
 
 impl EpisodeGif {
+    /// The frame delay of `preco render`'s GIFs, in hundredths of a second.
+    pub const DEFAULT_DELAY_CS: u16 = 4;
+    /// `preco render` keeps every this-many-th state (and the last).
+    pub const DEFAULT_EVERY: u32 = 2;
+
+    /// A GIF of the default view at the default delay and stride: what
+    /// `preco render` writes without flags, and what the dashboard serves.
+    pub fn with_defaults() -> Result<EpisodeGif, RenderError> {
+        EpisodeGif::new(View::default(), Self::DEFAULT_DELAY_CS, Self::DEFAULT_EVERY)
+    }
+
     /// A GIF of `view`'s frames, each shown for `delay_cs` hundredths of a
     /// second, looping forever, keeping every `every`th state (0 is read as
     /// 1).
