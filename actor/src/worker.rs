@@ -740,26 +740,46 @@ pub fn evaluate(
     config: &WorkerConfig,
     obs_stats: &RunningMeanStd,
 ) -> Result<EvalResult, WorkerError> {
-    evaluate_watched(policy, config, obs_stats, |_| {})
+    evaluate_watched(policy, config, obs_stats, |_, _| {})
 }
 
-/// [`evaluate`], calling `watch` with the task environment once the body is
-/// built (its first state) and after every control step: to render the
-/// episode, which it cannot change.
+/// Where a watched evaluation episode is when [`evaluate_watched`] shows it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeProgress {
+    /// Control steps taken since the body was built (0 at its first state).
+    pub control_steps: usize,
+    /// Raw return so far, design steps included.
+    pub total_return: f64,
+}
+
+/// [`evaluate`], calling `watch` with the task environment and the episode's
+/// progress once the body is built (its first state) and after every control
+/// step: to render the episode, which it cannot change.
 pub fn evaluate_watched(
     policy: &Policy,
     config: &WorkerConfig,
     obs_stats: &RunningMeanStd,
-    mut watch: impl FnMut(&TaskEnv),
+    mut watch: impl FnMut(&TaskEnv, EpisodeProgress),
 ) -> Result<EvalResult, WorkerError> {
     let task = config.task.name();
     let mut env = config.make_env()?;
     let mut obs = env.observation();
     let mut rng = rand::rngs::mock::StepRng::new(0, 0);
     let (mut total, mut steps) = (0.0, 0);
-    if let Some(task_env) = env.task_env() {
-        watch(task_env); // a fixed body starts in the control stage
-    }
+    let mut watched = 0;
+    let mut show = |env: &CodesignEnv, total_return: f64| {
+        if let Some(task_env) = env.task_env() {
+            watch(
+                task_env,
+                EpisodeProgress {
+                    control_steps: watched,
+                    total_return,
+                },
+            );
+            watched += 1;
+        }
+    };
+    show(&env, total); // a fixed body starts in the control stage
     loop {
         let mut batch = ObsBatch::new(policy.config());
         encode(&obs, obs_stats, config, &mut batch)?;
@@ -770,9 +790,7 @@ pub fn evaluate_watched(
             .map_err(|source| WorkerError::Env { task, source })?;
         total += s.reward;
         steps += 1;
-        if let Some(task_env) = env.task_env() {
-            watch(task_env);
-        }
+        show(&env, total);
         if s.terminated || s.truncated {
             return Ok(EvalResult {
                 task,

@@ -2,10 +2,11 @@
 
 use crate::train::{TrainConfig, TrainError};
 use candle_core::Device;
-use preco_actor::{evaluate_watched, read_stats, EvalResult};
+use preco_actor::{evaluate_watched, read_stats, EpisodeProgress, EvalResult};
 use preco_envs::{TaskEnv, TaskId, CONTROL_TOKEN_DIM};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, RunningMeanStd};
+use preco_render::caption::episode_caption;
 use preco_render::EpisodeGif;
 use std::path::Path;
 
@@ -119,7 +120,7 @@ impl TrainedPolicy {
 
     /// One deterministic episode on `task` (argmax design, mean actions).
     pub fn evaluate(&self, task: TaskId) -> Result<(EvalResult, StatsSource), TrainError> {
-        self.evaluate_watched(task, |_| {})
+        self.evaluate_watched(task, |_, _| {})
     }
 
     /// The episode [`TrainedPolicy::evaluate`] scores, drawn into `gif`
@@ -133,9 +134,10 @@ impl TrainedPolicy {
         // The watcher cannot fail the episode: it keeps the first error and
         // stops drawing.
         let mut failed = None::<preco_render::RenderError>;
-        let (result, source) = self.evaluate_watched(task, |env| {
+        let (result, source) = self.evaluate_watched(task, |env, at| {
             if failed.is_none() {
-                failed = gif.record(env.sim(), env.robot()).err();
+                let caption = episode_caption(task.name(), at.control_steps, at.total_return);
+                failed = gif.record(env.sim(), env.robot(), &caption).err();
             }
         })?;
         if !result.design_success {
@@ -163,7 +165,7 @@ impl TrainedPolicy {
     pub fn evaluate_watched(
         &self,
         task: TaskId,
-        watch: impl FnMut(&TaskEnv),
+        watch: impl FnMut(&TaskEnv, EpisodeProgress),
     ) -> Result<(EvalResult, StatsSource), TrainError> {
         let pc = self.policy.config();
         let k = task.task_observation_len();

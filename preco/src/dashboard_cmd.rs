@@ -21,11 +21,16 @@ pub struct DashboardArgs {
     /// Seconds between a page's reloads.
     #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..))]
     refresh: u32,
+    /// Episode requests that may wait while one is drawn; beyond them a
+    /// request is answered 503 busy.
+    #[arg(long, default_value_t = DashboardConfig::new(PathBuf::new()).max_waiting)]
+    max_waiting: usize,
 }
 
 pub fn dashboard(a: DashboardArgs) -> Result<ExitCode> {
     let mut config = DashboardConfig::new(a.runs.clone());
     config.refresh_s = a.refresh;
+    config.max_waiting = a.max_waiting;
     let app = router(config).with_context(|| format!("--runs {}", a.runs.display()))?;
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {

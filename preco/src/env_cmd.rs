@@ -4,6 +4,7 @@ use crate::sim_cmd::read_json;
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
 use preco_envs::{TaskEnv, TaskId};
+use preco_render::caption::episode_caption;
 use preco_render::EpisodeGif;
 use preco_replay::env::replay_env;
 use preco_sim::bench::sine_action;
@@ -76,7 +77,11 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
                 None => None,
             };
             if let Some(g) = &mut recording {
-                g.record(env.sim(), env.robot())?;
+                g.record(
+                    env.sim(),
+                    env.robot(),
+                    &episode_caption(task.name(), 0, 0.0),
+                )?;
             }
             let started = Instant::now();
             let (mut total, mut steps) = (0.0, 0);
@@ -99,7 +104,8 @@ pub fn run(cmd: EnvCommand) -> Result<ExitCode> {
                 total += s.reward;
                 steps += 1;
                 if let Some(g) = &mut recording {
-                    g.record(env.sim(), env.robot())?;
+                    let caption = episode_caption(task.name(), steps, total);
+                    g.record(env.sim(), env.robot(), &caption)?;
                 }
                 if s.terminated || s.truncated {
                     break;

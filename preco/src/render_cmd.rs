@@ -33,6 +33,9 @@ pub struct RenderArgs {
     /// How long each frame shows, in hundredths of a second.
     #[arg(long, default_value_t = EpisodeGif::DEFAULT_DELAY_CS, value_parser = clap::value_parser!(u16).range(1..))]
     delay_cs: u16,
+    /// Frames without the caption (task, control step, return so far).
+    #[arg(long)]
+    no_caption: bool,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -59,7 +62,10 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
         width_cells: a.view.0,
         height_cells: a.view.1,
     };
-    let gif = EpisodeGif::new(view, a.delay_cs, a.every).context("--cell-px / --view")?;
+    let mut gif = EpisodeGif::new(view, a.delay_cs, a.every).context("--cell-px / --view")?;
+    if a.no_caption {
+        gif = gif.without_captions();
+    }
     let trained = TrainedPolicy::load(&a.checkpoint)?;
     let RenderedEpisode {
         result: r,

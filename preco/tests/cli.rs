@@ -669,14 +669,23 @@ fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_o
     assert_eq!(v["bytes"].as_u64().unwrap(), bytes.len() as u64);
     let mut options = gif::DecodeOptions::new();
     options.set_color_output(gif::ColorOutput::Indexed);
-    let mut decoder = options.read_info(bytes.as_slice()).unwrap();
+    let mut decoder = options.clone().read_info(bytes.as_slice()).unwrap();
     assert_eq!((decoder.width(), decoder.height()), (160, 80));
     let mut decoded = 0;
     while let Some(frame) = decoder.read_next_frame().unwrap() {
         assert_eq!(frame.delay, 4);
+        // Each frame is captioned (the caption's text is palette index 7).
+        assert!(frame.buffer.contains(&7), "frame {decoded} has a caption");
         decoded += 1;
     }
     assert_eq!(decoded, frames);
+    let o = render(&["--every", "7", "--cell-px", "4", "--no-caption"]);
+    assert_code(&o, 0, "render without captions");
+    let plain = std::fs::read(&gif_path).unwrap();
+    let mut decoder = options.read_info(plain.as_slice()).unwrap();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert!(!frame.buffer.contains(&7), "no caption with --no-caption");
+    }
     // The same command writes the same bytes.
     assert_code(
         &render(&["--every", "7", "--cell-px", "4"]),
@@ -746,6 +755,8 @@ fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_o
                 tmp.0.to_str().unwrap(),
                 "--listen",
                 "127.0.0.1:0",
+                "--max-waiting",
+                "0",
             ])
             .env("RUST_LOG", "warn")
             .stdout(std::process::Stdio::piped())
@@ -792,6 +803,30 @@ fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_o
     let (head, episode) = http_get("/episode.gif?path=run&task=Walker-v0");
     assert!(head.contains("image/gif"), "{head}");
     assert_eq!(episode, std::fs::read(&default_gif).unwrap());
+    // Six at once with no room to wait: one draws, the ones that arrive
+    // while it does are refused as busy, and the server answers them all.
+    let answers: Vec<(String, Vec<u8>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..6)
+            .map(|_| scope.spawn(|| http_get("/episode.gif?path=run&task=Walker-v0")))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut drawn = 0;
+    for (head, body) in &answers {
+        if head.starts_with("HTTP/1.1 200") {
+            assert_eq!(body, &episode, "every episode served is the same bytes");
+            drawn += 1;
+        } else {
+            assert!(head.starts_with("HTTP/1.1 503"), "{head}");
+            assert!(String::from_utf8_lossy(body).contains("retry"), "{head}");
+        }
+    }
+    assert!(drawn >= 1 && drawn < answers.len(), "{drawn} of 6 drawn");
+    let (head, _) = http_get("/healthz");
+    assert!(
+        head.starts_with("HTTP/1.1 200"),
+        "healthy after the burst: {head}"
+    );
     let pid = child.id().to_string();
     assert!(Command::new("kill")
         .args(["-TERM", &pid])

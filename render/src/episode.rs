@@ -9,10 +9,14 @@
 //! points up; pixel row 0 is the top of the frame. Terrain and other objects
 //! are drawn first, robots over them, each object's voxels in its own order.
 //!
+//! A caption ([`crate::caption`]: task, control step, return so far) is
+//! drawn over the top-left corner unless turned off.
+//!
 //! Frames are palette images, drawn straight into palette indices with no
 //! anti-aliasing, so the GIF holds exactly the colours drawn and the same
 //! episode gives the same bytes.
 
+use crate::caption::{caption_scale, draw_caption};
 use crate::{material_rgb, RenderError};
 use preco_sim::{Material, Simulator, VOXEL_SIZE};
 use std::borrow::Cow;
@@ -90,8 +94,12 @@ const GRID_RGB: [u8; 3] = [225, 225, 225];
 /// world, so that motion shows while the camera follows the robot.
 pub const GRID_CELLS: f64 = 5.0;
 
+/// Palette index of a caption's text ([`crate::caption`]).
+pub const TEXT: u8 = GRID + 1;
+const TEXT_RGB: [u8; 3] = [0, 0, 0];
+
 /// The GIF's global palette: the background, then [`PALETTE_MATERIALS`],
-/// then the grid, padded with black to 8 entries (a GIF palette holds a
+/// then the grid and the caption text: 8 entries (a GIF palette holds a
 /// power of two).
 pub fn palette() -> Vec<u8> {
     let mut p = BACKGROUND_RGB.to_vec();
@@ -99,7 +107,8 @@ pub fn palette() -> Vec<u8> {
         p.extend(material_rgb(m));
     }
     p.extend(GRID_RGB);
-    p.resize(8 * 3, 0);
+    p.extend(TEXT_RGB);
+    debug_assert_eq!(p.len(), 8 * 3);
     p
 }
 
@@ -234,6 +243,8 @@ pub struct EpisodeGif {
     every: u32,
     encoder: gif::Encoder<Vec<u8>>,
     pixels: Vec<u8>,
+    /// Whether [`EpisodeGif::record`]'s captions are drawn.
+    captions: bool,
     /// States recorded so far.
     seen: u64,
     /// `pixels` holds a state drawn but not yet in the GIF.
@@ -267,17 +278,35 @@ impl EpisodeGif {
             every: every.max(1),
             encoder,
             pixels: Vec::new(),
+            captions: true,
             seen: 0,
             pending: false,
             frames: 0,
         })
     }
 
+    /// The same GIF with no captions: frames show the world only.
+    pub fn without_captions(mut self) -> EpisodeGif {
+        self.captions = false;
+        self
+    }
+
     /// Records the simulator's current state, the camera on object
-    /// `follow`. Every state is drawn, so that [`EpisodeGif::finish`] can end
-    /// on the last one whatever `every` is.
-    pub fn record(&mut self, sim: &Simulator, follow: usize) -> Result<(), RenderError> {
+    /// `follow`, with `caption` over the frame's top-left corner (unless
+    /// captions are off, or it is empty). Every state is drawn, so that
+    /// [`EpisodeGif::finish`] can end on the last one whatever `every` is.
+    pub fn record(
+        &mut self,
+        sim: &Simulator,
+        follow: usize,
+        caption: &str,
+    ) -> Result<(), RenderError> {
         draw_frame(sim, follow, &self.view, &mut self.pixels)?;
+        if self.captions {
+            let (w, h) = (usize::from(self.size.0), usize::from(self.size.1));
+            let scale = caption_scale(self.view.cell_px);
+            draw_caption(caption, scale, w, h, &mut self.pixels);
+        }
         self.pending = true;
         if self.seen.is_multiple_of(u64::from(self.every)) {
             self.keep()?;

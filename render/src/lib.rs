@@ -28,6 +28,7 @@
 
 #![warn(missing_docs)]
 
+pub mod caption;
 pub mod episode;
 
 pub use episode::{EpisodeGif, View};

@@ -1,7 +1,8 @@
 //! Episode GIFs: where a frame draws each voxel, what the GIF holds, and
 //! what is refused.
 
-use preco_render::episode::{draw_frame, palette, palette_index, BACKGROUND, GRID};
+use preco_render::caption::{caption_scale, draw_caption, episode_caption};
+use preco_render::episode::{draw_frame, palette, palette_index, BACKGROUND, GRID, TEXT};
 use preco_render::{EpisodeGif, RenderError, View};
 use preco_sim::{Body, Material, Simulator, World};
 
@@ -91,8 +92,8 @@ fn the_camera_follows_the_robot_as_it_moves() {
 }
 
 #[test]
-fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
-    let record = || {
+fn a_gif_holds_every_frame_with_its_caption_in_the_fixed_palette_and_is_the_same_bytes_twice() {
+    let record = |captions: bool| {
         let (mut sim, robot) = walker_sim();
         let view = View {
             cell_px: 4,
@@ -100,12 +101,19 @@ fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
             height_cells: 10,
         };
         let mut gif = EpisodeGif::new(view, 3, 1).unwrap();
+        if !captions {
+            gif = gif.without_captions();
+        }
         let mut frames = Vec::new();
-        for _ in 0..5 {
+        for step in 0..5 {
+            let caption = episode_caption("Walker-v0", step, 0.25 * step as f64);
             let mut px = Vec::new();
             draw_frame(&sim, robot, &view, &mut px).unwrap();
+            if captions {
+                draw_caption(&caption, caption_scale(view.cell_px), 120, 40, &mut px);
+            }
             frames.push(px);
-            gif.record(&sim, robot).unwrap();
+            gif.record(&sim, robot, &caption).unwrap();
             sim.set_action(robot, &[0.6, 1.6]).unwrap();
             sim.step();
         }
@@ -114,22 +122,35 @@ fn a_gif_holds_every_frame_in_the_fixed_palette_and_is_the_same_bytes_twice() {
         assert_eq!(n, 5);
         (bytes, frames)
     };
-    let (bytes, drawn) = record();
-    assert_eq!(record().0, bytes, "same episode, same bytes");
+    let decode = |bytes: &[u8]| {
+        let mut options = gif::DecodeOptions::new();
+        options.set_color_output(gif::ColorOutput::Indexed);
+        let mut decoder = options.read_info(bytes).unwrap();
+        assert_eq!((decoder.width(), decoder.height()), (120, 40));
+        assert_eq!(decoder.global_palette().unwrap(), palette().as_slice());
+        let mut decoded = Vec::new();
+        while let Some(frame) = decoder.read_next_frame().unwrap() {
+            assert_eq!(frame.delay, 3);
+            assert_eq!((frame.width, frame.height), (120, 40));
+            decoded.push(frame.buffer.to_vec());
+        }
+        decoded
+    };
+    let (bytes, drawn) = record(true);
+    assert_eq!(record(true).0, bytes, "same episode, same bytes");
     assert_eq!(&bytes[..6], b"GIF89a");
-
-    let mut options = gif::DecodeOptions::new();
-    options.set_color_output(gif::ColorOutput::Indexed);
-    let mut decoder = options.read_info(bytes.as_slice()).unwrap();
-    assert_eq!((decoder.width(), decoder.height()), (120, 40));
-    assert_eq!(decoder.global_palette().unwrap(), palette().as_slice());
-    let mut decoded = Vec::new();
-    while let Some(frame) = decoder.read_next_frame().unwrap() {
-        assert_eq!(frame.delay, 3);
-        assert_eq!((frame.width, frame.height), (120, 40));
-        decoded.push(frame.buffer.to_vec());
-    }
+    let decoded = decode(&bytes);
     assert_eq!(decoded, drawn);
+    assert!(decoded[0].contains(&TEXT), "the caption is drawn");
+    assert_eq!(
+        episode_caption("Walker-v0", 3, 0.75),
+        "Walker-v0  step 3  return 0.75"
+    );
+
+    let (plain, drawn) = record(false);
+    let decoded = decode(&plain);
+    assert_eq!(decoded, drawn);
+    assert!(!decoded[0].contains(&TEXT), "no caption without captions");
 }
 
 #[test]
@@ -174,7 +195,7 @@ fn every_nth_state_and_the_last_become_frames() {
         let mut gif = EpisodeGif::new(View::default(), 2, every).unwrap();
         let mut last = Vec::new();
         for _ in 0..states {
-            gif.record(&sim, robot).unwrap();
+            gif.record(&sim, robot, "").unwrap();
             draw_frame(&sim, robot, &View::default(), &mut last).unwrap();
             sim.set_action(robot, &[1.6, 0.6]).unwrap();
             sim.step();
