@@ -131,14 +131,9 @@ impl TrainedPolicy {
         task: TaskId,
         mut gif: EpisodeGif,
     ) -> Result<RenderedEpisode, TrainError> {
-        // The watcher cannot fail the episode: it keeps the first error and
-        // stops drawing.
-        let mut failed = None::<preco_render::RenderError>;
         let (result, source) = self.evaluate_watched(task, |env, at| {
-            if failed.is_none() {
-                let caption = episode_caption(task.name(), at.control_steps, at.total_return);
-                failed = gif.record(env.sim(), env.robot(), &caption).err();
-            }
+            let caption = episode_caption(task.name(), at.control_steps, at.total_return);
+            gif.watch(env.sim(), env.robot(), &caption);
         })?;
         if !result.design_success {
             return Err(preco_render::RenderError::InvalidBody {
@@ -146,9 +141,6 @@ impl TrainedPolicy {
                 body: format!("{:?}", result.design.to_codes()),
             }
             .into());
-        }
-        if let Some(e) = failed {
-            return Err(e.into());
         }
         let (gif, frames) = gif.finish()?;
         Ok(RenderedEpisode {

@@ -22,6 +22,7 @@ use axum::routing::get;
 use axum::Router;
 use preco_coordinator::TrainedPolicy;
 use preco_envs::TaskId;
+use preco_ga::GaController;
 use preco_render::EpisodeGif;
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -64,6 +65,9 @@ pub enum DashboardError {
     /// Loading the checkpoint or rendering its episode failed.
     #[error(transparent)]
     Render(#[from] preco_coordinator::TrainError),
+    /// Loading a GA run's best controller or rendering its episode failed.
+    #[error(transparent)]
+    GaRender(#[from] preco_ga::GaError),
 }
 
 impl IntoResponse for DashboardError {
@@ -73,7 +77,9 @@ impl IntoResponse for DashboardError {
                 StatusCode::BAD_REQUEST
             }
             DashboardError::NoSuchRun(_) | DashboardError::NoSuchFile(_) => StatusCode::NOT_FOUND,
-            DashboardError::Render(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            DashboardError::Render(_) | DashboardError::GaRender(_) => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
             DashboardError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
             DashboardError::Io { .. } | DashboardError::Metrics(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
@@ -264,26 +270,40 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     let task = required(&q.task, "task")?;
     let task = TaskId::from_name(task).map_err(|e| DashboardError::BadRequest(e.to_string()))?;
     let dir = runs::resolve(&config.root, &rel)?;
-    let checkpoint = dir.join(runs::CHECKPOINT);
-    if !checkpoint.is_file() {
-        return Err(DashboardError::NoSuchFile(format!(
-            "run {rel:?} has no {}",
-            runs::CHECKPOINT
-        )));
+    let source = runs::EpisodeSource::of(&dir).ok_or_else(|| {
+        DashboardError::NoSuchFile(format!(
+            "run {rel:?} has no {} (nor a GA run's {})",
+            runs::CHECKPOINT,
+            preco_ga::POLICY_FILE
+        ))
+    })?;
+    if let runs::EpisodeSource::GaBest { task: evolved } = &source {
+        if evolved != task.name() {
+            return Err(DashboardError::BadRequest(format!(
+                "run {rel:?} is a GA run evolved on {evolved}; its robot has no episode on {}",
+                task.name()
+            )));
+        }
     }
     let _turn = s.renders.enter().await?;
     let span = tracing::info_span!("episode", run = %rel, task = task.name());
     let bytes = blocking(move || {
         let _entered = span.enter();
-        let trained = TrainedPolicy::load(&checkpoint)?;
         let gif = EpisodeGif::with_defaults().map_err(|e| DashboardError::Render(e.into()))?;
-        let episode = trained.render_episode(task, gif)?;
-        tracing::info!(
-            frames = episode.frames,
-            return_ = episode.result.total_return,
-            "episode drawn"
-        );
-        Ok(episode.gif)
+        let (frames, total_return, gif) = match source {
+            runs::EpisodeSource::Checkpoint => {
+                let trained = TrainedPolicy::load(&dir.join(runs::CHECKPOINT))?;
+                let e = trained.render_episode(task, gif)?;
+                (e.frames, e.result.total_return, e.gif)
+            }
+            runs::EpisodeSource::GaBest { .. } => {
+                let best = GaController::load(&dir.join(preco_ga::POLICY_FILE))?;
+                let e = best.render_episode(gif)?;
+                (e.frames, e.episode.total_return, e.gif)
+            }
+        };
+        tracing::info!(frames, return_ = total_return, "episode drawn");
+        Ok(gif)
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/gif")], bytes).into_response())

@@ -1,7 +1,7 @@
 //! The HTML of the dashboard's pages, with learning curves as inline SVG
 //! (drawn by the browser, so no fonts are needed here).
 
-use crate::runs::{series, RunSummary, DESIGN_PNG, EVAL, TRAIN};
+use crate::runs::{series, EpisodeSource, RunSummary, DESIGN_PNG, EVAL, TRAIN};
 use percent_encoding::{utf8_percent_encode, AsciiSet, NON_ALPHANUMERIC};
 use preco_telemetry::CsvTable;
 use std::fmt::Write as _;
@@ -232,9 +232,23 @@ pub fn run(summary: &RunSummary, table: &CsvTable, refresh_s: u32) -> String {
             q(&rel)
         );
     }
-    if summary.has_checkpoint && !summary.eval_tasks.is_empty() {
-        b.push_str("<h2>Episodes</h2><p>The deterministic evaluation episode of the latest checkpoint, drawn when asked (as <code>preco render</code> draws it):</p><ul>");
-        for t in &summary.eval_tasks {
+    let (tasks, what) = match &summary.episodes {
+        Some(source @ EpisodeSource::Checkpoint) => (
+            source.tasks(&summary.eval_tasks),
+            "The deterministic evaluation episode of the latest checkpoint",
+        ),
+        Some(source @ EpisodeSource::GaBest { .. }) => (
+            source.tasks(&summary.eval_tasks),
+            "The best robot's deterministic episode, under the controller that earned its fitness",
+        ),
+        None => (Vec::new(), ""),
+    };
+    if !tasks.is_empty() {
+        let _ = write!(
+            b,
+            "<h2>Episodes</h2><p>{what}, drawn when asked (as <code>preco render</code> draws it):</p><ul>"
+        );
+        for t in &tasks {
             let _ = write!(
                 b,
                 "<li><a href=\"episode.gif?path={}&amp;task={}\">{}</a></li>",

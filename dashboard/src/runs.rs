@@ -2,6 +2,7 @@
 //! say, and which paths a request may name.
 
 use crate::DashboardError;
+use preco_ga::GaController;
 use preco_telemetry::{read_csv, CsvTable, CSV_FILE_NAME};
 use std::path::{Component, Path, PathBuf};
 use std::time::SystemTime;
@@ -12,7 +13,8 @@ pub const MAX_DEPTH: usize = 6;
 /// At most this many runs are listed.
 pub const MAX_RUNS: usize = 2000;
 
-/// The files of a run the dashboard serves, by name.
+/// The checkpoint of a PreCo run (every algorithm but the GA), whose
+/// evaluation episodes the dashboard draws.
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 /// The best evaluation's body, as a picture.
 pub const DESIGN_PNG: &str = "best_design.png";
@@ -96,8 +98,8 @@ pub struct RunSummary {
     pub best_eval: Option<f64>,
     /// Seconds since `metrics.csv` last changed.
     pub idle_seconds: Option<u64>,
-    /// The run has a checkpoint to render episodes from.
-    pub has_checkpoint: bool,
+    /// What its episodes are drawn from, if anything.
+    pub episodes: Option<EpisodeSource>,
     /// The run has a picture of its best body.
     pub has_design: bool,
     /// The tasks with evaluation columns (`eval/<task>`).
@@ -142,7 +144,7 @@ pub fn summarise(dir: &Path, rel: &Path) -> Result<(RunSummary, CsvTable), Dashb
         last_eval: evals.last().map(|p| p.1),
         best_eval: evals.iter().map(|p| p.1).reduce(f64::max),
         idle_seconds,
-        has_checkpoint: dir.join(CHECKPOINT).is_file(),
+        episodes: EpisodeSource::of(dir),
         has_design: dir.join(DESIGN_PNG).is_file(),
         eval_tasks: table
             .columns
@@ -152,4 +154,43 @@ pub fn summarise(dir: &Path, rel: &Path) -> Result<(RunSummary, CsvTable), Dashb
             .collect(),
     };
     Ok((summary, table))
+}
+
+/// What a run's episodes are drawn from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum EpisodeSource {
+    /// The PreCo checkpoint: its evaluation on any task of `eval/<task>`.
+    Checkpoint,
+    /// A GA run's best robot and its controller, on the task it was
+    /// evolved on.
+    GaBest {
+        /// That task.
+        task: String,
+    },
+}
+
+impl EpisodeSource {
+    /// The source in `dir`: a checkpoint first, then a GA run's readable
+    /// best controller.
+    pub fn of(dir: &Path) -> Option<EpisodeSource> {
+        if dir.join(CHECKPOINT).is_file() {
+            return Some(EpisodeSource::Checkpoint);
+        }
+        if !dir.join(preco_ga::CHECKPOINT_FILE).is_file() {
+            return None;
+        }
+        let best = GaController::load(&dir.join(preco_ga::POLICY_FILE)).ok()?;
+        Some(EpisodeSource::GaBest {
+            task: best.task().name().to_string(),
+        })
+    }
+
+    /// The tasks whose episodes can be drawn, given a run's evaluation
+    /// columns.
+    pub fn tasks(&self, eval_tasks: &[String]) -> Vec<String> {
+        match self {
+            EpisodeSource::Checkpoint => eval_tasks.to_vec(),
+            EpisodeSource::GaBest { task } => vec![task.clone()],
+        }
+    }
 }

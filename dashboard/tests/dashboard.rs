@@ -198,7 +198,7 @@ async fn paths_outside_the_runs_missing_runs_and_files_and_bad_queries_are_refus
         (
             "/episode.gif?path=exp/seed1/walker&task=Walker-v0",
             404,
-            "has no checkpoint.safetensors",
+            "has no checkpoint.safetensors (nor a GA run's policy.safetensors)",
         ),
         (
             "/episode.gif?path=exp/seed1/walker&task=Walker-v9",
@@ -227,4 +227,50 @@ fn a_runs_directory_that_cannot_be_listed_is_refused_naming_it() {
         e.to_string().contains(&missing.display().to_string()),
         "{e}"
     );
+}
+
+#[tokio::test]
+async fn a_ga_run_serves_its_best_robots_episode_and_refuses_another_task() {
+    let tmp = TempDir::new("ga");
+    let dir = tmp.0.join("ga");
+    let mut config = preco_ga::GaConfig::new("Walker-v0");
+    config.seed = 3;
+    config.population = 3;
+    config.max_evaluations = 3;
+    config.inner.iterations = 1;
+    config.inner.episode_steps = Some(30);
+    preco_ga::GaRun::create(config, dir.clone())
+        .unwrap()
+        .run_to_end(|_| {})
+        .unwrap();
+    let (addr, stop, server) = start(&tmp.0).await;
+    let (status, _, body) = get(addr, "/run?path=ga").await;
+    assert_eq!(status, 200);
+    let page = text(&body);
+    assert!(
+        page.contains("episode.gif?path=ga&amp;task=Walker-v0"),
+        "{page}"
+    );
+    assert!(page.contains("best robot"), "{page}");
+    let (status, kind, gif) = get(addr, "/episode.gif?path=ga&task=Walker-v0").await;
+    assert_eq!(
+        (status, kind.as_str()),
+        (200, "image/gif"),
+        "{}",
+        String::from_utf8_lossy(&gif)
+    );
+    let robot = preco_ga::GaController::load(&dir.join(preco_ga::POLICY_FILE)).unwrap();
+    let expected = robot
+        .render_episode(preco_render::EpisodeGif::with_defaults().unwrap())
+        .unwrap();
+    assert_eq!(gif, expected.gif, "the bytes preco render writes");
+    let (status, _, body) = get(addr, "/episode.gif?path=ga&task=Carrier-v0").await;
+    assert_eq!(status, 400);
+    assert!(
+        text(&body).contains("evolved on Walker-v0"),
+        "{}",
+        text(&body)
+    );
+    stop.send(()).unwrap();
+    server.await.unwrap().unwrap();
 }

@@ -18,11 +18,13 @@
 
 #![warn(missing_docs)]
 
+pub mod controller;
 pub mod evolve;
 pub mod mlp;
 pub mod ppo;
 pub mod run;
 
+pub use controller::{GaController, GaEpisode, RenderedGaEpisode, POLICY_FILE};
 pub use ppo::{InnerConfig, PpoConfig, RobotTraining, RunningMeanStd};
 pub use run::{GaConfig, GaRun, GaState, Member, Progress, RobotReport, CHECKPOINT_FILE};
 

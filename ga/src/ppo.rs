@@ -200,22 +200,40 @@ pub fn evaluate(
     body: &Body,
     limit: Option<usize>,
 ) -> Result<(f64, usize), GaError> {
-    let mut env = Env::new(task, body, limit)?;
-    let mut obs = env.env.reset();
+    evaluate_watched(net, obs_rms, task, body, limit, |_, _, _| {})
+}
+
+/// [`evaluate`], calling `watch` with the environment, the steps taken and
+/// the return so far at the first state and after every step: to render
+/// the episode, which it cannot change.
+pub fn evaluate_watched(
+    net: &Mlp,
+    obs_rms: &RunningMeanStd,
+    task: TaskId,
+    body: &Body,
+    limit: Option<usize>,
+    mut watch: impl FnMut(&TaskEnv, usize, f64),
+) -> Result<(f64, usize), GaError> {
+    let mut env = TaskEnv::new(task, body.clone(), None)?;
+    let limit = limit.unwrap_or(task.max_episode_steps());
+    let mut obs = env.reset();
     let (mut total, mut steps) = (0.0, 0);
+    watch(&env, steps, total);
     loop {
         let mut x = Vec::with_capacity(obs.len());
         obs_rms.normalize(&obs, OBS_CLIP, &mut x);
         let t = Mlp::tensor(x, 1, obs.len())?;
         let mean = net.forward(&t)?.mean.flatten_all()?.to_vec1::<f32>()?;
         let action: Vec<f64> = mean.iter().map(|&m| m as f64).collect();
-        let (next, reward, done) = env.step(&action)?;
-        total += reward;
+        let s = env.step(&action)?;
+        total += s.reward;
         steps += 1;
-        if done {
+        watch(&env, steps, total);
+        // [`Env::step`]'s end, without its reset.
+        if s.terminated || s.truncated || steps >= limit {
             return Ok((total, steps));
         }
-        obs = next;
+        obs = s.obs;
     }
 }
 

@@ -2,6 +2,7 @@
 //! train in parallel, and are recorded one at a time in population order,
 //! with a checkpoint after each (D29, D35).
 
+use crate::controller::{EPISODE_STEPS_KEY, FORMAT_KEY, POLICY_FILE};
 use crate::evolve::{body_key, mutate, sample_body, survival_percent, survivor_count};
 use crate::mlp::PARAM_NAMES;
 use crate::ppo::{pick, train_robot, InnerConfig, PpoConfig, RobotTraining};
@@ -23,7 +24,7 @@ pub const SAMPLE_STREAM: u64 = (3 << 32) | 4;
 /// Stream of generation g's parent choices and mutations (iteration slot g).
 pub const MUTATE_STREAM: u64 = (3 << 32) | 5;
 
-const FORMAT: &str = "preco-ga/1";
+pub(crate) const FORMAT: &str = "preco-ga/1";
 
 /// Consecutive fruitless child attempts after which breeding gives up
 /// (the reference would loop forever).
@@ -501,7 +502,15 @@ impl GaRun {
             f.insert(*name, shape.clone(), ArrayData::F32(p.clone()));
         }
         t.obs_rms.write(&mut f, "obs_rms");
-        f.metadata.insert("format/ga_policy".into(), FORMAT.into());
+        f.metadata.insert(FORMAT_KEY.into(), FORMAT.into());
+        let task = self.config.inner.validate()?;
+        let limit = self
+            .config
+            .inner
+            .episode_steps
+            .unwrap_or(task.max_episode_steps());
+        f.metadata
+            .insert(EPISODE_STEPS_KEY.into(), limit.to_string());
         f.metadata
             .insert("task".into(), self.config.inner.task.clone());
         f.metadata.insert(
@@ -511,7 +520,7 @@ impl GaRun {
         f.metadata.insert("robot".into(), best.robot.to_string());
         f.metadata
             .insert("fitness".into(), format!("{:?}", best.fitness));
-        f.save(&self.out.join("policy.safetensors"))?;
+        f.save(&self.out.join(POLICY_FILE))?;
         Ok(())
     }
 

@@ -2,7 +2,11 @@
 //! minute on one core).
 
 use preco_ga::ppo::train_robot;
-use preco_ga::{GaConfig, GaRun, InnerConfig, PpoConfig, Progress, CHECKPOINT_FILE};
+use preco_ga::{
+    GaConfig, GaController, GaRun, InnerConfig, PpoConfig, Progress, CHECKPOINT_FILE, POLICY_FILE,
+};
+use preco_policy::store::{ArrayData, TensorFile};
+use preco_render::{EpisodeGif, View};
 use preco_sim::Body;
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
@@ -264,5 +268,65 @@ fn bad_settings_and_bad_checkpoints_are_named() {
         e.contains(CHECKPOINT_FILE) && e.contains("not a GA checkpoint"),
         "{e}"
     );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn the_best_robot_read_back_replays_the_episode_of_its_fitness_and_draws_it() {
+    let dir = tmp("controller");
+    let mut run = GaRun::create(tiny_config(), dir.clone()).unwrap();
+    run.run_to_end(|_| {}).unwrap();
+    let best = run.state().best.clone().unwrap();
+    let path = dir.join(POLICY_FILE);
+    assert!(GaController::is_ga_policy(&path).unwrap());
+    let robot = GaController::load(&path).unwrap();
+    assert_eq!(robot.task().name(), "Walker-v0");
+    assert_eq!(robot.body().to_codes(), best.body);
+    assert_eq!(robot.fitness(), best.fitness);
+    // The same episode to the bit, under the run's 40-step limit.
+    let mut watched = Vec::new();
+    let episode = robot
+        .evaluate_watched(|_, steps, total| watched.push((steps, total)))
+        .unwrap();
+    assert_eq!(episode.total_return.to_bits(), best.fitness.to_bits());
+    assert_eq!(episode.steps, best.steps);
+    assert_eq!(
+        watched.len(),
+        best.steps + 1,
+        "the first state and every step"
+    );
+    assert_eq!(watched.last(), Some(&(best.steps, best.fitness)));
+    let gif = EpisodeGif::new(View::default(), 4, 1).unwrap();
+    let drawn = robot.render_episode(gif).unwrap();
+    assert_eq!(drawn.episode, episode);
+    assert_eq!(drawn.frames, best.steps + 1);
+    assert_eq!(&drawn.gif[..6], b"GIF89a");
+
+    // A PreCo checkpoint is not a GA robot, and a tensor of the wrong shape
+    // or a foreign format is refused by name.
+    let mut f = TensorFile::load(&path).unwrap();
+    f.metadata.remove("format/ga_policy");
+    let other = dir.join("other.safetensors");
+    f.save(&other).unwrap();
+    assert!(!GaController::is_ga_policy(&other).unwrap());
+    let mut f = TensorFile::load(&path).unwrap();
+    let bias = f.arrays.get_mut("actor/1/bias").unwrap();
+    bias.shape = vec![bias.shape[0] - 1];
+    if let ArrayData::F32(v) = &mut bias.data {
+        v.pop();
+    }
+    f.save(&other).unwrap();
+    let e = GaController::load(&other).unwrap_err().to_string();
+    assert!(
+        e.contains("actor/1/bias") && e.contains("other.safetensors"),
+        "{e}"
+    );
+    let mut f = TensorFile::load(&path).unwrap();
+    f.metadata
+        .insert("format/ga_policy".into(), "preco-ga/0".into());
+    f.metadata.insert("episode_steps".into(), "0".into());
+    f.save(&other).unwrap();
+    let e = GaController::load(&other).unwrap_err().to_string();
+    assert!(e.contains("preco-ga/0"), "{e}");
     std::fs::remove_dir_all(dir).unwrap();
 }

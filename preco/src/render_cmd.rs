@@ -1,10 +1,12 @@
 //! `preco render`: an animated GIF of a checkpoint's deterministic
 //! evaluation episode, the same episode `preco eval` scores (decisions D53).
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
+use preco_actor::EvalResult;
 use preco_coordinator::{RenderedEpisode, StatsSource, TrainedPolicy};
 use preco_envs::TaskId;
+use preco_ga::GaController;
 use preco_render::{EpisodeGif, View};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,7 +14,8 @@ use std::process::ExitCode;
 /// `preco render` options.
 #[derive(Args, Debug)]
 pub struct RenderArgs {
-    /// Checkpoint of a training run (what `preco eval --checkpoint` takes).
+    /// Checkpoint of a training run (what `preco eval --checkpoint` takes),
+    /// or a GA run's `policy.safetensors` (its best robot).
     #[arg(long)]
     checkpoint: PathBuf,
     /// The task to run it on (trained or unseen).
@@ -66,18 +69,41 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
     if a.no_caption {
         gif = gif.without_captions();
     }
-    let trained = TrainedPolicy::load(&a.checkpoint)?;
-    let RenderedEpisode {
-        result: r,
-        source,
-        gif: bytes,
-        frames,
-    } = trained.render_episode(task, gif)?;
-    preco_render::write_picture(&a.out, &bytes)?;
-    let source = match source {
-        StatsSource::Own => "own".to_string(),
-        StatsSource::Pooled(from) => format!("pooled from {}", from.join(", ")),
+    // A GA run keeps its best robot's controller, not a PreCo checkpoint.
+    let (r, source, bytes, frames) = if GaController::is_ga_policy(&a.checkpoint)? {
+        let best = GaController::load(&a.checkpoint)?;
+        if best.task() != task {
+            bail!(
+                "{}: a GA robot evolved on {}; it has no episode on {}",
+                a.checkpoint.display(),
+                best.task().name(),
+                task.name()
+            );
+        }
+        let e = best.render_episode(gif)?;
+        let r = EvalResult {
+            task: task.name(),
+            total_return: e.episode.total_return,
+            steps: e.episode.steps,
+            design: best.body().clone(),
+            design_success: true,
+        };
+        (r, "own (the GA robot's)".to_string(), e.gif, e.frames)
+    } else {
+        let trained = TrainedPolicy::load(&a.checkpoint)?;
+        let RenderedEpisode {
+            result,
+            source,
+            gif,
+            frames,
+        } = trained.render_episode(task, gif)?;
+        let source = match source {
+            StatsSource::Own => "own".to_string(),
+            StatsSource::Pooled(from) => format!("pooled from {}", from.join(", ")),
+        };
+        (result, source, gif, frames)
     };
+    preco_render::write_picture(&a.out, &bytes)?;
     if a.json {
         println!(
             "{}",

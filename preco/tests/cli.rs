@@ -1836,6 +1836,39 @@ fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
     for (f, b) in files.iter().zip(&before) {
         assert_eq!(&std::fs::read(out.join(f)).unwrap(), b, "{f}");
     }
+    // The best robot's episode, drawn from its controller, is the one its
+    // fitness was measured on (the run's 20-step limit included).
+    let policy = out.join("policy.safetensors");
+    let gif = tmp.0.join("ga.gif");
+    let render = |task: &str| {
+        preco([
+            "render",
+            "--checkpoint",
+            policy.to_str().unwrap(),
+            "--task",
+            task,
+            "--out",
+            gif.to_str().unwrap(),
+            "--every",
+            "1",
+            "--json",
+        ])
+    };
+    let o = render("Walker-v0");
+    assert_code(&o, 0, "render the GA's best robot");
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let best: Value = serde_json::from_slice(&before[1]).unwrap();
+    assert_eq!(v["return"], best["eval"][0]["return"], "{v}");
+    assert_eq!(v["steps"], best["eval"][0]["steps"], "{v}");
+    assert_eq!(v["body"], best["body"], "{v}");
+    assert_eq!(v["frames"].as_u64(), v["steps"].as_u64().map(|s| s + 1));
+    let o = render("Carrier-v0");
+    assert_code(&o, 2, "a GA robot on another task");
+    assert!(
+        stderr(&o).contains("evolved on Walker-v0"),
+        "{}",
+        stderr(&o)
+    );
     let o = preco(["train", "--population", "3", "--out", out_s, "--quiet"]);
     assert_code(&o, 2, "a GA flag without --algo ga");
     assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));

@@ -245,6 +245,8 @@ pub struct EpisodeGif {
     pixels: Vec<u8>,
     /// Whether [`EpisodeGif::record`]'s captions are drawn.
     captions: bool,
+    /// The first error [`EpisodeGif::watch`] met; `finish` returns it.
+    failed: Option<RenderError>,
     /// States recorded so far.
     seen: u64,
     /// `pixels` holds a state drawn but not yet in the GIF.
@@ -279,6 +281,7 @@ impl EpisodeGif {
             encoder,
             pixels: Vec::new(),
             captions: true,
+            failed: None,
             seen: 0,
             pending: false,
             frames: 0,
@@ -315,6 +318,14 @@ impl EpisodeGif {
         Ok(())
     }
 
+    /// [`EpisodeGif::record`] for a watcher that cannot fail: the first
+    /// error stops the recording and is returned by [`EpisodeGif::finish`].
+    pub fn watch(&mut self, sim: &Simulator, follow: usize, caption: &str) {
+        if self.failed.is_none() {
+            self.failed = self.record(sim, follow, caption).err();
+        }
+    }
+
     /// Appends the pending state as a frame.
     fn keep(&mut self) -> Result<(), RenderError> {
         if !self.pending {
@@ -339,8 +350,12 @@ impl EpisodeGif {
     }
 
     /// The finished GIF's bytes, the last state recorded included, and its
-    /// frame count; refused when nothing was recorded.
+    /// frame count; refused when nothing was recorded, or with the error
+    /// that stopped [`EpisodeGif::watch`].
     pub fn finish(mut self) -> Result<(Vec<u8>, usize), RenderError> {
+        if let Some(e) = self.failed.take() {
+            return Err(e);
+        }
         self.keep()?;
         if self.frames == 0 {
             return Err(RenderError::NoFrames);
