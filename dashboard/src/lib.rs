@@ -5,13 +5,15 @@
 //! progress and evaluations, each run's learning curves and best body, and
 //! its evaluation episode as an animated GIF drawn on request by the code
 //! `preco render` uses (decisions D54). It reads the files the runs write
-//! and writes nothing.
+//! and writes nothing. Given a coordinator, `/jobs` lists the cluster's
+//! jobs through its gRPC `ListJobs` (with TLS and a token as `preco jobs`).
 //!
 //! Routes: `/` (the runs), `/run?path=REL`, `/file?path=REL&name=best_design.png`,
-//! `/episode.gif?path=REL&task=T`, `/healthz`.
+//! `/episode.gif?path=REL&task=T`, `/jobs`, `/healthz`.
 
 #![warn(missing_docs)]
 
+pub mod jobs;
 mod pages;
 pub mod runs;
 
@@ -65,6 +67,14 @@ pub enum DashboardError {
     /// Loading the checkpoint or rendering its episode failed.
     #[error(transparent)]
     Render(#[from] preco_coordinator::TrainError),
+    /// The coordinator could not be reached or refused the listing.
+    #[error("coordinator {address}: {message}")]
+    Coordinator {
+        /// Its address.
+        address: String,
+        /// What went wrong.
+        message: String,
+    },
     /// Loading a GA run's best controller or rendering its episode failed.
     #[error(transparent)]
     GaRender(#[from] preco_ga::GaError),
@@ -81,6 +91,7 @@ impl IntoResponse for DashboardError {
                 StatusCode::UNPROCESSABLE_ENTITY
             }
             DashboardError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
+            DashboardError::Coordinator { .. } => StatusCode::BAD_GATEWAY,
             DashboardError::Io { .. } | DashboardError::Metrics(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
@@ -102,6 +113,8 @@ pub struct DashboardConfig {
     /// How many more may wait; beyond that a request is refused as busy
     /// (503), so waiting requests stay bounded.
     pub max_waiting: usize,
+    /// The coordinator whose jobs `/jobs` lists, if any.
+    pub coordinator: Option<jobs::CoordinatorAddress>,
 }
 
 impl DashboardConfig {
@@ -112,6 +125,7 @@ impl DashboardConfig {
             refresh_s: 15,
             max_renders: 1,
             max_waiting: 4,
+            coordinator: None,
         }
     }
 }
@@ -176,6 +190,7 @@ pub fn router(mut config: DashboardConfig) -> Result<Router, DashboardError> {
         .route("/run", get(run))
         .route("/file", get(file))
         .route("/episode.gif", get(episode))
+        .route("/jobs", get(jobs_page))
         .route("/healthz", get(|| async { "ok\n" }))
         .with_state(state))
 }
@@ -217,9 +232,28 @@ async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
             &summaries,
             &unreadable,
             config.refresh_s,
+            config.coordinator.as_ref().map(|c| c.address.as_str()),
         )))
     })
     .await
+}
+
+async fn jobs_page(State(s): Shared) -> Result<Html<String>, DashboardError> {
+    let coordinator = s.config.coordinator.as_ref().ok_or_else(|| {
+        DashboardError::NoSuchFile(
+            "no coordinator to list jobs from (start the dashboard with --coordinator)".into(),
+        )
+    })?;
+    let rows = coordinator.list().await?;
+    let now_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64);
+    Ok(Html(pages::jobs(
+        &coordinator.address,
+        &rows,
+        now_ms,
+        s.config.refresh_s,
+    )))
 }
 
 #[derive(Deserialize)]

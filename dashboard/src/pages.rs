@@ -1,6 +1,7 @@
 //! The HTML of the dashboard's pages, with learning curves as inline SVG
 //! (drawn by the browser, so no fonts are needed here).
 
+use crate::jobs::JobRow;
 use crate::runs::{series, EpisodeSource, RunSummary, DESIGN_PNG, EVAL, TRAIN};
 use percent_encoding::{utf8_percent_encode, AsciiSet, NON_ALPHANUMERIC};
 use preco_telemetry::CsvTable;
@@ -67,6 +68,7 @@ pub fn index(
     runs: &[RunSummary],
     unreadable: &[(String, String)],
     refresh_s: u32,
+    coordinator: Option<&str>,
 ) -> String {
     let mut b = String::new();
     let _ = write!(
@@ -75,6 +77,13 @@ pub fn index(
         runs.len(),
         esc(&root.display().to_string())
     );
+    if let Some(address) = coordinator {
+        let _ = write!(
+            b,
+            "<p><a href=\"jobs\">Cluster jobs</a> at <code>{}</code></p>",
+            esc(address)
+        );
+    }
     b.push_str("<table><tr><th>run</th><th>rows</th><th>timesteps</th><th>last eval</th><th>best eval</th><th>updated</th><th>body</th></tr>");
     for r in runs {
         let rel = rel_str(&r.rel);
@@ -107,6 +116,45 @@ pub fn index(
         b.push_str("</ul>");
     }
     page("preco runs", refresh_s, &b)
+}
+
+/// The cluster's jobs: state, progress and last evaluation, newest change
+/// first. `now_ms` is the time the listing was taken.
+pub fn jobs(address: &str, rows: &[JobRow], now_ms: i64, refresh_s: u32) -> String {
+    let mut b = String::new();
+    let _ = write!(
+        b,
+        "<h1>Cluster jobs</h1><p>{} jobs at <code>{}</code>; this page reloads every {refresh_s} s. <a href=\".\">Runs</a></p>",
+        rows.len(),
+        esc(address)
+    );
+    b.push_str("<table><tr><th>job</th><th>kind</th><th>state</th><th>progress</th><th>last eval</th><th>tasks</th><th>updated</th></tr>");
+    for j in rows {
+        let progress = if j.iterations > 0 {
+            format!(
+                "<progress value=\"{}\" max=\"{}\"></progress> {}/{}",
+                j.iteration, j.iterations, j.iteration, j.iterations
+            )
+        } else {
+            j.iteration.to_string()
+        };
+        let state = if j.error.is_empty() {
+            esc(j.state)
+        } else {
+            format!("{}: {}", esc(j.state), esc(&j.error))
+        };
+        let ago = (now_ms - j.updated_ms).max(0) / 1000;
+        let _ = write!(
+            b,
+            "<tr><td><code>{}</code></td><td>{}</td><td>{state}</td><td>{progress}</td><td>{}</td><td>{}</td><td>{ago} s ago</td></tr>",
+            esc(&j.job_id),
+            esc(j.kind),
+            num(j.last_eval),
+            esc(&j.tasks.join(", ")),
+        );
+    }
+    b.push_str("</table>");
+    page("preco jobs", refresh_s, &b)
 }
 
 /// Curve colours, in the order the series are drawn.

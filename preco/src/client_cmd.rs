@@ -9,6 +9,7 @@ use preco_coordinator::store::JobKind;
 use preco_coordinator::wire::{is_terminal, spec_to_wire};
 use preco_net::client::{AuthChannel, ClientSecurity};
 use preco_policy::Variant;
+use preco_proto::conversions::{job_kind_name, job_state_name};
 use preco_proto::v1;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use std::path::PathBuf;
@@ -155,33 +156,13 @@ fn code_name(c: tonic::Code) -> String {
     format!("{c:?}")
 }
 
-fn state_name(s: i32) -> &'static str {
-    match v1::JobState::try_from(s) {
-        Ok(v1::JobState::Queued) => "queued",
-        Ok(v1::JobState::Running) => "running",
-        Ok(v1::JobState::Succeeded) => "succeeded",
-        Ok(v1::JobState::Failed) => "failed",
-        Ok(v1::JobState::Cancelled) => "cancelled",
-        _ => "unknown",
-    }
-}
-
-fn kind_name(k: i32) -> &'static str {
-    match v1::JobKind::try_from(k) {
-        Ok(v1::JobKind::Pretrain) => "pretrain",
-        Ok(v1::JobKind::Finetune) => "finetune",
-        Ok(v1::JobKind::Evaluate) => "evaluate",
-        _ => "unknown",
-    }
-}
-
 /// A job as JSON.
 pub fn job_json(j: &v1::Job) -> serde_json::Value {
     let spec = j.spec.clone().unwrap_or_default();
     serde_json::json!({
         "job_id": j.job_id,
-        "state": state_name(j.state),
-        "kind": kind_name(spec.kind),
+        "state": job_state_name(j.state),
+        "kind": job_kind_name(spec.kind),
         "iteration": j.iteration,
         "iterations": j.iterations,
         "error": j.error,
@@ -285,7 +266,7 @@ async fn watch(client: &mut CoordinatorClient<AuthChannel>, job_id: &str) -> Res
                         Some(v1::job_event::Event::Job(j)) => {
                             bar.set_length(u64::from(j.iterations));
                             bar.set_position(u64::from(j.iteration));
-                            bar.set_message(state_name(j.state).to_string());
+                            bar.set_message(job_state_name(j.state).to_string());
                             let done = is_terminal(j.state);
                             last = Some(j);
                             if done {
@@ -317,7 +298,7 @@ async fn watch(client: &mut CoordinatorClient<AuthChannel>, job_id: &str) -> Res
                 eprintln!(
                     "job {}: {} after {} of {} iterations{}",
                     j.job_id,
-                    state_name(j.state),
+                    job_state_name(j.state),
                     j.iteration,
                     j.iterations,
                     if j.error.is_empty() {
@@ -358,8 +339,8 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                         println!(
                             "{}  {:9}  {:8}  {}/{}  {}",
                             j.job_id,
-                            state_name(j.state),
-                            kind_name(spec.kind),
+                            job_state_name(j.state),
+                            job_kind_name(spec.kind),
                             j.iteration,
                             j.iterations,
                             spec.tasks.join(",")
@@ -392,7 +373,7 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
                     .await
                     .map_err(status)?
                     .into_inner();
-                println!("{}: {}", j.job_id, state_name(j.state));
+                println!("{}: {}", j.job_id, job_state_name(j.state));
             }
             JobsCommand::Fetch {
                 job_id,

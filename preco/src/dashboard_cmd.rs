@@ -1,8 +1,10 @@
 //! `preco dashboard`: serves the web page over a directory of runs
 //! (`preco_dashboard`, decisions D54).
 
+use crate::serve::SecurityArgs;
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use preco_dashboard::jobs::CoordinatorAddress;
 use preco_dashboard::{router, serve, DashboardConfig};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -25,12 +27,24 @@ pub struct DashboardArgs {
     /// request is answered 503 busy.
     #[arg(long, default_value_t = DashboardConfig::new(PathBuf::new()).max_waiting)]
     max_waiting: usize,
+    /// A coordinator whose jobs `/jobs` lists (TLS and token from the
+    /// flags below, as for `preco jobs`).
+    #[arg(long)]
+    coordinator: Option<String>,
+    #[command(flatten)]
+    security: SecurityArgs,
 }
 
 pub fn dashboard(a: DashboardArgs) -> Result<ExitCode> {
     let mut config = DashboardConfig::new(a.runs.clone());
     config.refresh_s = a.refresh;
     config.max_waiting = a.max_waiting;
+    if let Some(address) = &a.coordinator {
+        config.coordinator = Some(CoordinatorAddress {
+            address: address.clone(),
+            security: a.security.client()?,
+        });
+    }
     let app = router(config).with_context(|| format!("--runs {}", a.runs.display()))?;
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {

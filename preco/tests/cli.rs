@@ -856,6 +856,19 @@ fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_o
     ]);
     assert_code(&o, 2, "a missing runs folder");
     assert!(stderr(&o).contains("nope"), "{}", stderr(&o));
+    let o = preco([
+        "dashboard",
+        "--runs",
+        tmp.0.to_str().unwrap(),
+        "--listen",
+        "127.0.0.1:0",
+        "--coordinator",
+        "127.0.0.1:1",
+        "--token-file",
+        tmp.path("no-token").to_str().unwrap(),
+    ]);
+    assert_code(&o, 2, "a coordinator's token file that is missing");
+    assert!(stderr(&o).contains("no-token"), "{}", stderr(&o));
 }
 
 #[test]

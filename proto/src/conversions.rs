@@ -10,6 +10,30 @@ use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
 use preco_policy::{ObsBatch, PolicyConfig};
 use preco_sim::Body;
 
+/// A job's state as clients print it (`unknown` for a value this build
+/// does not know).
+pub fn job_state_name(state: i32) -> &'static str {
+    match v1::JobState::try_from(state) {
+        Ok(v1::JobState::Queued) => "queued",
+        Ok(v1::JobState::Running) => "running",
+        Ok(v1::JobState::Succeeded) => "succeeded",
+        Ok(v1::JobState::Failed) => "failed",
+        Ok(v1::JobState::Cancelled) => "cancelled",
+        _ => "unknown",
+    }
+}
+
+/// A job's kind as clients print it (`unknown` for a value this build does
+/// not know).
+pub fn job_kind_name(kind: i32) -> &'static str {
+    match v1::JobKind::try_from(kind) {
+        Ok(v1::JobKind::Pretrain) => "pretrain",
+        Ok(v1::JobKind::Finetune) => "finetune",
+        Ok(v1::JobKind::Evaluate) => "evaluate",
+        _ => "unknown",
+    }
+}
+
 /// A wire message that does not describe a valid domain value.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 #[error("{field}: {message}")]

@@ -1,0 +1,142 @@
+//! The dashboard's `/jobs` page over a real coordinator service on port 0:
+//! jobs submitted through the job API show with their state and tasks, and
+//! an unreachable coordinator is a 502 naming it.
+
+use preco_coordinator::core::{CoordinatorCore, CoordinatorOptions, JobLimits};
+use preco_coordinator::service::CoordinatorService;
+use preco_coordinator::store::{JobKind, JobStore};
+use preco_coordinator::wire::spec_to_wire;
+use preco_coordinator::RunSpec;
+use preco_dashboard::jobs::CoordinatorAddress;
+use preco_dashboard::{router, serve, DashboardConfig};
+use preco_net::client::ClientSecurity;
+use preco_proto::v1;
+use preco_proto::v1::coordinator_client::CoordinatorClient;
+use preco_proto::v1::coordinator_server::CoordinatorServer;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+fn temp(name: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!(
+        "preco-dashboard-jobs-{name}-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&p);
+    std::fs::create_dir_all(&p).unwrap();
+    p
+}
+
+/// A coordinator's job API on a port-0 loopback socket.
+async fn coordinator(dir: &std::path::Path) -> SocketAddr {
+    let store = JobStore::open(&dir.join("jobs.redb")).unwrap();
+    let core = CoordinatorCore::new(
+        store,
+        CoordinatorOptions {
+            lease: Duration::from_secs(60),
+            artifacts: dir.join("artifacts"),
+            limits: JobLimits::default(),
+        },
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(CoordinatorServer::new(CoordinatorService::new(core)))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    addr
+}
+
+async fn dashboard(root: PathBuf, coordinator: Option<String>) -> SocketAddr {
+    let mut config = DashboardConfig::new(root);
+    config.coordinator = coordinator.map(|address| CoordinatorAddress {
+        address,
+        security: ClientSecurity::default(),
+    });
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(serve(
+        listener,
+        router(config).unwrap(),
+        std::future::pending(),
+    ));
+    addr
+}
+
+async fn get(addr: SocketAddr, target: &str) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let req = format!("GET {target} HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n");
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).await.unwrap();
+    let text = String::from_utf8_lossy(&raw).to_string();
+    let status = text.split(' ').nth(1).unwrap().parse().unwrap();
+    let body = text
+        .split("\r\n\r\n")
+        .nth(1)
+        .unwrap_or_default()
+        .to_string();
+    (status, body)
+}
+
+#[tokio::test]
+async fn the_jobs_page_lists_the_coordinators_jobs_with_their_state_and_tasks() {
+    let dir = temp("list");
+    let addr = coordinator(&dir).await;
+    let mut client = CoordinatorClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    let spec = RunSpec {
+        tasks: vec!["Walker-v0".into(), "Carrier-v0".into()],
+        iterations: Some(7),
+        ..RunSpec::default()
+    };
+    let job = client
+        .submit_job(v1::SubmitJobRequest {
+            spec: Some(spec_to_wire(JobKind::Pretrain, &spec, None)),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let runs = dir.join("runs");
+    std::fs::create_dir_all(&runs).unwrap();
+    let web = dashboard(runs, Some(addr.to_string())).await;
+    let (status, page) = get(web, "/").await;
+    assert_eq!(status, 200);
+    assert!(page.contains("<a href=\"jobs\">Cluster jobs</a>"), "{page}");
+    let (status, page) = get(web, "/jobs").await;
+    assert_eq!(status, 200, "{page}");
+    assert!(page.contains("1 jobs at"), "{page}");
+    assert!(
+        page.contains(&format!(
+            "<tr><td><code>{}</code></td><td>pretrain</td><td>queued</td>",
+            job.job_id
+        )),
+        "{page}"
+    );
+    assert!(page.contains("<td>Walker-v0, Carrier-v0</td>"), "{page}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[tokio::test]
+async fn an_unreachable_coordinator_is_a_bad_gateway_naming_it_and_no_coordinator_is_not_found() {
+    let dir = temp("down");
+    // A port that was just free: nothing listens there.
+    let closed = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap()
+    };
+    let web = dashboard(dir.clone(), Some(closed.to_string())).await;
+    let (status, body) = get(web, "/jobs").await;
+    assert_eq!(status, 502, "{body}");
+    assert!(body.contains(&format!("coordinator {closed}")), "{body}");
+    let web = dashboard(dir.clone(), None).await;
+    let (status, body) = get(web, "/jobs").await;
+    assert_eq!(status, 404, "{body}");
+    assert!(body.contains("--coordinator"), "{body}");
+    let (_, page) = get(web, "/").await;
+    assert!(!page.contains("Cluster jobs"), "{page}");
+    std::fs::remove_dir_all(dir).ok();
+}
