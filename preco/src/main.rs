@@ -11,6 +11,7 @@ mod bench_train;
 mod client_cmd;
 mod dashboard_cmd;
 mod env_cmd;
+mod evaluated;
 mod experiment_cmd;
 mod node_cmd;
 mod render_cmd;

@@ -1,12 +1,11 @@
 //! `preco render`: an animated GIF of a checkpoint's deterministic
 //! evaluation episode, the same episode `preco eval` scores (decisions D53).
 
-use anyhow::{bail, Context, Result};
+use crate::evaluated::EvaluatedPolicy;
+use anyhow::{Context, Result};
 use clap::Args;
-use preco_actor::EvalResult;
-use preco_coordinator::{RenderedEpisode, StatsSource, TrainedPolicy};
+use preco_coordinator::{RenderedEpisode, StatsSource};
 use preco_envs::TaskId;
-use preco_ga::GaController;
 use preco_render::{EpisodeGif, View};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -69,39 +68,15 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
     if a.no_caption {
         gif = gif.without_captions();
     }
-    // A GA run keeps its best robot's controller, not a PreCo checkpoint.
-    let (r, source, bytes, frames) = if GaController::is_ga_policy(&a.checkpoint)? {
-        let best = GaController::load(&a.checkpoint)?;
-        if best.task() != task {
-            bail!(
-                "{}: a GA robot evolved on {}; it has no episode on {}",
-                a.checkpoint.display(),
-                best.task().name(),
-                task.name()
-            );
-        }
-        let e = best.render_episode(gif)?;
-        let r = EvalResult {
-            task: task.name(),
-            total_return: e.episode.total_return,
-            steps: e.episode.steps,
-            design: best.body().clone(),
-            design_success: true,
-        };
-        (r, "own (the GA robot's)".to_string(), e.gif, e.frames)
-    } else {
-        let trained = TrainedPolicy::load(&a.checkpoint)?;
-        let RenderedEpisode {
-            result,
-            source,
-            gif,
-            frames,
-        } = trained.render_episode(task, gif)?;
-        let source = match source {
-            StatsSource::Own => "own".to_string(),
-            StatsSource::Pooled(from) => format!("pooled from {}", from.join(", ")),
-        };
-        (result, source, gif, frames)
+    let RenderedEpisode {
+        result: r,
+        source,
+        gif: bytes,
+        frames,
+    } = EvaluatedPolicy::load(&a.checkpoint)?.render_episode(task, gif)?;
+    let source = match source {
+        StatsSource::Own => "own".to_string(),
+        StatsSource::Pooled(from) => format!("pooled from {}", from.join(", ")),
     };
     preco_render::write_picture(&a.out, &bytes)?;
     if a.json {

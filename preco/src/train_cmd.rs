@@ -1,6 +1,7 @@
 //! `preco train` and `preco eval`: co-design training (one task from scratch,
 //! or multi-task pre-training) and zero-shot evaluation of a checkpoint.
 
+use crate::evaluated::EvaluatedPolicy;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -817,7 +818,8 @@ fn train_cuco(a: TrainArgs) -> Result<ExitCode> {
 /// `preco eval` options.
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// Checkpoint of a training run.
+    /// Checkpoint of a training run, or a GA run's `policy.safetensors`
+    /// (its best robot, on the task it was evolved on).
     #[arg(long)]
     checkpoint: PathBuf,
     /// Comma-separated tasks (trained or unseen).
@@ -829,7 +831,7 @@ pub struct EvalArgs {
 }
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
-    let trained = TrainedPolicy::load(&a.checkpoint)?;
+    let trained = EvaluatedPolicy::load(&a.checkpoint)?;
     let mut out = Vec::new();
     for name in a.task.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let task = TaskId::from_name(name)?;
@@ -870,7 +872,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     if a.json {
         println!(
             "{}",
-            serde_json::json!({ "iteration": trained.iteration, "results": out })
+            serde_json::json!({ "iteration": trained.iteration(), "results": out })
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -1882,6 +1882,26 @@ fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
         "{}",
         stderr(&o)
     );
+    // preco eval scores the same episode.
+    let eval = |task: &str| {
+        preco([
+            "eval",
+            "--checkpoint",
+            policy.to_str().unwrap(),
+            "--task",
+            task,
+            "--json",
+        ])
+    };
+    let o = eval("Walker-v0");
+    assert_code(&o, 0, "eval the GA's best robot");
+    let e: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(e["results"][0]["return"], best["eval"][0]["return"], "{e}");
+    assert_eq!(e["results"][0]["body"], best["body"], "{e}");
+    assert!(e["iteration"].is_null(), "{e}");
+    let o = eval("Walker-v0,Carrier-v0");
+    assert_code(&o, 2, "eval a GA robot on another task");
+    assert!(stderr(&o).contains("evolved on Walker-v0"), "{}", stderr(&o));
     let o = preco(["train", "--population", "3", "--out", out_s, "--quiet"]);
     assert_code(&o, 2, "a GA flag without --algo ga");
     assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));
