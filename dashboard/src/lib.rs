@@ -304,7 +304,11 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     let task = required(&q.task, "task")?;
     let task = TaskId::from_name(task).map_err(|e| DashboardError::BadRequest(e.to_string()))?;
     let dir = runs::resolve(&config.root, &rel)?;
-    let source = runs::EpisodeSource::of(&dir).ok_or_else(|| {
+    let found = {
+        let dir = dir.clone();
+        blocking(move || Ok(runs::EpisodeSource::of(&dir))).await?
+    };
+    let source = found.ok_or_else(|| {
         DashboardError::NoSuchFile(format!(
             "run {rel:?} has no {} (nor a GA run's {})",
             runs::CHECKPOINT,

@@ -1901,7 +1901,11 @@ fn train_algo_ga_runs_a_tiny_ga_resumes_it_and_refuses_what_does_not_apply() {
     assert!(e["iteration"].is_null(), "{e}");
     let o = eval("Walker-v0,Carrier-v0");
     assert_code(&o, 2, "eval a GA robot on another task");
-    assert!(stderr(&o).contains("evolved on Walker-v0"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("evolved on Walker-v0"),
+        "{}",
+        stderr(&o)
+    );
     let o = preco(["train", "--population", "3", "--out", out_s, "--quiet"]);
     assert_code(&o, 2, "a GA flag without --algo ga");
     assert!(stderr(&o).contains("--algo ga"), "{}", stderr(&o));
