@@ -12,8 +12,9 @@ use std::path::{Path, PathBuf};
 
 /// A policy read from `--checkpoint`.
 pub enum EvaluatedPolicy {
-    /// A PreCo (or baseline) training run's checkpoint.
-    Trained(TrainedPolicy),
+    /// A PreCo (or baseline) training run's checkpoint (boxed: it is
+    /// several times the GA robot's size).
+    Trained(Box<TrainedPolicy>),
     /// A GA run's best robot, which runs only on its own task.
     Ga(GaController, PathBuf),
 }
@@ -24,7 +25,7 @@ impl EvaluatedPolicy {
         Ok(if GaController::is_ga_policy(path)? {
             EvaluatedPolicy::Ga(GaController::load(path)?, path.to_path_buf())
         } else {
-            EvaluatedPolicy::Trained(TrainedPolicy::load(path)?)
+            EvaluatedPolicy::Trained(Box::new(TrainedPolicy::load(path)?))
         })
     }
 
