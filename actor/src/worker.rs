@@ -555,6 +555,11 @@ impl TaskWorker {
                 ArrayData::F64(flat),
             );
         }
+        if self.config.codesign.body_episodes > 1 {
+            for (i, env) in self.envs.envs().iter().enumerate() {
+                write_hold(f, &format!("{p}/env{i}"), env);
+            }
+        }
     }
 
     /// Rebuilds a worker saved by [`TaskWorker::write`]: statistics and
@@ -606,12 +611,27 @@ impl TaskWorker {
             config,
             envs,
         };
+        let holds = w.config.codesign.body_episodes > 1;
         for i in 0..e {
             let name = format!("{p}/env{i}/actions");
             let len = f.array(&name, path)?.shape.first().copied().unwrap_or(0);
             let flat = f.f64(&name, &[len, n], path)?;
             let log: Vec<Vec<f64>> = flat.chunks(n.max(1)).map(<[f64]>::to_vec).collect();
             let env = &mut w.envs.envs_mut()[i];
+            let hold = if holds {
+                let hold = read_hold(f, &format!("{p}/env{i}"), &w.config, path)?;
+                if let Some((body, left, true)) = &hold {
+                    env.resume_held(body.clone(), *left).map_err(|e| {
+                        WorkerError::Policy(PolicyError::File {
+                            path: path.to_path_buf(),
+                            message: format!("{p}/env{i}/held_body: task {task}: {e}"),
+                        })
+                    })?;
+                }
+                Some(hold)
+            } else {
+                None
+            };
             for (step, a) in log.iter().enumerate() {
                 // A logged action the task refuses is the file's fault.
                 let s = env.step(a).map_err(|e| {
@@ -629,11 +649,91 @@ impl TaskWorker {
                     }));
                 }
             }
+            if let Some(hold) = hold {
+                // Replaying a designed episode holds its body again: it
+                // must be the body and count the file holds.
+                let rebuilt = env.held_body().map(|(b, left)| (b.clone(), left));
+                let saved = hold.map(|(b, left, _)| (b, left));
+                if rebuilt != saved {
+                    return Err(WorkerError::Policy(PolicyError::File {
+                        path: path.to_path_buf(),
+                        message: format!(
+                            "{p}/env{i}/held: the replayed episode holds {:?}, the file {:?}",
+                            rebuilt.map(|(b, left)| (b.to_codes(), left)),
+                            saved.map(|(b, left)| (b.to_codes(), left)),
+                        ),
+                    }));
+                }
+            }
             w.episode_actions.push(log);
             w.current.push(env.observation());
         }
         Ok(w)
     }
+}
+
+/// Writes an environment's held body (D55) under `prefix`: `held` is
+/// `[episodes left after this one (−1: none held), 1 if this episode
+/// started from the hold]`, and `held_body` the body's material codes.
+fn write_hold(f: &mut TensorFile, prefix: &str, env: &CodesignEnv) {
+    let (left, codes) = match env.held_body() {
+        Some((body, left)) => (left as i64, Some(body.to_codes())),
+        None => (-1, None),
+    };
+    f.insert(
+        format!("{prefix}/held"),
+        vec![2],
+        ArrayData::I64(vec![left, i64::from(env.episode_held())]),
+    );
+    if let Some(rows) = codes {
+        let (h, w) = (rows.len(), rows.first().map_or(0, Vec::len));
+        f.insert(
+            format!("{prefix}/held_body"),
+            vec![h, w],
+            ArrayData::I64(rows.into_iter().flatten().collect()),
+        );
+    }
+}
+
+/// What [`write_hold`] wrote: the held body, the episodes it has left, and
+/// whether the current episode started from it (`None`: no body held).
+fn read_hold(
+    f: &TensorFile,
+    prefix: &str,
+    config: &WorkerConfig,
+    path: &Path,
+) -> Result<Option<(Body, usize, bool)>, WorkerError> {
+    let bad = |message: String| {
+        WorkerError::Policy(PolicyError::File {
+            path: path.to_path_buf(),
+            message,
+        })
+    };
+    let key = format!("{prefix}/held");
+    let held = f.i64(&key, &[2], path)?;
+    let (left, started) = (held[0], held[1]);
+    if !(0..=1).contains(&started) {
+        return Err(bad(format!("{key}: {started} is not a flag (0 or 1)")));
+    }
+    if left < 0 {
+        if started == 1 {
+            return Err(bad(format!("{key}: a held episode without a held body")));
+        }
+        return Ok(None);
+    }
+    let max = config.codesign.body_episodes as i64 - 1;
+    if left > max {
+        return Err(bad(format!(
+            "{key}: {left} episodes left, more than a body living {} has",
+            max + 1
+        )));
+    }
+    let (w, h) = (config.codesign.width, config.codesign.height);
+    let key = format!("{prefix}/held_body");
+    let codes = f.i64(&key, &[h, w], path)?;
+    let rows: Vec<Vec<i64>> = codes.chunks(w.max(1)).map(<[i64]>::to_vec).collect();
+    let body = Body::from_codes(&rows).map_err(|e| bad(format!("{key}: {e}")))?;
+    Ok(Some((body, left as usize, started == 1)))
 }
 
 /// A shard's statistics: the running ones and what its last collection

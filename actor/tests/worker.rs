@@ -86,6 +86,57 @@ fn a_restored_worker_continues_exactly() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+#[test]
+fn a_worker_holding_bodies_starts_their_next_episodes_in_control_and_resumes_them_exactly() {
+    let policy = small_policy(2);
+    let mut config = WorkerConfig::new(TaskId::Walker, 2, 2);
+    config.codesign.body_episodes = 2;
+    let run = |halves: bool| {
+        let mut w = TaskWorker::new(config.clone()).unwrap();
+        let mut rng = StdRng::seed_from_u64(5);
+        let first = w.collect(&policy, 0, 700, &mut rng).unwrap();
+        let mut file = TensorFile::default();
+        w.write(&mut file);
+        if halves {
+            let path = std::path::Path::new("held.safetensors");
+            let back = TensorFile::from_bytes(&file.to_bytes().unwrap(), path).unwrap();
+            w = TaskWorker::restore(config.clone(), &back, path).unwrap();
+        }
+        let second = w.collect(&policy, 0, 700, &mut rng).unwrap();
+        (first, second, file)
+    };
+    let (first, second, file) = run(false);
+    // Some valid design's episode ended and the next one began in control
+    // with its body: no design row after the end.
+    let e = first.n_envs;
+    let held = (0..e).any(|env| {
+        (0..first.horizon - 1).any(|step| {
+            let i = step * e + env;
+            first.masks[i] == 0.0 && !first.obs.design[i] && !first.obs.design[i + e]
+        })
+    });
+    assert!(held, "no held episode in 700 steps");
+    let (first_again, second_again, _) = run(true);
+    assert_eq!(first, first_again);
+    assert_eq!(
+        second, second_again,
+        "a resumed worker holds the same bodies"
+    );
+
+    // A file whose hold the replay does not rebuild is refused by name.
+    let path = std::path::Path::new("held.safetensors");
+    let mut bad = file.clone();
+    bad.insert(
+        "worker/Walker-v0/env0/held",
+        vec![2],
+        preco_policy::store::ArrayData::I64(vec![5, 0]),
+    );
+    let e = TaskWorker::restore(config.clone(), &bad, path)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("env0/held") && e.contains('5'), "{e}");
+}
+
 /// A deterministic evaluation of weights initialised from `weights_seed`,
 /// with the observation statistics of rollouts sampled from `rollout_seed`
 /// (a fixed body, so that every episode runs its control steps instead of

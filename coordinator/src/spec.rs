@@ -122,6 +122,9 @@ pub struct RunSpec {
     /// What a sampled design that breaks the validity rule becomes (D44).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub invalid_design: Option<InvalidDesign>,
+    /// Episodes each sampled body lives (D55).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub body_episodes: Option<usize>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -157,6 +160,7 @@ impl RunSpec {
                 self.design_batch_iterations.is_some(),
             ),
             ("design_baseline", self.design_baseline.is_some()),
+            ("body_episodes", self.body_episodes.is_some()),
         ]
         .into_iter()
         .find_map(|(field, given)| given.then_some(field))
@@ -221,6 +225,7 @@ impl RunSpec {
             self.design_batch_iterations.map(Some)
         );
         set!(c.ppo.design_baseline, self.design_baseline);
+        set!(c.ppo.body_episodes, self.body_episodes.map(Some));
         set!(c.invalid_design, self.invalid_design);
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {

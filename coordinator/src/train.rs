@@ -314,6 +314,13 @@ impl TrainConfig {
                 ));
             }
         }
+        if let Some(n) = self.ppo.body_episodes.filter(|&n| n > 1) {
+            if self.fixed_robot.is_some() {
+                return bad(format!(
+                    "ppo.body_episodes = {n}: a fixed_robot has no design to hold"
+                ));
+            }
+        }
         let cuco = self.policy.variant == preco_policy::Variant::Cuco;
         match &self.nca_design {
             None if cuco => {
@@ -440,6 +447,7 @@ impl TrainConfig {
             ..CodesignConfig::default()
         };
         w.codesign.invalid_design = self.invalid_design;
+        w.codesign.body_episodes = self.ppo.body_episodes.unwrap_or(1);
         w.gamma = self.ppo.gamma;
         w.fixed_body = self
             .fixed_robot
@@ -1130,6 +1138,11 @@ impl Trainer {
         if p.design_baseline == DesignBaseline::Episode {
             tracing::info!(
                 "each body judged by its whole episode's return against the bodies whose episodes ended with it (decisions D51)"
+            );
+        }
+        if let Some(n) = p.body_episodes.filter(|&n| n > 1) {
+            tracing::info!(
+                "each sampled body lives {n} episodes and is judged by its last (decisions D55)"
             );
         }
         if self.config.invalid_design == InvalidDesign::KeepLargestPart {

@@ -156,6 +156,7 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             design_batch_iterations: opt(s.design_batch_iterations),
             invalid_design: named::<InvalidDesign>("spec.invalid_design", &s.invalid_design)?,
             design_baseline: named::<DesignBaseline>("spec.design_baseline", &s.design_baseline)?,
+            body_episodes: opt(s.body_episodes),
             value_clip: named::<ValueClip>("spec.value_clip", &s.value_clip)?,
             max_policy_lag: opt(s.max_policy_lag),
             stage_iterations: (!s.stage_iterations.is_empty())
@@ -212,6 +213,7 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
             .invalid_design
             .map(|r| r.name().to_string())
             .unwrap_or_default(),
+        body_episodes: u(spec.body_episodes),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

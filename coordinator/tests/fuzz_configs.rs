@@ -102,6 +102,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 wild_count(),
                 pick(&["", "critic", "population", "episode", "Population", "pop"]),
                 prop::collection::vec(prop_oneof![4 => 1..5u32, 1 => any::<u32>()], 0..3),
+                wild_count(),
             ),
         ),
     )
@@ -130,6 +131,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                     design_batch_iterations,
                     design_baseline,
                     stage_iterations,
+                    body_episodes,
                 ),
             ) = b;
             v1::JobSpec {
@@ -164,6 +166,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 variant,
                 max_policy_lag: lag,
                 stage_iterations,
+                body_episodes,
             }
         })
 }
@@ -576,6 +579,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     DesignBaseline::Population,
                     DesignBaseline::Episode,
                 ])),
+                opt(count()),
             ),
         ),
     )
@@ -598,6 +602,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     invalid_design,
                     design_batch_iterations,
                     design_baseline,
+                    body_episodes,
                 ),
             ) = c;
             RunSpec {
@@ -627,6 +632,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_lr_scale,
                 design_batch_iterations,
                 design_baseline,
+                body_episodes,
                 invalid_design,
                 max_policy_lag,
                 stage_iterations: None,

@@ -201,6 +201,26 @@ fn design_rows_are_measured_against_the_critic_unless_told() {
 }
 
 #[test]
+fn every_episode_designs_unless_told_and_a_bodys_lifetime_reaches_every_environment() {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.body_episodes, None);
+        // Unset, the setting stays out of configs and checkpoints (D55).
+        stays_out_of_the_config(&c, "body_episodes");
+        s.design_baseline = Some(DesignBaseline::Episode);
+        s.body_episodes = Some(3);
+        let resolved = s.to_config(None).resolved().unwrap();
+        assert_eq!(resolved.ppo.body_episodes, Some(3));
+        for shards in resolved.worker_configs().unwrap() {
+            for w in shards {
+                assert_eq!(w.codesign.body_episodes, 3);
+            }
+        }
+    }
+}
+
+#[test]
 fn an_invalid_design_ends_its_episode_unless_told_and_the_rule_reaches_every_environment() {
     for preset in [Preset::Small, Preset::Paper] {
         let mut s = spec(preset);

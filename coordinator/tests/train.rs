@@ -42,6 +42,22 @@ fn run(name: &str, c: TrainConfig) -> (Trainer, PathBuf) {
     (t, d)
 }
 
+/// Resumes the run in `half` to `iterations` and asserts that it ends with
+/// the same policy, checkpoint and best design as the run in `whole`, which
+/// never stopped; removes both folders.
+fn resume_to_the_same_bytes(whole: &Path, half: &Path, iterations: usize) {
+    let checkpoint = half.join(CHECKPOINT_FILE);
+    let mut rest = Trainer::resume(&checkpoint, half.to_path_buf(), Some(iterations)).unwrap();
+    rest.run(|_| {}).unwrap();
+    assert_same_bytes(
+        whole,
+        half,
+        &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
+    );
+    std::fs::remove_dir_all(whole).ok();
+    std::fs::remove_dir_all(half).ok();
+}
+
 /// Asserts that `files` have the same bytes in both run folders; a
 /// difference names the checkpoint arrays or metadata that differ.
 fn assert_same_bytes(a: &Path, b: &Path, files: &[&str]) {
@@ -289,15 +305,7 @@ fn design_rows_wait_for_their_batch_and_a_resumed_run_holds_the_same_ones() {
         .run(|_| {})
         .unwrap();
     assert_eq!(held(&half).0, "2");
-    let mut rest = Trainer::resume(&half.join(CHECKPOINT_FILE), half.clone(), Some(4)).unwrap();
-    rest.run(|_| {}).unwrap();
-    assert_same_bytes(
-        &whole,
-        &half,
-        &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
-    );
-    std::fs::remove_dir_all(&whole).ok();
-    std::fs::remove_dir_all(&half).ok();
+    resume_to_the_same_bytes(&whole, &half, 4);
 }
 
 #[test]
@@ -345,15 +353,59 @@ fn bodies_judged_by_whole_episodes_wait_for_them_and_a_resumed_run_follows_the_s
         .run(|_| {})
         .unwrap();
     assert_eq!(open_rows(&half), 3);
-    let mut rest = Trainer::resume(&half.join(CHECKPOINT_FILE), half.clone(), Some(4)).unwrap();
-    rest.run(|_| {}).unwrap();
-    assert_same_bytes(
-        &whole_dir,
-        &half,
-        &["policy.safetensors", CHECKPOINT_FILE, "best_design.json"],
+    resume_to_the_same_bytes(&whole_dir, &half, 4);
+}
+
+#[test]
+fn held_bodies_live_their_episodes_through_a_resume_to_the_same_bytes() {
+    // Thrower-v0 (300-step episodes) with 320 steps per environment and
+    // bodies living 2 episodes: after one iteration each valid body's first
+    // episode has ended and its second, held one runs (decisions D55).
+    let config = |iterations| {
+        let mut c = tiny(&["Thrower-v0"], iterations);
+        c.steps_per_task = 960;
+        c.lr_horizon = Some(4);
+        c.eval_interval = 1;
+        c.ppo.design_baseline = DesignBaseline::Episode;
+        c.ppo.body_episodes = Some(2);
+        c
+    };
+    let (_, whole) = run("hold-whole", config(4));
+    let half = dir("hold-half");
+    Trainer::new(config(1), half.clone())
+        .unwrap()
+        .run(|_| {})
+        .unwrap();
+    let f = TensorFile::load(&half.join(CHECKPOINT_FILE)).unwrap();
+    let held: Vec<i64> = (0..3)
+        .flat_map(|e| {
+            f.i64(&format!("worker/Thrower-v0/env{e}/held"), &[2], &half)
+                .unwrap()
+                .to_vec()
+        })
+        .collect();
+    assert!(
+        held.chunks(2).any(|h| h == [0, 1]),
+        "no environment is in a held episode: {held:?}"
     );
-    std::fs::remove_dir_all(&whole_dir).ok();
-    std::fs::remove_dir_all(&half).ok();
+    assert!(f.arrays.contains_key("learner/open_episodes/ended"));
+    resume_to_the_same_bytes(&whole, &half, 4);
+
+    // Holding needs followed episodes, and something to design.
+    let mut c = config(1);
+    c.ppo.design_baseline = DesignBaseline::Critic;
+    let e = Trainer::new(c, dir("hold-bad")).unwrap_err().to_string();
+    assert!(
+        e.contains("ppo.body_episodes = 2") && e.contains("episode"),
+        "{e}"
+    );
+    let mut c = config(1);
+    c.fixed_robot = Some(vec![vec![3, 3, 3, 3, 3]; 5]);
+    let e = Trainer::new(c, dir("hold-bad")).unwrap_err().to_string();
+    assert!(
+        e.contains("ppo.body_episodes = 2") && e.contains("fixed_robot"),
+        "{e}"
+    );
 }
 
 /// A change that spoils a config.

@@ -47,6 +47,12 @@ pub struct CodesignConfig {
     pub design_encoding: DesignEncoding,
     /// What the last design step does with an invalid body (D44).
     pub invalid_design: InvalidDesign,
+    /// Episodes a designed body lives (1, the reference: every episode
+    /// designs). With N, the N − 1 episodes after a valid design start in
+    /// the control stage with that body, as many steps into the time limit
+    /// as its design took, and the episode after them designs again. A
+    /// named option (D55).
+    pub body_episodes: usize,
 }
 
 /// What becomes of a sampled design that breaks EvoGym's validity rule.
@@ -130,6 +136,7 @@ impl Default for CodesignConfig {
             token_order: TokenOrder::Grid,
             design_encoding: DesignEncoding::OneHot,
             invalid_design: InvalidDesign::End,
+            body_episodes: 1,
         }
     }
 }
@@ -205,6 +212,11 @@ pub struct CodesignEnv {
     /// later curriculum stages start from the previous stage's body
     /// (decisions D30).
     initial_design: Option<Body>,
+    /// The designed body later episodes keep (D55), with how many episodes
+    /// it still has after the current one.
+    hold: Option<(Body, usize)>,
+    /// The current episode started from `hold` rather than a design.
+    episode_held: bool,
 }
 
 /// The rigid centre seed of CuCo's NCA (`morphogens[0, c, c] = 1`): all empty
@@ -284,6 +296,8 @@ impl CodesignEnv {
             fixed_body: Some(body),
             fixed_connections: connections,
             initial_design: None,
+            hold: None,
+            episode_held: false,
         };
         e.reset_checked()?;
         Ok(e)
@@ -302,6 +316,8 @@ impl CodesignEnv {
             fixed_body: None,
             fixed_connections: None,
             initial_design: None,
+            hold: None,
+            episode_held: false,
         };
         e.reset();
         e
@@ -378,6 +394,13 @@ impl CodesignEnv {
             self.stage = Stage::Control;
             return Ok(self.observation());
         }
+        // D55: a held body starts the next episode in the control stage.
+        if let Some((body, left)) = self.hold.take() {
+            if left > 0 {
+                return self.start_held(body, left - 1, true);
+            }
+        }
+        self.episode_held = false;
         self.canvas = match &self.initial_design {
             Some(b) => b.clone(),
             None if self.config.growth_gate => seed_canvas(self.config.width, self.config.height),
@@ -386,6 +409,66 @@ impl CodesignEnv {
         self.stage = Stage::Design;
         self.design_done = 0;
         self.env = None;
+        Ok(self.observation())
+    }
+
+    /// The body later episodes keep and the number of episodes it has after
+    /// the current one (D55; `None` while no body is held).
+    pub fn held_body(&self) -> Option<(&Body, usize)> {
+        self.hold.as_ref().map(|(b, left)| (b, *left))
+    }
+
+    /// True when the current episode started with a held body instead of a
+    /// design (D55).
+    pub fn episode_held(&self) -> bool {
+        self.episode_held
+    }
+
+    /// Starts the current episode again as a held one, with `body` and
+    /// `left` episodes after it: how a resumed worker rebuilds a held
+    /// episode before it replays its actions (D55). The body must fit the
+    /// design space and be valid.
+    pub fn resume_held(&mut self, body: Body, left: usize) -> Result<CodesignObs, EnvError> {
+        if (body.width(), body.height()) != (self.config.width, self.config.height) {
+            return Err(EnvError::RobotDoesNotFit {
+                width: body.width(),
+                height: body.height(),
+                space_width: self.config.width,
+                space_height: self.config.height,
+            });
+        }
+        if !is_valid_design(&body) || self.fixed_body.is_some() {
+            return Err(EnvError::InvalidDesign);
+        }
+        self.start_held(body, left, false)
+    }
+
+    /// An episode of the held `body` (D55): the control stage from the
+    /// body's first state, `design_steps` steps into the time limit so that
+    /// it lasts as long as a designed episode's control. `reuse` resets the
+    /// task environment of the episode that just ended (the same body).
+    fn start_held(
+        &mut self,
+        body: Body,
+        left: usize,
+        reuse: bool,
+    ) -> Result<CodesignObs, EnvError> {
+        match (&mut self.env, reuse) {
+            (Some(env), true) => {
+                env.reset();
+            }
+            _ => {
+                self.env = Some(
+                    TaskEnv::new(self.task, body.clone(), None)?.with_rules(TaskRules::Modular),
+                );
+            }
+        }
+        self.steps = self.config.design_steps;
+        self.design_done = self.config.design_steps;
+        self.canvas = body.clone();
+        self.stage = Stage::Control;
+        self.hold = Some((body, left));
+        self.episode_held = true;
         Ok(self.observation())
     }
 
@@ -477,6 +560,9 @@ impl CodesignEnv {
                 TaskEnv::new(self.task, self.canvas.clone(), None)?.with_rules(TaskRules::Modular);
             self.env = Some(env);
             self.stage = Stage::Control;
+            if self.config.body_episodes > 1 {
+                self.hold = Some((self.canvas.clone(), self.config.body_episodes - 1));
+            }
         }
         Ok(CodesignStep {
             obs: self.observation(),
@@ -672,6 +758,93 @@ mod tests {
         let passive = [[1u8; 5]; 5];
         let s = env.step(&body_action(&passive)).unwrap();
         assert!(s.terminated && !s.design_success && s.reward == 0.0);
+    }
+
+    /// Runs `env`'s episode to its end with a fixed actuation; returns the
+    /// control steps taken and the raw return.
+    fn run_out(env: &mut CodesignEnv) -> (usize, f64) {
+        let (mut steps, mut total) = (0, 0.0);
+        loop {
+            let s = env.step(&[0.3; 25]).unwrap();
+            steps += 1;
+            total += s.reward;
+            if s.terminated || s.truncated {
+                return (steps, total);
+            }
+        }
+    }
+
+    #[test]
+    fn a_held_body_starts_its_next_episodes_in_control_for_as_long_as_a_designed_one() {
+        let config = CodesignConfig {
+            body_episodes: 3,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        let rows = [
+            [0, 0, 0, 0, 0],
+            [3, 3, 3, 3, 3],
+            [3, 1, 1, 1, 3],
+            [4, 0, 0, 0, 4],
+            [4, 0, 0, 0, 4],
+        ];
+        let s = env.step(&body_action(&rows)).unwrap();
+        assert!(s.design_success && s.obs.stage == Stage::Control);
+        assert!(!env.episode_held());
+        assert_eq!(env.held_body().map(|(_, left)| left), Some(2));
+        let (designed_steps, designed_return) = run_out(&mut env);
+        let body = env.design().clone();
+        for left in [1, 0] {
+            // The batch's auto-reset: the body stays and control starts at once.
+            let obs = env.reset();
+            assert_eq!(obs.stage, Stage::Control);
+            assert!(env.episode_held());
+            assert_eq!(env.design(), &body);
+            assert_eq!(env.held_body().map(|(_, l)| l), Some(left));
+            // Same control steps, and the same deterministic episode.
+            assert_eq!(run_out(&mut env), (designed_steps, designed_return));
+        }
+        // The body has lived its three episodes: the next one designs.
+        assert_eq!(env.reset().stage, Stage::Design);
+        assert!(!env.episode_held() && env.held_body().is_none());
+    }
+
+    #[test]
+    fn a_resumed_held_episode_is_the_episode_it_was_and_bad_bodies_are_refused() {
+        let config = CodesignConfig {
+            body_episodes: 2,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        let mut rows = [[0u8; 5]; 5];
+        rows[4] = [3, 3, 4, 3, 3];
+        env.step(&body_action(&rows)).unwrap();
+        run_out(&mut env);
+        env.reset();
+        let body = env.design().clone();
+        let mut resumed = CodesignEnv::new(TaskId::Walker, config);
+        let obs = resumed.resume_held(body.clone(), 0).unwrap();
+        assert_eq!(obs, env.observation());
+        assert!(resumed.episode_held());
+        assert_eq!(run_out(&mut resumed), run_out(&mut env));
+        // An invalid body, or one of another size, is refused.
+        let passive = Body::from_codes(&vec![vec![1; 5]; 5]).unwrap();
+        assert!(resumed.resume_held(passive, 0).is_err());
+        let small = Body::from_codes(&vec![vec![3; 3]; 3]).unwrap();
+        assert!(resumed.resume_held(small, 0).is_err());
+    }
+
+    #[test]
+    fn an_invalid_design_is_not_held() {
+        let config = CodesignConfig {
+            body_episodes: 4,
+            ..CodesignConfig::default()
+        };
+        let mut env = CodesignEnv::new(TaskId::Walker, config);
+        let s = env.step(&body_action(&[[1u8; 5]; 5])).unwrap();
+        assert!(s.terminated && !s.design_success);
+        assert!(env.held_body().is_none());
+        assert_eq!(env.reset().stage, Stage::Design);
     }
 
     #[test]

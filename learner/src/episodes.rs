@@ -11,6 +11,12 @@
 //! running live in the learner's checkpoint namespace
 //! (`learner/open_episodes/...`), so a resumed run follows the same episodes
 //! as one that never stopped.
+//!
+//! With `body_episodes = N` (D55) a body lives N episodes of its column: a
+//! design row stays open through the first N − 1 ends, its earnings starting
+//! again at each, and closes at the N-th with that last episode's return.
+//! An invalid design ends its episode at the design step and is never held,
+//! so its row closes there.
 
 use crate::held::{HeldDesignRows, UpdateRows};
 use crate::LearnerError;
@@ -44,8 +50,12 @@ pub struct OpenEpisodes {
     pub rows: HeldDesignRows,
     /// The column each row's episode runs in.
     pub columns: Vec<Column>,
-    /// The reward each episode has earned so far.
+    /// The reward each episode has earned so far (with `body_episodes`,
+    /// the body's current episode).
     pub earned: Vec<f32>,
+    /// Episodes of each row's body that have ended (D55; 0 without
+    /// `body_episodes`).
+    pub ended: Vec<u32>,
 }
 
 /// What following the episodes through one update found, per row of the
@@ -59,8 +69,9 @@ pub(crate) struct Followed {
     /// whose column started another episode before this one ended (a cut
     /// episode) has no return and never trains.
     pub trains: Vec<bool>,
-    /// The rows left open, with their columns and earnings, in column order.
-    pub still_open: Vec<(usize, Column, f32)>,
+    /// The rows left open, with their columns, earnings and ended episodes,
+    /// in column order.
+    pub still_open: Vec<(usize, Column, f32, u32)>,
 }
 
 impl OpenEpisodes {
@@ -70,6 +81,7 @@ impl OpenEpisodes {
             rows: HeldDesignRows::new(config),
             columns: Vec::new(),
             earned: Vec::new(),
+            ended: Vec::new(),
         }
     }
 
@@ -85,15 +97,21 @@ impl OpenEpisodes {
 
     /// Follows each column of `batches`, whose rows are the update's rows
     /// from 0 in order; this set's rows were appended after them, from
-    /// `carried_from`.
-    pub(crate) fn follow(&self, batches: &[TrajectoryBatch], carried_from: usize) -> Followed {
+    /// `carried_from`. A body lives `lives` episodes (1: the reference).
+    pub(crate) fn follow(
+        &self,
+        batches: &[TrajectoryBatch],
+        carried_from: usize,
+        lives: usize,
+    ) -> Followed {
         let total = carried_from + self.len();
         let mut episode_returns = vec![None; total];
         let mut trains = vec![true; total];
-        let mut running: BTreeMap<Column, (usize, f32)> = BTreeMap::new();
-        for (j, (column, &earned)) in self.columns.iter().zip(&self.earned).enumerate() {
+        let mut running: BTreeMap<Column, (usize, f32, u32)> = BTreeMap::new();
+        for (j, column) in self.columns.iter().enumerate() {
             trains[carried_from + j] = false;
-            running.insert(column.clone(), (carried_from + j, earned));
+            let ended = self.ended.get(j).copied().unwrap_or(0);
+            running.insert(column.clone(), (carried_from + j, self.earned[j], ended));
         }
         let mut offset = 0;
         for t in batches {
@@ -109,7 +127,7 @@ impl OpenEpisodes {
                     let row = offset + i;
                     if t.obs.design[i] {
                         trains[row] = false;
-                        if let Some((cut, _)) = running.insert(column.clone(), (row, 0.0)) {
+                        if let Some((cut, ..)) = running.insert(column.clone(), (row, 0.0, 0)) {
                             tracing::warn!(
                                 task = %column.task,
                                 shard = column.shard,
@@ -122,9 +140,18 @@ impl OpenEpisodes {
                     if let Some(open) = running.get_mut(&column) {
                         open.1 += t.rewards[i];
                         if t.masks[i] == 0.0 {
-                            episode_returns[open.0] = Some(open.1);
-                            trains[open.0] = true;
-                            running.remove(&column);
+                            // D55: a held body's earlier episodes end with
+                            // its row still open; an invalid design (ended
+                            // at its own step) is not held.
+                            let last = open.2 as usize + 1 >= lives || open.0 == row;
+                            if last {
+                                episode_returns[open.0] = Some(open.1);
+                                trains[open.0] = true;
+                                running.remove(&column);
+                            } else {
+                                open.1 = 0.0;
+                                open.2 += 1;
+                            }
                         }
                     }
                 }
@@ -133,7 +160,7 @@ impl OpenEpisodes {
         }
         let still_open = running
             .into_iter()
-            .map(|(column, (row, earned))| (row, column, earned))
+            .map(|(column, (row, earned, ended))| (row, column, earned, ended))
             .collect();
         Followed {
             episode_returns,
@@ -142,17 +169,20 @@ impl OpenEpisodes {
         }
     }
 
-    /// Opens row `row` of `rows` in `column`, with `earned` so far.
+    /// Opens row `row` of `rows` in `column`, with `earned` so far in the
+    /// current episode and `ended` episodes of its body behind it.
     pub(crate) fn push(
         &mut self,
         rows: &UpdateRows,
         row: usize,
         column: Column,
         earned: f32,
+        ended: u32,
     ) -> Result<(), PolicyError> {
         self.rows.push_row(rows, row)?;
         self.columns.push(column);
         self.earned.push(earned);
+        self.ended.push(ended);
         Ok(())
     }
 
@@ -170,6 +200,15 @@ impl OpenEpisodes {
             vec![self.len()],
             ArrayData::F32(self.earned.clone()),
         );
+        // Only held bodies (D55) have ended episodes: other runs' bytes
+        // stay as they were.
+        if self.ended.iter().any(|&n| n > 0) {
+            f.insert(
+                format!("{PREFIX}/ended"),
+                vec![self.len()],
+                ArrayData::I64(self.ended.iter().map(|&n| i64::from(n)).collect()),
+            );
+        }
         Ok(())
     }
 
@@ -202,10 +241,27 @@ impl OpenEpisodes {
             }));
         }
         let earned = f.f32(&format!("{PREFIX}/earned"), &[n], path)?.to_vec();
+        let key = format!("{PREFIX}/ended");
+        let ended = if f.arrays.contains_key(&key) {
+            f.i64(&key, &[n], path)?
+                .iter()
+                .map(|&v| {
+                    u32::try_from(v).map_err(|_| {
+                        LearnerError::Policy(PolicyError::File {
+                            path: path.to_path_buf(),
+                            message: format!("tensor `{key}`: {v} is not a count of episodes"),
+                        })
+                    })
+                })
+                .collect::<Result<Vec<u32>, LearnerError>>()?
+        } else {
+            vec![0; n]
+        };
         Ok(OpenEpisodes {
             rows,
             columns,
             earned,
+            ended,
         })
     }
 }
@@ -256,6 +312,15 @@ mod tests {
         }
     }
 
+    fn no_open_episodes() -> OpenEpisodes {
+        OpenEpisodes {
+            rows: design_rows(0),
+            columns: vec![],
+            earned: vec![],
+            ended: vec![],
+        }
+    }
+
     fn column(env: usize) -> Column {
         Column {
             task: "toy".into(),
@@ -281,18 +346,16 @@ mod tests {
                 (true, 8.0, false),
             ],
         );
-        let open = OpenEpisodes {
-            rows: design_rows(0),
-            columns: vec![],
-            earned: vec![],
-        };
-        let f = open.follow(std::slice::from_ref(&t), 6);
+        let f = no_open_episodes().follow(std::slice::from_ref(&t), 6, 1);
         assert_eq!(
             f.episode_returns,
             [None, Some(2.25), None, None, None, None]
         );
         assert_eq!(f.trains, [false, true, true, true, true, false]);
-        assert_eq!(f.still_open, [(0, column(0), 5.5), (5, column(1), 8.0)]);
+        assert_eq!(
+            f.still_open,
+            [(0, column(0), 5.5, 0), (5, column(1), 8.0, 0)]
+        );
     }
 
     #[test]
@@ -303,6 +366,7 @@ mod tests {
             rows: design_rows(2),
             columns: vec![column(0), column(1)],
             earned: vec![1.5, 3.0],
+            ended: vec![0, 0],
         };
         // Column 0 ends at step 1; column 1 designs again at step 0 before
         // its carried episode ended: that episode was cut.
@@ -316,9 +380,51 @@ mod tests {
                 (false, 5.0, false),
             ],
         );
-        let f = open.follow(std::slice::from_ref(&t), 4);
+        let f = open.follow(std::slice::from_ref(&t), 4, 1);
         assert_eq!(f.episode_returns, [None, None, None, None, Some(4.5), None]);
         assert_eq!(f.trains, [true, false, true, true, true, false]);
-        assert_eq!(f.still_open, [(1, column(1), 5.0)]);
+        assert_eq!(f.still_open, [(1, column(1), 5.0, 0)]);
+    }
+
+    #[test]
+    fn a_held_bodys_row_closes_at_its_last_episode_with_that_episodes_return() {
+        // One column, a body living 3 episodes: designed at step 0, ends at
+        // steps 1, 3 and 5; a new design at step 6.
+        let steps = [
+            (true, 0.5, false),
+            (false, 1.0, true),
+            (false, 2.0, false),
+            (false, 4.0, true),
+            (false, 8.0, false),
+            (false, 16.0, true),
+            (true, 0.0, false),
+        ];
+        let t = batch(0, 1, &steps);
+        let none = no_open_episodes();
+        let f = none.follow(std::slice::from_ref(&t), 7, 3);
+        assert_eq!(f.episode_returns[0], Some(24.0));
+        assert!(f.trains[0] && !f.trains[6]);
+        assert_eq!(f.still_open, [(6, column(0), 0.0, 0)]);
+        // Cut after the first end, the row is carried with one episode
+        // behind it and the second's earnings so far.
+        let first = batch(0, 1, &steps[..3]);
+        let f = none.follow(std::slice::from_ref(&first), 3, 3);
+        assert!(!f.trains[0]);
+        assert_eq!(f.still_open, [(0, column(0), 2.0, 1)]);
+        let carried = OpenEpisodes {
+            rows: design_rows(1),
+            columns: vec![column(0)],
+            earned: vec![2.0],
+            ended: vec![1],
+        };
+        let rest = batch(0, 1, &steps[3..]);
+        let f = carried.follow(std::slice::from_ref(&rest), 4, 3);
+        assert_eq!(f.episode_returns[4], Some(24.0));
+        assert!(f.trains[4]);
+        // An invalid design ends at its own step and closes there.
+        let invalid = batch(0, 1, &[(true, 0.0, true), (true, 0.0, false)]);
+        let f = none.follow(std::slice::from_ref(&invalid), 2, 3);
+        assert_eq!(f.episode_returns[0], Some(0.0));
+        assert!(f.trains[0]);
     }
 }

@@ -103,6 +103,15 @@ pub struct PpoConfig {
     /// design state, normalised with every other row). A named option (D47).
     #[serde(default, skip_serializing_if = "DesignBaseline::is_critic")]
     pub design_baseline: DesignBaseline,
+    /// Episodes each sampled body lives (None: 1, the reference). With N,
+    /// the actors start the N − 1 episodes after a valid design with the same
+    /// body (`CodesignConfig::body_episodes`), and its design row, following
+    /// its column as `design_baseline = episode` does, trains when the last
+    /// of them ends, judged by that episode's return: the body is scored by
+    /// what the controller made of it after N − 1 episodes on it. Needs
+    /// `design_baseline = episode`. A named option (D55).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub body_episodes: Option<usize>,
 }
 
 /// The baseline of design rows' advantages.
@@ -280,6 +289,7 @@ impl Default for PpoConfig {
             design_lr_scale: None,
             design_batch_iterations: None,
             design_baseline: DesignBaseline::Critic,
+            body_episodes: None,
         }
     }
 }
@@ -312,6 +322,7 @@ impl PpoConfig {
                 "design_batch_iterations",
                 self.design_batch_iterations.unwrap_or(1),
             ),
+            ("body_episodes", self.body_episodes.unwrap_or(1)),
         ] {
             if v == 0 {
                 return bad(field, v.to_string(), "must be at least 1");
@@ -356,6 +367,16 @@ impl PpoConfig {
                 k.to_string(),
                 "does not combine with design_baseline = episode",
             );
+        }
+        if let Some(n) = self.body_episodes {
+            // Only a followed episode knows when the body's last one ended.
+            if n > 1 && self.design_baseline != DesignBaseline::Episode {
+                return bad(
+                    "body_episodes",
+                    n.to_string(),
+                    "needs design_baseline = episode",
+                );
+            }
         }
         if let ValueClip::Range(c) = self.value_clip {
             if !ValueClip::valid_range(c) {
@@ -860,9 +881,10 @@ impl Learner {
             );
             let carried_from = rows.len();
             rows.extend_held(&open.rows)?;
-            let followed = open.follow(batches, carried_from);
-            for (row, column, earned) in followed.still_open {
-                self.open_episodes.push(&rows, row, column, earned)?;
+            let lives = cfg.body_episodes.unwrap_or(1);
+            let followed = open.follow(batches, carried_from, lives);
+            for (row, column, earned, ended) in followed.still_open {
+                self.open_episodes.push(&rows, row, column, earned, ended)?;
             }
             tracing::debug!(
                 carried = open.len(),

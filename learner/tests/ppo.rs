@@ -1199,3 +1199,64 @@ fn open_episodes_round_trip_through_a_checkpoint_and_a_resumed_learner_follows_t
     assert!(refused(&bad).contains("learner/open_episodes/earned"));
     std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }
+
+#[test]
+fn a_held_body_keeps_its_design_row_open_through_its_earlier_episodes_and_a_checkpoint() {
+    let (learner, [first, mut second]) = episode_learner_and_batches();
+    let mut learner = Learner {
+        config: PpoConfig {
+            body_episodes: Some(2),
+            ..learner.config.clone()
+        },
+        ..learner
+    };
+    // Held bodies start their second episode (step 3 of the second batch)
+    // without a design step.
+    for env in 0..second.n_envs {
+        second.obs.design[3 * second.n_envs + env] = false;
+    }
+    let mut rng = StdRng::seed_from_u64(2);
+    learner.update(&[first], 1e-3, &mut rng).unwrap();
+    let s = learner
+        .update(std::slice::from_ref(&second), 1e-3, &mut rng)
+        .unwrap();
+    // The first episodes ended, the bodies live on: no design row trains,
+    // and each open row counts one episode and earns from step 3 again.
+    assert_eq!(s.design_samples, 0);
+    let open = &learner.open_episodes;
+    assert_eq!(open.len(), 4);
+    assert_eq!(open.ended, [1; 4]);
+    assert_eq!(open.earned, column_earnings(&second, 3));
+    let (mut f, path, back) = through_a_file(&learner, "preco-held-bodies");
+    assert_eq!(back.open_episodes, learner.open_episodes);
+    f.insert(
+        "learner/open_episodes/ended",
+        vec![4],
+        ArrayData::I64(vec![1, 1, -1, 1]),
+    );
+    let e = refused_read(&f, &path);
+    assert!(
+        e.contains("learner/open_episodes/ended") && e.contains("-1"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(path.parent().unwrap()).ok();
+
+    // Without following episodes nothing knows when a body's last one ends.
+    for (baseline, n, why) in [
+        (DesignBaseline::Critic, 2, "needs design_baseline = episode"),
+        (DesignBaseline::Episode, 0, "must be at least 1"),
+    ] {
+        let e = PpoConfig {
+            design_baseline: baseline,
+            body_episodes: Some(n),
+            ..PpoConfig::default()
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(&format!("ppo.body_episodes = {n}")) && e.contains(why),
+            "{e}"
+        );
+    }
+}

@@ -190,6 +190,12 @@ pub struct RunFlags {
     /// episodes ended in its update; decisions D51).
     #[arg(long)]
     design_baseline: Option<DesignBaseline>,
+    /// Episodes each sampled body lives: the N − 1 episodes after a valid
+    /// design start with the same body, and its design row is judged by
+    /// the last one's return (default 1, the reference; needs
+    /// `--design-baseline episode`; decisions D55).
+    #[arg(long)]
+    body_episodes: Option<usize>,
     /// What a sampled design that breaks EvoGym's validity rule (one
     /// 4-connected piece with an actuator) becomes: `end` (its episode ends
     /// with return 0, the reference and the default) or `keep-largest-part`
@@ -297,6 +303,7 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_lr_scale: a.design_lr_scale,
         design_batch_iterations: a.design_batch_iterations,
         design_baseline: a.design_baseline,
+        body_episodes: a.body_episodes,
         invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
         stage_iterations: None,
@@ -387,6 +394,7 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
             r.design_batch_iterations.is_some(),
         ),
         ("--design-baseline", r.design_baseline.is_some()),
+        ("--body-episodes", r.body_episodes.is_some()),
         ("--invalid-design", r.invalid_design.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]

@@ -1106,6 +1106,36 @@ fn an_episode_design_baseline_shows_in_the_settings_and_one_for_meco_cuco_ga_or_
 }
 
 #[test]
+fn bodies_living_several_episodes_show_in_the_settings_and_without_an_episode_baseline_or_for_another_algorithm_are_refused_by_name(
+) {
+    let tmp = TempDir::new("train-body-episodes");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let held = ["--design-baseline", "episode", "--body-episodes", "3"];
+    assert_eq!(ppo_option_setting(out, "body_episodes", &held), 3);
+    let o = walker_train(out, &["--body-episodes", "3"]);
+    assert_ne!(o.status.code(), Some(0));
+    let e = stderr(&o);
+    assert!(
+        e.contains("ppo.body_episodes = 3: needs design_baseline = episode")
+            && !e.contains("panicked"),
+        "{e}"
+    );
+    for algo in ["meco", "cuco", "ga"] {
+        let mut args = vec!["--algo", algo];
+        args.extend_from_slice(&held);
+        let o = walker_train(out, &args);
+        assert_ne!(o.status.code(), Some(0), "{algo}");
+        let e = stderr(&o);
+        assert!(
+            (e.contains("--body-episodes") || e.contains("--design-baseline"))
+                && !e.contains("panicked"),
+            "{algo}: {e}"
+        );
+    }
+}
+
+#[test]
 fn a_rule_for_invalid_designs_shows_in_the_settings_and_a_bad_one_or_one_without_a_design_is_refused_by_name(
 ) {
     let tmp = TempDir::new("train-invalid-design");

@@ -404,6 +404,8 @@ pub struct SlotAssignment {
 
 /// Most design steps an episode may take (CuCo takes 10).
 pub const MAX_DESIGN_STEPS: usize = 1 << 10;
+/// Most episodes one designed body may live (D55).
+pub const MAX_BODY_EPISODES: usize = 1 << 16;
 
 fn body_codes(b: &Body) -> Vec<i32> {
     b.to_codes()
@@ -471,6 +473,7 @@ impl SlotAssignment {
                 .flat_map(|&(a, b)| [a as u32, b as u32])
                 .collect(),
             keep_largest_part: self.codesign.invalid_design == InvalidDesign::KeepLargestPart,
+            body_episodes: self.codesign.body_episodes as u32,
             nca_design,
         }
     }
@@ -522,6 +525,16 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
             },
             ..CodesignConfig::default()
         };
+        // D55: a body living more episodes than a checkpoint counts is a
+        // peer's mistake; 0 reads as the reference's 1.
+        let body_episodes = to_usize("body_episodes", a.body_episodes, MAX_BODY_EPISODES)?;
+        codesign.body_episodes = body_episodes.max(1);
+        if codesign.body_episodes > 1 && fixed_body.is_some() {
+            return Err(WireError::new(
+                "body_episodes",
+                format!("{body_episodes} with a fixed body (nothing is designed)"),
+            ));
+        }
         let mut initial_design = None;
         if let Some(nca) = &a.nca_design {
             if fixed_body.is_some() {

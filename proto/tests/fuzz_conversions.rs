@@ -773,12 +773,18 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                     prop::option::of(body()).prop_map(move |b| b.filter(|_| fixed)),
                     Just(job),
                     Just(addr),
-                    (Just(nca), prop::option::of(body())),
+                    (Just(nca), prop::option::of(body()), 1..5usize),
                 )
             },
         )
         .prop_map(
-            |(head, body, (job_id, task_index, sep, repair), learner_address, (nca, canvas))| {
+            |(
+                head,
+                body,
+                (job_id, task_index, sep, repair),
+                learner_address,
+                (nca, canvas, lives),
+            )| {
                 let (task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad) = head;
                 let other_dim = task.task_observation_len() + pad;
                 let policy = match nca {
@@ -802,6 +808,10 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                     },
                     ..preco_envs::CodesignConfig::default()
                 };
+                // A fixed body designs nothing to hold (D55).
+                if body.is_none() {
+                    codesign.body_episodes = lives;
+                }
                 if let Some(steps) = nca {
                     codesign.design_steps = steps;
                     codesign.growth_gate = true;
@@ -835,7 +845,8 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
         )
 }
 
-const ASSIGNMENT_FIELDS: [&str; 18] = [
+const ASSIGNMENT_FIELDS: [&str; 19] = [
+    "body_episodes",
     "nca_design",
     "nca_design.design_steps",
     "nca_design.initial_design",
@@ -923,7 +934,7 @@ fn assign_mutation() -> impl Strategy<Value = AssignMutation> {
         1 => prop::option::weighted(0.8, ("[a-z]{0,3}", wild_u32(), wild_u32()))
             .prop_map(AssignMutation::Slot),
         1 => task_name().prop_map(AssignMutation::Task),
-        4 => (0..6usize, wild_u32()).prop_map(|(k, v)| AssignMutation::Counts(k, v)),
+        4 => (0..7usize, wild_u32()).prop_map(|(k, v)| AssignMutation::Counts(k, v)),
         1 => wild_f64().prop_map(AssignMutation::Gamma),
         2 => prop::collection::vec(prop_oneof![8 => 0..=5i32, 1 => any::<i32>()], 0..40)
             .prop_map(AssignMutation::Body),
@@ -957,6 +968,7 @@ fn mutate_assignment(a: &mut v1::Assignment, m: &AssignMutation) {
             2 => a.horizon = *v,
             3 => a.width = *v,
             4 => a.height = *v,
+            5 => a.body_episodes = *v,
             _ => a.other_dim = *v,
         },
         AssignMutation::Gamma(g) => a.gamma = *g,

@@ -146,10 +146,14 @@ fn a_lagged_cluster_job_gives_the_same_bytes_as_a_lagged_preco_train() {
 #[test]
 fn an_actor_killed_mid_job_loses_nothing() {
     let mut c = Cluster::start("actor-kill", 2);
-    let flags = job_flags("10", "256");
+    let mut flags = job_flags("10", "256");
+    // Bodies living two episodes (decisions D55): from iteration 8 (512
+    // steps per environment) the actors run held episodes, which the
+    // replacement actor must rebuild from the checkpoint.
+    flags.extend(["--design-baseline", "episode", "--body-episodes", "2"].map(String::from));
     let job = submit(&c, "pretrain", &flags);
-    wait_for("iteration 2", Duration::from_secs(120), || {
-        iteration(&c, &job) >= 2
+    wait_for("iteration 8", Duration::from_secs(300), || {
+        iteration(&c, &job) >= 8
     });
     c.actors[0].kill();
     watch(&c, &job);
