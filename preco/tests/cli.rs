@@ -838,37 +838,43 @@ fn render_and_the_dashboard_draw_the_episode_eval_scores_and_refuse_a_bad_view_o
         Some(0),
         "a clean stop on SIGTERM"
     );
-    let o = preco([
-        "dashboard",
-        "--runs",
-        tmp.0.to_str().unwrap(),
-        "--listen",
-        "0.0.0.0:0",
-    ]);
-    assert_code(&o, 2, "a dashboard beyond loopback");
-    assert!(stderr(&o).contains("loopback only"), "{}", stderr(&o));
-    let o = preco([
-        "dashboard",
-        "--runs",
-        tmp.path("nope").to_str().unwrap(),
-        "--listen",
-        "127.0.0.1:0",
-    ]);
-    assert_code(&o, 2, "a missing runs folder");
-    assert!(stderr(&o).contains("nope"), "{}", stderr(&o));
-    let o = preco([
-        "dashboard",
-        "--runs",
-        tmp.0.to_str().unwrap(),
-        "--listen",
-        "127.0.0.1:0",
-        "--coordinator",
-        "127.0.0.1:1",
-        "--token-file",
-        tmp.path("no-token").to_str().unwrap(),
-    ]);
-    assert_code(&o, 2, "a coordinator's token file that is missing");
-    assert!(stderr(&o).contains("no-token"), "{}", stderr(&o));
+    // Refused as usage errors (exit 2), each naming what is wrong.
+    let runs = tmp.0.to_str().unwrap().to_string();
+    let no_runs = tmp.path("nope").to_str().unwrap().to_string();
+    let no_token = tmp.path("no-token").to_str().unwrap().to_string();
+    let refusals: [(&str, Vec<&str>, &str); 3] = [
+        (
+            "a dashboard beyond loopback",
+            vec!["--runs", &runs, "--listen", "0.0.0.0:0"],
+            "loopback only",
+        ),
+        (
+            "a missing runs folder",
+            vec!["--runs", &no_runs, "--listen", "127.0.0.1:0"],
+            "nope",
+        ),
+        (
+            "a coordinator's token file that is missing",
+            vec![
+                "--runs",
+                &runs,
+                "--listen",
+                "127.0.0.1:0",
+                "--coordinator",
+                "127.0.0.1:1",
+                "--token-file",
+                &no_token,
+            ],
+            "no-token",
+        ),
+    ];
+    for (what, args, named) in refusals {
+        let mut all = vec!["dashboard"];
+        all.extend(args);
+        let o = preco(all);
+        assert_code(&o, 2, what);
+        assert!(stderr(&o).contains(named), "{what}: {}", stderr(&o));
+    }
 }
 
 #[test]
