@@ -219,6 +219,19 @@ pub struct CodesignEnv {
     episode_held: bool,
 }
 
+/// Checks that `body` has the design space's size.
+fn fits(config: &CodesignConfig, body: &Body) -> Result<(), EnvError> {
+    if (body.width(), body.height()) != (config.width, config.height) {
+        return Err(EnvError::RobotDoesNotFit {
+            width: body.width(),
+            height: body.height(),
+            space_width: config.width,
+            space_height: config.height,
+        });
+    }
+    Ok(())
+}
+
 /// The rigid centre seed of CuCo's NCA (`morphogens[0, c, c] = 1`): all empty
 /// but the cell (height / 2, width / 2).
 pub fn seed_canvas(width: usize, height: usize) -> Body {
@@ -274,14 +287,7 @@ impl CodesignEnv {
         body: Body,
         connections: Option<Vec<(usize, usize)>>,
     ) -> Result<CodesignEnv, EnvError> {
-        if (body.width(), body.height()) != (config.width, config.height) {
-            return Err(EnvError::RobotDoesNotFit {
-                width: body.width(),
-                height: body.height(),
-                space_width: config.width,
-                space_height: config.height,
-            });
-        }
+        fits(&config, &body)?;
         if !is_valid_design(&body) {
             return Err(EnvError::InvalidDesign);
         }
@@ -330,14 +336,7 @@ impl CodesignEnv {
         config: CodesignConfig,
         initial: Body,
     ) -> Result<CodesignEnv, EnvError> {
-        if (initial.width(), initial.height()) != (config.width, config.height) {
-            return Err(EnvError::RobotDoesNotFit {
-                width: initial.width(),
-                height: initial.height(),
-                space_width: config.width,
-                space_height: config.height,
-            });
-        }
+        fits(&config, &initial)?;
         let mut e = CodesignEnv::new(task, config);
         e.initial_design = Some(initial);
         e.reset();
@@ -429,14 +428,7 @@ impl CodesignEnv {
     /// episode before it replays its actions (D55). The body must fit the
     /// design space and be valid.
     pub fn resume_held(&mut self, body: Body, left: usize) -> Result<CodesignObs, EnvError> {
-        if (body.width(), body.height()) != (self.config.width, self.config.height) {
-            return Err(EnvError::RobotDoesNotFit {
-                width: body.width(),
-                height: body.height(),
-                space_width: self.config.width,
-                space_height: self.config.height,
-            });
-        }
+        fits(&self.config, &body)?;
         if !is_valid_design(&body) || self.fixed_body.is_some() {
             return Err(EnvError::InvalidDesign);
         }
