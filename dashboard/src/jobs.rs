@@ -2,7 +2,7 @@
 //! the `/jobs` page. The dashboard only reads: it never submits or cancels.
 
 use crate::DashboardError;
-use preco_net::client::ClientSecurity;
+use preco_net::client::{AuthChannel, ClientSecurity};
 use preco_proto::conversions::{job_kind_name, job_state_name};
 use preco_proto::v1;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
@@ -10,9 +10,9 @@ use std::time::Duration;
 
 /// How long one listing may take, connection attempts included.
 pub const LIST_TIMEOUT: Duration = Duration::from_secs(5);
-/// Connection attempts within [`LIST_TIMEOUT`], with doubling waits from
+/// Tries of a listing within [`LIST_TIMEOUT`], with doubling waits from
 /// 100 ms between them.
-const CONNECT_TRIES: u32 = 3;
+pub const CONNECT_TRIES: u32 = 3;
 
 /// Where the coordinator is and how to reach it.
 #[derive(Clone, Debug)]
@@ -63,34 +63,75 @@ impl From<&v1::Job> for JobRow {
     }
 }
 
-impl CoordinatorAddress {
+/// The coordinator's jobs as `/jobs` lists them, over one channel kept for
+/// the dashboard's life: made on the first listing, it reconnects by itself
+/// after the coordinator went away, so a page reload does not open a new
+/// connection.
+#[derive(Debug)]
+pub struct JobsSource {
+    address: CoordinatorAddress,
+    channel: tokio::sync::OnceCell<AuthChannel>,
+}
+
+impl JobsSource {
+    /// The jobs of the coordinator at `address`; nothing connects yet.
+    pub fn new(address: CoordinatorAddress) -> JobsSource {
+        JobsSource {
+            address,
+            channel: tokio::sync::OnceCell::new(),
+        }
+    }
+
+    /// The coordinator's address, as given.
+    pub fn address(&self) -> &str {
+        &self.address.address
+    }
+
     /// Every job the coordinator has, newest change first; an unreachable
-    /// coordinator or a failed call is an error naming the address.
+    /// coordinator or a failed call is an error naming the address. A call
+    /// the transport could not deliver is tried again, with doubling waits
+    /// from 100 ms, [`CONNECT_TRIES`] times in all within [`LIST_TIMEOUT`].
     pub async fn list(&self) -> Result<Vec<JobRow>, DashboardError> {
+        let address = &self.address.address;
         let unreachable = |message: String| DashboardError::Coordinator {
-            address: self.address.clone(),
+            address: address.clone(),
             message,
         };
         let call = async {
+            let channel = self
+                .channel
+                .get_or_try_init(|| async {
+                    preco_net::client::channel(address, &self.address.security)
+                })
+                .await
+                .map_err(|e| unreachable(e.to_string()))?;
             let mut delay = Duration::from_millis(100);
             let mut tries = 0;
-            let channel = loop {
+            loop {
                 tries += 1;
-                match preco_net::client::connect(&self.address, &self.security).await {
-                    Ok(c) => break c,
-                    Err(e) if tries < CONNECT_TRIES => {
-                        tracing::debug!(error = %e, tries, "coordinator not reachable yet");
+                let answer = CoordinatorClient::new(channel.clone())
+                    .list_jobs(v1::ListJobsRequest {})
+                    .await;
+                match answer {
+                    Ok(response) => return Ok(response.into_inner().jobs),
+                    Err(s) if s.code() == tonic::Code::Unavailable && tries < CONNECT_TRIES => {
+                        tracing::debug!(
+                            message = s.message(),
+                            tries,
+                            "coordinator not reachable yet"
+                        );
                         tokio::time::sleep(delay).await;
                         delay *= 2;
                     }
-                    Err(e) => return Err(unreachable(e.to_string())),
+                    Err(s) => {
+                        return Err(unreachable(format!(
+                            "ListJobs: {:?}: {}",
+                            s.code(),
+                            s.message()
+                        )))
+                    }
                 }
-            };
-            let response = CoordinatorClient::new(channel)
-                .list_jobs(v1::ListJobsRequest {})
-                .await
-                .map_err(|s| unreachable(format!("ListJobs: {:?}: {}", s.code(), s.message())))?;
-            Ok(response.into_inner().jobs)
+            }
         };
         let jobs = tokio::time::timeout(LIST_TIMEOUT, call)
             .await

@@ -133,6 +133,8 @@ impl DashboardConfig {
 struct AppState {
     config: DashboardConfig,
     renders: EpisodeQueue,
+    /// `/jobs`'s coordinator and its one channel, when there is one.
+    jobs: Option<jobs::JobsSource>,
 }
 
 /// Admission to drawing episodes: at most `drawing` at once, and at most
@@ -183,6 +185,7 @@ pub fn router(mut config: DashboardConfig) -> Result<Router, DashboardError> {
     config.root = config.root.canonicalize().map_err(unreadable)?;
     let state = Arc::new(AppState {
         renders: EpisodeQueue::new(config.max_renders, config.max_waiting),
+        jobs: config.coordinator.clone().map(jobs::JobsSource::new),
         config,
     });
     Ok(Router::new()
@@ -239,7 +242,7 @@ async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
 }
 
 async fn jobs_page(State(s): Shared) -> Result<Html<String>, DashboardError> {
-    let coordinator = s.config.coordinator.as_ref().ok_or_else(|| {
+    let coordinator = s.jobs.as_ref().ok_or_else(|| {
         DashboardError::NoSuchFile(
             "no coordinator to list jobs from (start the dashboard with --coordinator)".into(),
         )
@@ -249,7 +252,7 @@ async fn jobs_page(State(s): Shared) -> Result<Html<String>, DashboardError> {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as i64);
     Ok(Html(pages::jobs(
-        &coordinator.address,
+        coordinator.address(),
         &rows,
         now_ms,
         s.config.refresh_s,

@@ -140,3 +140,77 @@ async fn an_unreachable_coordinator_is_a_bad_gateway_naming_it_and_no_coordinato
     assert!(!page.contains("Cluster jobs"), "{page}");
     std::fs::remove_dir_all(dir).ok();
 }
+
+#[tokio::test]
+async fn reloading_the_jobs_page_reuses_one_connection_and_reconnects_after_the_coordinator_restarts(
+) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+    use tokio_stream::StreamExt;
+
+    let dir = temp("pooled");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    // Serves the job API on `listener`, counting the connections it accepts,
+    // until `stop` fires.
+    let serve_counted = |listener: tokio::net::TcpListener,
+                         accepted: Arc<AtomicUsize>,
+                         stop: tokio::sync::oneshot::Receiver<()>| {
+        let store = JobStore::open(&dir.join("jobs.redb")).unwrap();
+        let core = CoordinatorCore::new(
+            store,
+            CoordinatorOptions {
+                lease: Duration::from_secs(60),
+                artifacts: dir.join("artifacts"),
+                limits: JobLimits::default(),
+            },
+        );
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(move |c| {
+            accepted.fetch_add(1, Ordering::SeqCst);
+            c
+        });
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(CoordinatorServer::new(CoordinatorService::new(core)))
+                .serve_with_incoming_shutdown(incoming, async {
+                    stop.await.ok();
+                }),
+        )
+    };
+    let accepted = Arc::new(AtomicUsize::new(0));
+    let (stop, stopped) = tokio::sync::oneshot::channel();
+    let server = serve_counted(listener, accepted.clone(), stopped);
+    let runs = dir.join("runs");
+    std::fs::create_dir_all(&runs).unwrap();
+    let web = dashboard(runs, Some(addr.to_string())).await;
+    for _ in 0..3 {
+        let (status, page) = get(web, "/jobs").await;
+        assert_eq!(status, 200, "{page}");
+        assert!(page.contains("0 jobs at"), "{page}");
+    }
+    assert_eq!(
+        accepted.load(Ordering::SeqCst),
+        1,
+        "three reloads, one connection"
+    );
+
+    // The coordinator goes away (its store closes with it) and comes back
+    // on the same port: the next reloads list its jobs again.
+    stop.send(()).unwrap();
+    tokio::time::timeout(Duration::from_secs(20), server)
+        .await
+        .expect("the coordinator stops though the dashboard's channel is open")
+        .unwrap()
+        .unwrap();
+    let (status, body) = get(web, "/jobs").await;
+    assert_eq!(status, 502, "{body}");
+    let listener = tokio::net::TcpListener::bind(addr).await.unwrap();
+    let again = Arc::new(AtomicUsize::new(0));
+    let (_stop, stopped) = tokio::sync::oneshot::channel();
+    let _server = serve_counted(listener, again.clone(), stopped);
+    let (status, page) = get(web, "/jobs").await;
+    assert_eq!(status, 200, "{page}");
+    assert!(page.contains("0 jobs at"), "{page}");
+    assert_eq!(again.load(Ordering::SeqCst), 1);
+    std::fs::remove_dir_all(dir).ok();
+}
