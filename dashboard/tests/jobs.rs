@@ -28,8 +28,8 @@ fn temp(name: &str) -> PathBuf {
     p
 }
 
-/// A coordinator's job API on a port-0 loopback socket.
-async fn coordinator(dir: &std::path::Path) -> SocketAddr {
+/// A coordinator's job API over the job store in `dir`.
+fn job_api(dir: &std::path::Path) -> CoordinatorServer<CoordinatorService> {
     let store = JobStore::open(&dir.join("jobs.redb")).unwrap();
     let core = CoordinatorCore::new(
         store,
@@ -39,11 +39,16 @@ async fn coordinator(dir: &std::path::Path) -> SocketAddr {
             limits: JobLimits::default(),
         },
     );
+    CoordinatorServer::new(CoordinatorService::new(core))
+}
+
+/// A coordinator's job API on a port-0 loopback socket.
+async fn coordinator(dir: &std::path::Path) -> SocketAddr {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     tokio::spawn(
         tonic::transport::Server::builder()
-            .add_service(CoordinatorServer::new(CoordinatorService::new(core)))
+            .add_service(job_api(dir))
             .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
     );
     addr
@@ -156,22 +161,13 @@ async fn reloading_the_jobs_page_reuses_one_connection_and_reconnects_after_the_
     let serve_counted = |listener: tokio::net::TcpListener,
                          accepted: Arc<AtomicUsize>,
                          stop: tokio::sync::oneshot::Receiver<()>| {
-        let store = JobStore::open(&dir.join("jobs.redb")).unwrap();
-        let core = CoordinatorCore::new(
-            store,
-            CoordinatorOptions {
-                lease: Duration::from_secs(60),
-                artifacts: dir.join("artifacts"),
-                limits: JobLimits::default(),
-            },
-        );
         let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(move |c| {
             accepted.fetch_add(1, Ordering::SeqCst);
             c
         });
         tokio::spawn(
             tonic::transport::Server::builder()
-                .add_service(CoordinatorServer::new(CoordinatorService::new(core)))
+                .add_service(job_api(&dir))
                 .serve_with_incoming_shutdown(incoming, async {
                     stop.await.ok();
                 }),
