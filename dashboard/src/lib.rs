@@ -24,7 +24,6 @@ use axum::routing::get;
 use axum::Router;
 use preco_coordinator::TrainedPolicy;
 use preco_envs::TaskId;
-use preco_ga::GaController;
 use preco_render::EpisodeGif;
 use serde::Deserialize;
 use std::path::PathBuf;
@@ -183,9 +182,12 @@ pub fn router(mut config: DashboardConfig) -> Result<Router, DashboardError> {
     };
     std::fs::read_dir(&config.root).map_err(unreadable)?;
     config.root = config.root.canonicalize().map_err(unreadable)?;
+    // The coordinator's address moves into its `JobsSource`, the one place
+    // that keeps it; the index page's link reads it from there.
+    let jobs = config.coordinator.take().map(jobs::JobsSource::new);
     let state = Arc::new(AppState {
         renders: EpisodeQueue::new(config.max_renders, config.max_waiting),
-        jobs: config.coordinator.clone().map(jobs::JobsSource::new),
+        jobs,
         config,
     });
     Ok(Router::new()
@@ -221,6 +223,7 @@ async fn blocking<T: Send + 'static>(
 
 async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
     let config = s.config.clone();
+    let coordinator = s.jobs.as_ref().map(|j| j.address().to_owned());
     blocking(move || {
         let mut summaries = Vec::new();
         let mut unreadable = Vec::new();
@@ -235,7 +238,7 @@ async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
             &summaries,
             &unreadable,
             config.refresh_s,
-            config.coordinator.as_ref().map(|c| c.address.as_str()),
+            coordinator.as_deref(),
         )))
     })
     .await
@@ -309,16 +312,17 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     let dir = runs::resolve(&config.root, &rel)?;
     let found = {
         let dir = dir.clone();
-        blocking(move || Ok(runs::EpisodeSource::of(&dir))).await?
+        blocking(move || runs::EpisodeMaker::open(&dir)).await?
     };
-    let source = found.ok_or_else(|| {
+    let maker = found.ok_or_else(|| {
         DashboardError::NoSuchFile(format!(
             "run {rel:?} has no {} (nor a GA run's {})",
             runs::CHECKPOINT,
             preco_ga::POLICY_FILE
         ))
     })?;
-    if let runs::EpisodeSource::GaBest { task: evolved } = &source {
+    if let runs::EpisodeMaker::GaBest(best) = &maker {
+        let evolved = best.task().name();
         if evolved != task.name() {
             return Err(DashboardError::BadRequest(format!(
                 "run {rel:?} is a GA run evolved on {evolved}; its robot has no episode on {}",
@@ -331,14 +335,13 @@ async fn episode(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Response
     let bytes = blocking(move || {
         let _entered = span.enter();
         let gif = EpisodeGif::with_defaults().map_err(|e| DashboardError::Render(e.into()))?;
-        let (frames, total_return, gif) = match source {
-            runs::EpisodeSource::Checkpoint => {
+        let (frames, total_return, gif) = match maker {
+            runs::EpisodeMaker::Checkpoint => {
                 let trained = TrainedPolicy::load(&dir.join(runs::CHECKPOINT))?;
                 let e = trained.render_episode(task, gif)?;
                 (e.frames, e.result.total_return, e.gif)
             }
-            runs::EpisodeSource::GaBest { .. } => {
-                let best = GaController::load(&dir.join(preco_ga::POLICY_FILE))?;
+            runs::EpisodeMaker::GaBest(best) => {
                 let e = best.render_episode(gif)?;
                 (e.frames, e.episode.total_return, e.gif)
             }

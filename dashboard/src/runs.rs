@@ -173,15 +173,11 @@ impl EpisodeSource {
     /// The source in `dir`: a checkpoint first, then a GA run's readable
     /// best controller.
     pub fn of(dir: &Path) -> Option<EpisodeSource> {
-        if dir.join(CHECKPOINT).is_file() {
-            return Some(EpisodeSource::Checkpoint);
-        }
-        if !dir.join(preco_ga::CHECKPOINT_FILE).is_file() {
-            return None;
-        }
-        let best = GaController::load(&dir.join(preco_ga::POLICY_FILE)).ok()?;
-        Some(EpisodeSource::GaBest {
-            task: best.task().name().to_string(),
+        Some(match EpisodeMaker::open(dir).ok()?? {
+            EpisodeMaker::Checkpoint => EpisodeSource::Checkpoint,
+            EpisodeMaker::GaBest(best) => EpisodeSource::GaBest {
+                task: best.task().name().to_string(),
+            },
         })
     }
 
@@ -192,5 +188,32 @@ impl EpisodeSource {
             EpisodeSource::Checkpoint => eval_tasks.to_vec(),
             EpisodeSource::GaBest { task } => vec![task.clone()],
         }
+    }
+}
+
+/// What one episode request draws with, read once: a GA run's controller
+/// is loaded here (a few kB), a checkpoint only when the episode's turn
+/// comes, since its policy is the larger read.
+#[derive(Debug)]
+pub enum EpisodeMaker {
+    /// The run's PreCo checkpoint, not yet loaded.
+    Checkpoint,
+    /// A GA run's best robot and its controller.
+    GaBest(Box<GaController>),
+}
+
+impl EpisodeMaker {
+    /// The maker in `dir`: a checkpoint first, then a GA run's best
+    /// controller; `None` when the run has neither, an error when the GA
+    /// run's controller cannot be read.
+    pub fn open(dir: &Path) -> Result<Option<EpisodeMaker>, DashboardError> {
+        if dir.join(CHECKPOINT).is_file() {
+            return Ok(Some(EpisodeMaker::Checkpoint));
+        }
+        if !dir.join(preco_ga::CHECKPOINT_FILE).is_file() {
+            return Ok(None);
+        }
+        let best = GaController::load(&dir.join(preco_ga::POLICY_FILE))?;
+        Ok(Some(EpisodeMaker::GaBest(Box::new(best))))
     }
 }

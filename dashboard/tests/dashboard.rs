@@ -230,7 +230,8 @@ fn a_runs_directory_that_cannot_be_listed_is_refused_naming_it() {
 }
 
 #[tokio::test]
-async fn a_ga_run_serves_its_best_robots_episode_and_refuses_another_task() {
+async fn a_ga_run_serves_its_best_robots_episode_and_refuses_another_task_or_an_unreadable_controller(
+) {
     let tmp = TempDir::new("ga");
     let dir = tmp.0.join("ga");
     let mut config = preco_ga::GaConfig::new("Walker-v0");
@@ -268,6 +269,16 @@ async fn a_ga_run_serves_its_best_robots_episode_and_refuses_another_task() {
     assert_eq!(status, 400);
     assert!(
         text(&body).contains("evolved on Walker-v0"),
+        "{}",
+        text(&body)
+    );
+    // A GA run whose controller cannot be read is refused naming the file,
+    // not mistaken for a run without one.
+    std::fs::write(dir.join(preco_ga::POLICY_FILE), b"not a policy").unwrap();
+    let (status, _, body) = get(addr, "/episode.gif?path=ga&task=Walker-v0").await;
+    assert_eq!(status, 422, "{}", text(&body));
+    assert!(
+        text(&body).contains(preco_ga::POLICY_FILE),
         "{}",
         text(&body)
     );
