@@ -9,6 +9,10 @@
 //! points up; pixel row 0 is the top of the frame. Terrain and other objects
 //! are drawn first, robots over them, each object's voxels in its own order.
 //!
+//! Actuator voxels are shaded by how far they are actuated at that step
+//! ([`actuation_shade`]): darker while contracted, lighter while expanded,
+//! their material's own colour near neutral, so a gait's rhythm shows.
+//!
 //! A caption ([`crate::caption`]: task, control step, return so far) is
 //! drawn over the top-left corner unless turned off.
 //!
@@ -98,9 +102,21 @@ pub const GRID_CELLS: f64 = 5.0;
 pub const TEXT: u8 = GRID + 1;
 const TEXT_RGB: [u8; 3] = [0, 0, 0];
 
+/// The actuators, whose voxels are shaded by how far they are actuated
+/// ([`actuation_shade`]), in palette order after the caption text.
+const SHADED: [Material; 2] = [Material::HorizontalActuator, Material::VerticalActuator];
+/// Shades per actuator besides its own colour: two contracted, two
+/// expanded.
+const SHADES: usize = 4;
+/// Actuation levels (rest length over natural length) per shade step:
+/// within ±0.125 of 1 a voxel keeps its material's colour, ±0.125–0.375 is
+/// one step, beyond is two (a task's actions span 0.6–1.6).
+const LEVELS_PER_SHADE: f64 = 0.25;
+
 /// The GIF's global palette: the background, then [`PALETTE_MATERIALS`],
-/// then the grid and the caption text: 8 entries (a GIF palette holds a
-/// power of two).
+/// then the grid and the caption text, then [`SHADES`] shades of each
+/// actuator (darker contracted, lighter expanded): 16 entries (a GIF
+/// palette holds a power of two).
 pub fn palette() -> Vec<u8> {
     let mut p = BACKGROUND_RGB.to_vec();
     for m in PALETTE_MATERIALS {
@@ -108,8 +124,27 @@ pub fn palette() -> Vec<u8> {
     }
     p.extend(GRID_RGB);
     p.extend(TEXT_RGB);
-    debug_assert_eq!(p.len(), 8 * 3);
+    for m in SHADED {
+        let rgb = material_rgb(m);
+        for step in [-2i32, -1, 1, 2] {
+            p.extend(rgb.map(|c| shaded_channel(c, step)));
+        }
+    }
+    debug_assert_eq!(p.len(), 16 * 3);
     p
+}
+
+/// One colour channel `step` shades from the material's: each contracted
+/// step takes 30 % of the way to black, each expanded one 35 % of the way
+/// to white.
+fn shaded_channel(c: u8, step: i32) -> u8 {
+    let c = f64::from(c);
+    let v = if step < 0 {
+        c * (1.0 - 0.3 * f64::from(-step))
+    } else {
+        c + (255.0 - c) * 0.35 * f64::from(step)
+    };
+    v.round() as u8
 }
 
 /// Palette index of a voxel's material.
@@ -118,6 +153,29 @@ pub fn palette_index(material: Material) -> u8 {
         .iter()
         .position(|m| *m == material)
         .map_or(BACKGROUND, |i| i as u8 + 1)
+}
+
+/// Palette index of an actuator voxel of `material` at actuation `level`
+/// (its driven edges' rest length over their natural length,
+/// [`Simulator::actuation_level`]): the material's own colour near 1,
+/// darker when contracted, lighter when expanded. Any other material, or a
+/// level that is not finite, is its material's colour.
+pub fn actuation_shade(material: Material, level: f64) -> u8 {
+    let base = palette_index(material);
+    let Some(m) = SHADED.iter().position(|s| *s == material) else {
+        return base;
+    };
+    if !level.is_finite() {
+        return base;
+    }
+    let step = ((level - 1.0) / LEVELS_PER_SHADE).round().clamp(-2.0, 2.0) as i32;
+    // Shades in palette order: -2, -1, +1, +2.
+    let slot = match step {
+        0 => return base,
+        s if s < 0 => (s + 2) as usize,
+        s => (s + 1) as usize,
+    };
+    TEXT + 1 + (m * SHADES + slot) as u8
 }
 
 /// Draws the simulator's current state into `pixels` (palette indices, row
@@ -151,15 +209,18 @@ pub fn draw_frame(
         )
     };
     draw_grid(left, bottom, scale, w, h, pixels);
-    let robots_last = model
-        .objects
-        .iter()
-        .filter(|o| !o.is_robot)
-        .chain(model.objects.iter().filter(|o| o.is_robot));
-    for object in robots_last {
-        for voxel in &object.voxels {
+    let objects = || model.objects.iter().enumerate();
+    let robots_last = objects()
+        .filter(|(_, o)| !o.is_robot)
+        .chain(objects().filter(|(_, o)| o.is_robot));
+    for (index, object) in robots_last {
+        for (v, voxel) in object.voxels.iter().enumerate() {
             let corners = voxel.points.map(to_px);
-            fill_quad(&corners, palette_index(voxel.material), w, h, pixels);
+            let colour = match sim.actuation_level(index, v) {
+                Some(level) => actuation_shade(voxel.material, level),
+                None => palette_index(voxel.material),
+            };
+            fill_quad(&corners, colour, w, h, pixels);
         }
     }
     Ok(())

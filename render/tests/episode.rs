@@ -221,3 +221,67 @@ fn every_nth_state_and_the_last_become_frames() {
     assert_eq!(count(1, 5), 1);
     assert_eq!(count(4, 0), 4, "0 is read as every state");
 }
+
+#[test]
+fn actuators_are_drawn_darker_while_contracted_and_lighter_while_expanded() {
+    use preco_render::episode::actuation_shade;
+    let (mut sim, robot) = walker_sim();
+    // The horizontal actuator (voxel 0) driven to contract, the vertical one
+    // (voxel 1) to expand; rigid and soft voxels have no level. They share
+    // no driven edge, so each level is its own action.
+    assert_eq!(
+        sim.actuation_level(robot, 0),
+        Some(1.0),
+        "before any action"
+    );
+    for _ in 0..3 {
+        sim.set_action(robot, &[0.6, 1.6]).unwrap();
+        sim.step();
+    }
+    let h_level = sim.actuation_level(robot, 0).unwrap();
+    let v_level = sim.actuation_level(robot, 1).unwrap();
+    assert!(
+        (h_level - 0.6).abs() < 1e-12 && (v_level - 1.6).abs() < 1e-12,
+        "{h_level} {v_level}"
+    );
+    assert_eq!(sim.actuation_level(robot, 2), None, "rigid");
+    assert_eq!(sim.actuation_level(robot, 9), None, "no such voxel");
+    let h = Material::HorizontalActuator;
+    let v = Material::VerticalActuator;
+    let (h_shade, v_shade) = (actuation_shade(h, h_level), actuation_shade(v, v_level));
+    let shades: std::collections::BTreeSet<u8> = [0.6, 0.8, 1.0, 1.2, 1.6]
+        .iter()
+        .flat_map(|&l| [actuation_shade(h, l), actuation_shade(v, l)])
+        .collect();
+    assert_eq!(shades.len(), 10, "five distinct shades per actuator");
+    assert_eq!(actuation_shade(h, 1.05), palette_index(h), "near neutral");
+    assert_eq!(actuation_shade(h, f64::NAN), palette_index(h));
+    assert_eq!(
+        actuation_shade(Material::Soft, 0.6),
+        palette_index(Material::Soft)
+    );
+    // Darker and lighter than the material's colour, in the GIF's palette.
+    let p = palette();
+    let brightness = |i: u8| -> u32 {
+        p[3 * i as usize..3 * i as usize + 3]
+            .iter()
+            .map(|&c| u32::from(c))
+            .sum()
+    };
+    assert!(brightness(h_shade) < brightness(palette_index(h)));
+    assert!(brightness(v_shade) > brightness(palette_index(v)));
+    assert!(usize::from(h_shade.max(v_shade)) < p.len() / 3);
+    // The frame draws them so: each voxel's centre is its shade, while the
+    // rigid and soft voxels keep their colours.
+    let view = View::default();
+    let mut px = Vec::new();
+    draw_frame(&sim, robot, &view, &mut px).unwrap();
+    let colours: std::collections::BTreeSet<u8> = px.iter().copied().collect();
+    assert!(
+        colours.contains(&h_shade) && colours.contains(&v_shade),
+        "{colours:?}"
+    );
+    assert!(!colours.contains(&palette_index(h)) && !colours.contains(&palette_index(v)));
+    assert!(colours.contains(&palette_index(Material::Rigid)));
+    assert!(colours.contains(&palette_index(Material::Soft)));
+}

@@ -269,6 +269,23 @@ impl Simulator {
         Ok(())
     }
 
+    /// How voxel `voxel` (an index into the object's `voxels`) is actuated
+    /// now: the mean, over the two edges it drives, of their goal length
+    /// over their natural one. That is its last action where it drives its
+    /// edges alone, and the mean of the actions sharing an edge otherwise;
+    /// 1 is neutral (no action yet), and a task's actions lie in
+    /// [0.6, 1.6]. `None` for a voxel that is not an actuator, or an unknown
+    /// object or voxel. For drawing: the physics never reads it.
+    pub fn actuation_level(&self, object: usize, voxel: usize) -> Option<f64> {
+        let vox = self.model.objects.get(object)?.voxels.get(voxel)?;
+        if !vox.material.is_actuator() {
+            return None;
+        }
+        let [a, b] = actuation::driven_edges(vox);
+        let ratio = |e: usize| self.springs.goal[e] / self.model.rest_length[e];
+        Some(0.5 * (ratio(a) + ratio(b)))
+    }
+
     /// One environment step: up to 30 substeps, then a snapshot.
     pub fn step(&mut self) -> StepOutcome {
         #[cfg(target_arch = "x86_64")]

@@ -10,6 +10,17 @@ use std::ops::Range;
 /// Fraction of the goal-minus-length gap the rest length closes each substep.
 const CONVERGENCE: f64 = 0.006;
 
+/// The two edges an actuator voxel drives: its top and bottom for a
+/// horizontal actuator (they lengthen and shorten along x), its left and
+/// right for a vertical one.
+#[inline]
+pub(crate) fn driven_edges(vox: &crate::voxel::Voxel) -> [usize; 2] {
+    match vox.material {
+        Material::HorizontalActuator => [vox.edges[E_TOP], vox.edges[E_BOT]],
+        _ => [vox.edges[E_LEFT], vox.edges[E_RIGHT]],
+    }
+}
+
 /// Sets the goals of the edges driven by `actuators` (voxel indices of one
 /// object, in action order) from `actions` (`update_actuator_goals`):
 /// `G = (Σ s_j) · (L0 / n)` over the actuators driving the edge.
@@ -21,13 +32,7 @@ pub(crate) fn set_goals(
     count: &mut Vec<u32>,
 ) {
     let obj = &model.objects[object];
-    let driven = |v: usize| {
-        let vox = &obj.voxels[v];
-        match vox.material {
-            Material::HorizontalActuator => [vox.edges[E_TOP], vox.edges[E_BOT]],
-            _ => [vox.edges[E_LEFT], vox.edges[E_RIGHT]],
-        }
-    };
+    let driven = |v: usize| driven_edges(&obj.voxels[v]);
     count.clear();
     count.resize(model.n_edges(), 0);
     for &v in &obj.actuators {
