@@ -108,7 +108,7 @@ const SHADED: [Material; 2] = [Material::HorizontalActuator, Material::VerticalA
 /// Shades per actuator besides its own colour: two contracted, two
 /// expanded.
 const SHADES: usize = 4;
-/// Actuation levels (rest length over natural length) per shade step:
+/// Actuation levels (goal length over natural length) per shade step:
 /// within ±0.125 of 1 a voxel keeps its material's colour, ±0.125–0.375 is
 /// one step, beyond is two (a task's actions span 0.6–1.6).
 const LEVELS_PER_SHADE: f64 = 0.25;
@@ -156,7 +156,7 @@ pub fn palette_index(material: Material) -> u8 {
 }
 
 /// Palette index of an actuator voxel of `material` at actuation `level`
-/// (its driven edges' rest length over their natural length,
+/// (its driven edges' goal length over their natural length,
 /// [`Simulator::actuation_level`]): the material's own colour near 1,
 /// darker when contracted, lighter when expanded. Any other material, or a
 /// level that is not finite, is its material's colour.

@@ -271,8 +271,8 @@ fn actuators_are_drawn_darker_while_contracted_and_lighter_while_expanded() {
     assert!(brightness(h_shade) < brightness(palette_index(h)));
     assert!(brightness(v_shade) > brightness(palette_index(v)));
     assert!(usize::from(h_shade.max(v_shade)) < p.len() / 3);
-    // The frame draws them so: each voxel's centre is its shade, while the
-    // rigid and soft voxels keep their colours.
+    // The frame draws the actuators in those shades, not their plain
+    // colours, and the rigid and soft voxels in theirs.
     let view = View::default();
     let mut px = Vec::new();
     draw_frame(&sim, robot, &view, &mut px).unwrap();
