@@ -280,7 +280,16 @@ async fn run(State(s): Shared, Query(q): Query<RunQuery>) -> Result<Html<String>
         let rel = required(&q.path, "path")?;
         let dir = runs::resolve(&config.root, rel)?;
         let (summary, table) = runs::summarise(&dir, std::path::Path::new(rel))?;
-        Ok(Html(pages::run(&summary, &table, config.refresh_s)))
+        // Only a run's own page links episodes, so only it looks for their
+        // source (a GA run's controller is read for its task); the index,
+        // which summarises every run on each reload, does not.
+        let episodes = runs::EpisodeSource::of(&dir);
+        Ok(Html(pages::run(
+            &summary,
+            &table,
+            episodes.as_ref(),
+            config.refresh_s,
+        )))
     })
     .await
 }

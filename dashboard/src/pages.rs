@@ -232,7 +232,12 @@ pub fn chart(series: &[(String, Vec<(f64, f64)>)], x_label: &str) -> String {
 }
 
 /// One run: its curves, its best body, and links to its episodes.
-pub fn run(summary: &RunSummary, table: &CsvTable, refresh_s: u32) -> String {
+pub fn run(
+    summary: &RunSummary,
+    table: &CsvTable,
+    episodes: Option<&EpisodeSource>,
+    refresh_s: u32,
+) -> String {
     let rel = rel_str(&summary.rel);
     let mut b = format!(
         "<p><a href=\"./\">all runs</a></p><h1>{}</h1><p>{} rows, {} timesteps; last evaluation {}, best {}.</p>",
@@ -280,7 +285,7 @@ pub fn run(summary: &RunSummary, table: &CsvTable, refresh_s: u32) -> String {
             q(&rel)
         );
     }
-    let (tasks, what) = match &summary.episodes {
+    let (tasks, what) = match episodes {
         Some(source @ EpisodeSource::Checkpoint) => (
             source.tasks(&summary.eval_tasks),
             "The deterministic evaluation episode of the latest checkpoint",

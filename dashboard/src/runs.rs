@@ -98,8 +98,6 @@ pub struct RunSummary {
     pub best_eval: Option<f64>,
     /// Seconds since `metrics.csv` last changed.
     pub idle_seconds: Option<u64>,
-    /// What its episodes are drawn from, if anything.
-    pub episodes: Option<EpisodeSource>,
     /// The run has a picture of its best body.
     pub has_design: bool,
     /// The tasks with evaluation columns (`eval/<task>`).
@@ -144,7 +142,6 @@ pub fn summarise(dir: &Path, rel: &Path) -> Result<(RunSummary, CsvTable), Dashb
         last_eval: evals.last().map(|p| p.1),
         best_eval: evals.iter().map(|p| p.1).reduce(f64::max),
         idle_seconds,
-        episodes: EpisodeSource::of(dir),
         has_design: dir.join(DESIGN_PNG).is_file(),
         eval_tasks: table
             .columns
