@@ -28,6 +28,6 @@ pub mod service;
 mod worker;
 
 pub use worker::{
-    evaluate, evaluate_watched, extract_state, merge_shards, read_stats, write_stats,
+    evaluate, evaluate_watched, extract_state, merge_shards, read_stats, write_stats, EpisodeFrame,
     EpisodeProgress, EvalResult, ShardStats, TaskWorker, WorkerConfig, WorkerError,
 };

@@ -840,7 +840,7 @@ pub fn evaluate(
     config: &WorkerConfig,
     obs_stats: &RunningMeanStd,
 ) -> Result<EvalResult, WorkerError> {
-    evaluate_watched(policy, config, obs_stats, |_, _| {})
+    evaluate_watched(policy, config, obs_stats, |_| {})
 }
 
 /// Where a watched evaluation episode is when [`evaluate_watched`] shows it.
@@ -852,14 +852,38 @@ pub struct EpisodeProgress {
     pub total_return: f64,
 }
 
-/// [`evaluate`], calling `watch` with the task environment and the episode's
-/// progress once the body is built (its first state) and after every control
-/// step: to render the episode, which it cannot change.
+/// What [`evaluate_watched`] shows its watcher.
+#[derive(Clone, Copy, Debug)]
+pub enum EpisodeFrame<'a> {
+    /// The canvas before the body exists: at the episode's start and after
+    /// every design step but the last (which builds the body).
+    Design {
+        /// The body as designed so far.
+        canvas: &'a Body,
+        /// Design steps taken.
+        step: usize,
+        /// Design steps in all.
+        steps: usize,
+    },
+    /// The task environment once the body is built, and after every
+    /// control step.
+    Control {
+        /// The environment, its simulator holding the robot.
+        env: &'a TaskEnv,
+        /// Where the episode is.
+        progress: EpisodeProgress,
+    },
+}
+
+/// [`evaluate`], calling `watch` with each design canvas, then with the
+/// task environment and the episode's progress once the body is built (its
+/// first state) and after every control step: to render the episode, which
+/// it cannot change.
 pub fn evaluate_watched(
     policy: &Policy,
     config: &WorkerConfig,
     obs_stats: &RunningMeanStd,
-    mut watch: impl FnMut(&TaskEnv, EpisodeProgress),
+    mut watch: impl FnMut(EpisodeFrame<'_>),
 ) -> Result<EvalResult, WorkerError> {
     let task = config.task.name();
     let mut env = config.make_env()?;
@@ -867,17 +891,23 @@ pub fn evaluate_watched(
     let mut rng = rand::rngs::mock::StepRng::new(0, 0);
     let (mut total, mut steps) = (0.0, 0);
     let mut watched = 0;
-    let mut show = |env: &CodesignEnv, total_return: f64| {
-        if let Some(task_env) = env.task_env() {
-            watch(
-                task_env,
-                EpisodeProgress {
+    let design_steps = config.codesign.design_steps;
+    let mut show = |env: &CodesignEnv, total_return: f64| match env.task_env() {
+        Some(task_env) => {
+            watch(EpisodeFrame::Control {
+                env: task_env,
+                progress: EpisodeProgress {
                     control_steps: watched,
                     total_return,
                 },
-            );
+            });
             watched += 1;
         }
+        None => watch(EpisodeFrame::Design {
+            canvas: env.design(),
+            step: env.design_steps_done(),
+            steps: design_steps,
+        }),
     };
     show(&env, total); // a fixed body starts in the control stage
     loop {

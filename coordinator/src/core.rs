@@ -7,10 +7,13 @@
 
 use crate::cuco::CucoConfig;
 use crate::spec::RunSpec;
-use crate::store::{now_ms, JobKind, JobRecord, JobState, JobStore, StoreError};
-use crate::train::{TrainConfig, TrainError};
-use preco_proto::conversions::{SlotAssignment, SlotId};
+use crate::store::{now_ms, HistoryPage, JobKind, JobRecord, JobState, JobStore, StoreError};
+use crate::train::{IterationReport, TrainConfig, TrainError};
+use preco_proto::conversions::{
+    check_evaluation, check_iteration_metrics, SlotAssignment, SlotId, WireError,
+};
 use preco_proto::v1;
+use preco_telemetry::STEP_COLUMN;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -181,6 +184,19 @@ pub struct CoordinatorCore {
     options: CoordinatorOptions,
     started: Instant,
 }
+
+/// One page of a job's history and the columns its rows are written in.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobHistory {
+    /// The job's `metrics.csv` header: `step`, then the metric names.
+    pub columns: Vec<String>,
+    /// The page.
+    pub page: HistoryPage,
+}
+
+/// Metrics rows in one page of a job's history: about 1 KiB each at the
+/// learner's 30-odd values, so a page stays far below the message limit.
+pub const HISTORY_PAGE_ROWS: usize = 256;
 
 /// The artifact names a job may have.
 pub const ARTIFACTS: [&str; 9] = [
@@ -571,31 +587,89 @@ impl CoordinatorCore {
         }
     }
 
-    /// An iteration's metrics or evaluation from the learner.
+    /// An iteration's metrics or evaluation from the learner running the
+    /// job: checked, kept in the job's history (decisions D58) and sent to
+    /// its watchers. A learner the job is not on is refused as stale. A
+    /// report that arrives after its job ended (it left the learner before
+    /// the job's end did) joins the history and changes nothing else.
     pub fn progress(
         &self,
         job_id: &str,
+        learner_id: &str,
         metrics: Option<v1::IterationMetrics>,
         evaluation: Option<v1::EvaluationResult>,
     ) -> Result<(), CoordinatorError> {
         let mut job = self.job(job_id)?;
-        if job.state.is_terminal() {
-            return Err(CoordinatorError::State(format!("job {job_id} has ended")));
+        if job.learner.as_deref() != Some(learner_id) {
+            return Err(CoordinatorError::State(format!(
+                "job {job_id} is not running on learner {learner_id:?}"
+            )));
         }
-        if let Some(m) = metrics {
-            let done = m.iteration as usize + 1;
-            if done > job.iteration {
-                job.iteration = done;
-                self.save(&mut job)?;
+        let wire = |e: WireError, within: &str| {
+            let e = e.within(within);
+            invalid(&e.field, e.message)
+        };
+        if let Some(m) = &metrics {
+            check_iteration_metrics(m).map_err(|e| wire(e, "metrics"))?;
+            if m.iteration as usize >= job.iterations {
+                return Err(invalid(
+                    "metrics.iteration",
+                    format!(
+                        "{} is past the job's {} iterations",
+                        m.iteration, job.iterations
+                    ),
+                ));
             }
+            job.iteration = job.iteration.max(m.iteration as usize + 1);
+        }
+        if let Some(e) = &evaluation {
+            check_evaluation(e).map_err(|e| wire(e, "evaluation"))?;
+            let limit = self.options.limits.max_iterations;
+            if e.iteration as usize > limit {
+                return Err(invalid(
+                    "evaluation.iteration",
+                    format!("{} is larger than {limit}", e.iteration),
+                ));
+            }
+            job.last_eval = Some(e.mean_return);
+        }
+        if job.state.is_terminal() {
+            self.store
+                .put_progress(job_id, None, metrics.as_ref(), evaluation.as_ref())?;
+            return Ok(());
+        }
+        job.updated_ms = now_ms();
+        self.store
+            .put_progress(job_id, Some(&job), metrics.as_ref(), evaluation.as_ref())?;
+        self.publish(
+            job_id,
+            v1::job_event::Event::Job(crate::wire::job_to_wire(&job)),
+        );
+        if let Some(m) = metrics {
             self.publish(job_id, v1::job_event::Event::Iteration(m));
         }
         if let Some(e) = evaluation {
-            job.last_eval = Some(e.mean_return);
-            self.save(&mut job)?;
             self.publish(job_id, v1::job_event::Event::Evaluation(e));
         }
         Ok(())
+    }
+
+    /// One page of what a job's learner reported, from iteration `from` on
+    /// ([`HISTORY_PAGE_ROWS`] metrics rows at most), with the job's
+    /// `metrics.csv` header, in which its rows' values are written.
+    pub fn history(&self, job_id: &str, from: u32) -> Result<JobHistory, CoordinatorError> {
+        let job = self.job(job_id)?;
+        let config: TrainConfig = serde_json::from_str(&job.train_config)
+            .map_err(|e| CoordinatorError::State(format!("job {job_id}'s config: {e}")))?;
+        let tasks = config
+            .task_ids()
+            .map_err(|e| CoordinatorError::State(format!("job {job_id}'s config: {e}")))?;
+        let mut columns = vec![STEP_COLUMN.to_string()];
+        columns.extend(IterationReport::metric_columns(&tasks));
+        Ok(JobHistory {
+            columns,
+            page: self.store.history(job_id, from, HISTORY_PAGE_ROWS)?,
+        })
     }
 
     /// The path an artifact of a job is kept at, checking the name.
@@ -906,6 +980,186 @@ mod tests {
             Err(CoordinatorError::Invalid { field, .. }) => field,
             other => panic!("not refused as invalid: {other:?}"),
         }
+    }
+
+    fn row(iteration: u32, names: &[&str]) -> v1::IterationMetrics {
+        v1::IterationMetrics {
+            iteration,
+            metrics: names
+                .iter()
+                .enumerate()
+                .map(|(i, n)| v1::Metric {
+                    name: n.to_string(),
+                    value: f64::from(iteration) * 10.0 + i as f64,
+                })
+                .collect(),
+        }
+    }
+
+    fn evaluation(iteration: u32, task: &str) -> v1::EvaluationResult {
+        v1::EvaluationResult {
+            iteration,
+            mean_return: f64::from(iteration) / 2.0,
+            tasks: vec![v1::TaskReturn {
+                task: task.into(),
+                total_return: f64::from(iteration) / 2.0,
+                body: vec![3; 25],
+                body_width: 5,
+                ..Default::default()
+            }],
+        }
+    }
+
+    #[test]
+    fn a_jobs_history_keeps_what_its_learner_reported_and_refuses_stale_or_malformed_reports() {
+        let c = core("history");
+        let spec = RunSpec {
+            tasks: vec!["Walker-v0".into()],
+            iterations: Some(3),
+            ..RunSpec::default()
+        };
+        let job = c.submit(pretrain(spec), "").expect("submitted").job_id;
+        c.learner_heartbeat("l1", "127.0.0.1:1", None, 0, "")
+            .expect("heartbeat");
+        let names = ["timesteps", "train_score", "eval_score"];
+        for i in 0..3 {
+            let e = (i == 2).then(|| evaluation(i, "Walker-v0"));
+            c.progress(&job, "l1", Some(row(i, &names)), e)
+                .expect("reported");
+        }
+        // A resumed learner reports iteration 1 again: it replaces the row.
+        c.progress(&job, "l1", Some(row(1, &names)), None)
+            .expect("reported again");
+        let history = c.history(&job, 0).expect("history");
+        assert_eq!(history.columns[..3], ["step", "timesteps", "episodes"]);
+        assert_eq!(
+            history.columns.last().map(String::as_str),
+            Some("eval/Walker-v0")
+        );
+        let page = history.page;
+        let iterations: Vec<u32> = page.iterations.iter().map(|m| m.iteration).collect();
+        assert_eq!(iterations, [0, 1, 2]);
+        assert_eq!(page.iterations[2], row(2, &names));
+        assert_eq!(page.evaluations, [evaluation(2, "Walker-v0")]);
+        assert_eq!(page.next_iteration, None);
+        assert_eq!(
+            c.history(&job, 2).expect("history").page.iterations.len(),
+            1
+        );
+        let record = c.job(&job).expect("job");
+        assert_eq!((record.iteration, record.last_eval), (3, Some(1.0)));
+
+        let refused = |learner: &str, m: Option<v1::IterationMetrics>, e| match c
+            .progress(&job, learner, m, e)
+        {
+            Err(CoordinatorError::Invalid { field, .. }) => field,
+            Err(CoordinatorError::State(message)) => format!("state: {message}"),
+            other => panic!("taken: {other:?}"),
+        };
+        assert!(refused("l2", Some(row(0, &names)), None).contains("not running on learner"));
+        assert_eq!(
+            refused("l1", Some(row(3, &names)), None),
+            "metrics.iteration"
+        );
+        assert_eq!(
+            refused("l1", Some(row(0, &["a", "b", "a"])), None),
+            "metrics.metrics[2].name"
+        );
+        assert_eq!(
+            refused("l1", Some(row(0, &[""])), None),
+            "metrics.metrics[0].name"
+        );
+        assert_eq!(
+            refused("l1", None, Some(evaluation(1, "Nowhere-v0"))),
+            "evaluation.tasks[0].task"
+        );
+        let mut ragged = evaluation(1, "Walker-v0");
+        ragged.tasks[0].body.pop();
+        assert_eq!(
+            refused("l1", None, Some(ragged)),
+            "evaluation.tasks[0].body_width"
+        );
+        // Nothing refused reached the history.
+        assert_eq!(c.history(&job, 0).expect("history").page, page);
+        // A report that left the learner before the job's end did joins the
+        // history; the ended job's record stays as it ended.
+        c.finish(&job, "l1", true, "", 3).expect("finished");
+        let ended = c.job(&job).expect("job");
+        c.progress(&job, "l1", None, Some(evaluation(1, "Walker-v0")))
+            .expect("a late report");
+        assert_eq!(c.job(&job).expect("job"), ended);
+        let evals: Vec<u32> = c
+            .history(&job, 0)
+            .expect("history")
+            .page
+            .evaluations
+            .iter()
+            .map(|e| e.iteration)
+            .collect();
+        assert_eq!(evals, [1, 2]);
+        assert!(refused("l2", None, Some(evaluation(1, "Walker-v0")))
+            .contains("not running on learner"));
+        match c.history("job-999999", 0) {
+            Err(CoordinatorError::NotFound(m)) => assert!(m.contains("job-999999"), "{m}"),
+            other => panic!("an unknown job's history: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_history_comes_in_pages_each_with_the_evaluations_of_its_iterations() {
+        let dir = std::env::temp_dir().join(format!("preco-history-pages-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        let path = dir.join("jobs.redb");
+        let store = JobStore::open(&path).expect("store");
+        let c = core("history-pages");
+        let job = c
+            .submit(
+                pretrain(RunSpec {
+                    tasks: vec!["Walker-v0".into()],
+                    iterations: Some(10),
+                    ..RunSpec::default()
+                }),
+                "",
+            )
+            .expect("submitted");
+        for i in 0..10 {
+            let e = (i % 3 == 0).then(|| evaluation(i, "Walker-v0"));
+            store
+                .put_progress(
+                    &job.job_id,
+                    Some(&job),
+                    Some(&row(i, &["timesteps"])),
+                    e.as_ref(),
+                )
+                .expect("stored");
+        }
+        // Another job's rows stay out of this one's pages.
+        store
+            .put_progress("job-000002", None, Some(&row(4, &["timesteps"])), None)
+            .expect("stored");
+        drop(store);
+        let store = JobStore::open(&path).expect("reopened");
+        let mut from = 0;
+        let mut pages = Vec::new();
+        loop {
+            let page = store.history(&job.job_id, from, 4).expect("page");
+            let its: Vec<u32> = page.iterations.iter().map(|m| m.iteration).collect();
+            let evals: Vec<u32> = page.evaluations.iter().map(|e| e.iteration).collect();
+            pages.push((its, evals));
+            match page.next_iteration {
+                Some(next) => from = next,
+                None => break,
+            }
+        }
+        assert_eq!(
+            pages,
+            [
+                (vec![0, 1, 2, 3], vec![0, 3]),
+                (vec![4, 5, 6, 7], vec![6]),
+                (vec![8, 9], vec![9]),
+            ]
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

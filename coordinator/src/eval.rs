@@ -2,11 +2,11 @@
 
 use crate::train::{TrainConfig, TrainError};
 use candle_core::Device;
-use preco_actor::{evaluate_watched, read_stats, EpisodeProgress, EvalResult};
-use preco_envs::{TaskEnv, TaskId, CONTROL_TOKEN_DIM};
+use preco_actor::{evaluate_watched, read_stats, EpisodeFrame, EvalResult};
+use preco_envs::{TaskId, CONTROL_TOKEN_DIM};
 use preco_policy::store::TensorFile;
 use preco_policy::{Policy, RunningMeanStd};
-use preco_render::caption::episode_caption;
+use preco_render::caption::{design_caption, episode_caption};
 use preco_render::EpisodeGif;
 use std::path::Path;
 
@@ -120,20 +120,28 @@ impl TrainedPolicy {
 
     /// One deterministic episode on `task` (argmax design, mean actions).
     pub fn evaluate(&self, task: TaskId) -> Result<(EvalResult, StatsSource), TrainError> {
-        self.evaluate_watched(task, |_, _| {})
+        self.evaluate_watched(task, |_| {})
     }
 
     /// The episode [`TrainedPolicy::evaluate`] scores, drawn into `gif`
-    /// (decisions D53): its first state, every Nth and the last. An invalid
-    /// body never moves, so it is an error naming the body.
+    /// (decisions D53): the canvases of a design of several steps, then the
+    /// body's first state, every Nth and the last. An invalid body never
+    /// moves, so it is an error naming the body.
     pub fn render_episode(
         &self,
         task: TaskId,
         mut gif: EpisodeGif,
     ) -> Result<RenderedEpisode, TrainError> {
-        let (result, source) = self.evaluate_watched(task, |env, at| {
-            let caption = episode_caption(task.name(), at.control_steps, at.total_return);
-            gif.watch(env.sim(), env.robot(), &caption);
+        let (result, source) = self.evaluate_watched(task, |frame| match frame {
+            EpisodeFrame::Design {
+                canvas,
+                step,
+                steps,
+            } => gif.watch_design(canvas, &design_caption(task.name(), step, steps)),
+            EpisodeFrame::Control { env, progress: at } => {
+                let caption = episode_caption(task.name(), at.control_steps, at.total_return);
+                gif.watch(env.sim(), env.robot(), &caption);
+            }
         })?;
         if !result.design_success {
             return Err(preco_render::RenderError::InvalidBody {
@@ -157,7 +165,7 @@ impl TrainedPolicy {
     pub fn evaluate_watched(
         &self,
         task: TaskId,
-        watch: impl FnMut(&TaskEnv, EpisodeProgress),
+        watch: impl FnMut(EpisodeFrame<'_>),
     ) -> Result<(EvalResult, StatsSource), TrainError> {
         let pc = self.policy.config();
         let k = task.task_observation_len();

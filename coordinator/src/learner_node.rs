@@ -81,6 +81,18 @@ impl RunningJob {
     }
 }
 
+/// How long a finished job's queued progress reports may take to go out
+/// before its end is reported anyway (a coordinator that does not answer).
+const REPORT_FLUSH_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Sends one progress report; one the coordinator does not take is dropped
+/// (the job's `metrics.csv` artifact still holds its row).
+async fn send_report(cluster: &mut ClusterClient<AuthChannel>, report: v1::ProgressReport) {
+    if let Err(s) = cluster.report_progress(report).await {
+        tracing::debug!(error = %s.message(), "progress report dropped");
+    }
+}
+
 /// Runs the learner's job loop until `shutdown` resolves.
 pub async fn run_learner_node(
     options: LearnerNodeOptions,
@@ -93,11 +105,24 @@ pub async fn run_learner_node(
     let mut running: Option<RunningJob> = None;
     let mut backoff = Duration::from_millis(100);
     let (progress_tx, mut progress_rx) = tokio::sync::mpsc::channel::<v1::ProgressReport>(1024);
+    // Reports go out in order, one at a time. A flush (before a job's end
+    // is reported) sends every queued report first, so the coordinator's
+    // history of the job (decisions D58) is whole when the job ends.
+    let (flush_tx, mut flush_rx) =
+        tokio::sync::mpsc::channel::<tokio::sync::oneshot::Sender<()>>(4);
     let mut reporter = cluster.clone();
     tokio::spawn(async move {
-        while let Some(report) = progress_rx.recv().await {
-            if let Err(s) = reporter.report_progress(report).await {
-                tracing::debug!(error = %s.message(), "progress report dropped");
+        loop {
+            tokio::select! {
+                biased;
+                Some(report) = progress_rx.recv() => send_report(&mut reporter, report).await,
+                Some(flushed) = flush_rx.recv() => {
+                    while let Ok(report) = progress_rx.try_recv() {
+                        send_report(&mut reporter, report).await;
+                    }
+                    let _ = flushed.send(());
+                }
+                else => break,
             }
         }
     });
@@ -113,6 +138,14 @@ pub async fn run_learner_node(
                     break;
                 }
                 if !job.cancelled.load(Ordering::SeqCst) {
+                    let (flushed, sent) = tokio::sync::oneshot::channel();
+                    if flush_tx.send(flushed).await.is_ok()
+                        && tokio::time::timeout(REPORT_FLUSH_TIMEOUT, sent)
+                            .await
+                            .is_err()
+                    {
+                        tracing::warn!(job = %job.job_id, "progress reports still queued at the job's end");
+                    }
                     finish(&mut cluster, &options, &job, result).await;
                 }
             }

@@ -142,6 +142,25 @@ impl Coordinator for CoordinatorService {
         )))
     }
 
+    async fn get_job_history(
+        &self,
+        request: Request<v1::GetJobHistoryRequest>,
+    ) -> Result<Response<v1::JobHistory>, Status> {
+        let r = request.into_inner();
+        tracing::Span::current().record("job", r.job_id.as_str());
+        let core = self.core.clone();
+        let history =
+            tokio::task::spawn_blocking(move || core.history(&r.job_id, r.from_iteration))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))??;
+        Ok(Response::new(v1::JobHistory {
+            iterations: history.page.iterations,
+            evaluations: history.page.evaluations,
+            next_iteration: history.page.next_iteration,
+            columns: history.columns,
+        }))
+    }
+
     type FetchArtifactStream = ArtifactStream;
 
     async fn fetch_artifact(
@@ -241,7 +260,8 @@ impl Cluster for CoordinatorService {
         if let Some(m) = &r.metrics {
             tracing::Span::current().record("iteration", m.iteration);
         }
-        self.core.progress(&r.job_id, r.metrics, r.evaluation)?;
+        self.core
+            .progress(&r.job_id, &r.learner_id, r.metrics, r.evaluation)?;
         Ok(Response::new(v1::ProgressAck {}))
     }
 

@@ -3,12 +3,30 @@
 //! (or a crash) loses no job and no state change that was acknowledged.
 
 use crate::spec::RunSpec;
+use preco_proto::v1;
+use prost::Message;
 use redb::{Database, ReadableTable, TableDefinition};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+/// A job's metrics rows by (job, iteration), as the learner reported them
+/// (protobuf `IterationMetrics`; decisions D58).
+const ITERATIONS: TableDefinition<(&str, u32), &[u8]> = TableDefinition::new("iterations");
+/// A job's evaluations by (job, iteration) (protobuf `EvaluationResult`).
+const EVALUATIONS: TableDefinition<(&str, u32), &[u8]> = TableDefinition::new("evaluations");
+
+/// One page of a job's history (decisions D58).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct HistoryPage {
+    /// Metrics rows, by iteration.
+    pub iterations: Vec<v1::IterationMetrics>,
+    /// Evaluations of the iterations the page covers, by iteration.
+    pub evaluations: Vec<v1::EvaluationResult>,
+    /// Where the next page starts; `None` on the last page.
+    pub next_iteration: Option<u32>,
+}
 
 /// Errors of the job store.
 #[derive(Debug, thiserror::Error)]
@@ -123,6 +141,8 @@ impl JobStore {
         store.write(|tx| {
             tx.open_table(JOBS)?;
             tx.open_table(META)?;
+            tx.open_table(ITERATIONS)?;
+            tx.open_table(EVALUATIONS)?;
             Ok(())
         })?;
         Ok(store)
@@ -164,6 +184,76 @@ impl JobStore {
                 .insert(job.job_id.as_str(), bytes.as_slice())?;
             Ok(())
         })
+    }
+
+    /// Writes what a learner reported of one of a job's iterations, with the
+    /// job's new record (none for a job that has ended: its late reports
+    /// join the history only), in one transaction: the job's progress and
+    /// its history never disagree after a crash. A row or evaluation
+    /// reported again (a learner that resumed from an earlier checkpoint)
+    /// replaces the old.
+    pub fn put_progress(
+        &self,
+        job_id: &str,
+        job: Option<&JobRecord>,
+        metrics: Option<&v1::IterationMetrics>,
+        evaluation: Option<&v1::EvaluationResult>,
+    ) -> Result<(), StoreError> {
+        let record = job
+            .map(serde_json::to_vec)
+            .transpose()
+            .map_err(|e| self.err(e))?;
+        self.write(|tx| {
+            if let Some(bytes) = &record {
+                tx.open_table(JOBS)?.insert(job_id, bytes.as_slice())?;
+            }
+            if let Some(m) = metrics {
+                tx.open_table(ITERATIONS)?
+                    .insert((job_id, m.iteration), m.encode_to_vec().as_slice())?;
+            }
+            if let Some(e) = evaluation {
+                tx.open_table(EVALUATIONS)?
+                    .insert((job_id, e.iteration), e.encode_to_vec().as_slice())?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Up to `rows` of a job's metrics rows from iteration `from` on, with
+    /// the evaluations of the iterations they cover (all later ones too on
+    /// the last page).
+    pub fn history(&self, job_id: &str, from: u32, rows: usize) -> Result<HistoryPage, StoreError> {
+        let tx = self.db.begin_read().map_err(|e| self.err(e))?;
+        let range = (job_id, from)..=(job_id, u32::MAX);
+        let mut page = HistoryPage::default();
+        let t = tx.open_table(ITERATIONS).map_err(|e| self.err(e))?;
+        for row in t.range(range.clone()).map_err(|e| self.err(e))? {
+            let (k, v) = row.map_err(|e| self.err(e))?;
+            let iteration = k.value().1;
+            if page.iterations.len() == rows {
+                page.next_iteration = Some(iteration);
+                break;
+            }
+            page.iterations.push(
+                v1::IterationMetrics::decode(v.value())
+                    .map_err(|e| self.err(format!("job {job_id} iteration {iteration}: {e}")))?,
+            );
+        }
+        let end = page.next_iteration.unwrap_or(u32::MAX);
+        let t = tx.open_table(EVALUATIONS).map_err(|e| self.err(e))?;
+        for row in t.range(range).map_err(|e| self.err(e))? {
+            let (k, v) = row.map_err(|e| self.err(e))?;
+            let iteration = k.value().1;
+            if iteration >= end {
+                break;
+            }
+            page.evaluations.push(
+                v1::EvaluationResult::decode(v.value()).map_err(|e| {
+                    self.err(format!("job {job_id} evaluation at {iteration}: {e}"))
+                })?,
+            );
+        }
+        Ok(page)
     }
 
     /// A job by id.

@@ -5,6 +5,7 @@
 
 mod common;
 use common::metrics_without_timings;
+use preco_actor::EpisodeFrame;
 use preco_coordinator::cuco::{hand_over, CucoConfig, CucoRun, CUCO_FILE};
 use preco_coordinator::{IterationReport, TrainConfig, TrainedPolicy, Trainer, CHECKPOINT_FILE};
 use preco_envs::{curriculum_canvas, TaskId};
@@ -266,6 +267,53 @@ fn a_tiny_cuco_run_learns_and_its_checkpoint_loads() {
     let (r, _) = trained.evaluate(TaskId::Walker).unwrap();
     assert_eq!(r.design.width(), 5);
     assert_eq!(r.total_return, last);
+    // The same episode watched: the canvas before each of the 10 design
+    // steps (from the stage's starting canvas), then the control stage.
+    let mut canvases: Vec<(usize, usize, Body)> = Vec::new();
+    let (watched, _) = trained
+        .evaluate_watched(TaskId::Walker, |frame| {
+            if let EpisodeFrame::Design {
+                canvas,
+                step,
+                steps,
+            } = frame
+            {
+                canvases.push((step, steps, canvas.clone()));
+            }
+        })
+        .unwrap();
+    assert_eq!(watched.total_return, last);
+    let steps: Vec<(usize, usize)> = canvases.iter().map(|c| (c.0, c.1)).collect();
+    assert_eq!(steps, (0..10).map(|s| (s, 10)).collect::<Vec<_>>());
+    let start = &trained.config.nca_design.as_ref().unwrap().initial_designs["Walker-v0"];
+    assert_eq!(&canvases[0].2.to_codes(), start);
+    // Its GIF holds a held frame per canvas with a voxel, before the
+    // episode's (an invalid body is refused by name, as for any run).
+    let designed = canvases.iter().filter(|c| c.2.voxel_count() > 0).count();
+    match trained.render_episode(
+        TaskId::Walker,
+        preco_render::EpisodeGif::with_defaults().unwrap(),
+    ) {
+        Ok(e) => {
+            assert!(e.frames > designed, "{} frames", e.frames);
+            let mut options = gif::DecodeOptions::new();
+            options.set_color_output(gif::ColorOutput::Indexed);
+            let mut decoder = options.read_info(e.gif.as_slice()).unwrap();
+            let mut delays = Vec::new();
+            while let Some(frame) = decoder.read_next_frame().unwrap() {
+                delays.push(frame.delay);
+            }
+            let held = delays
+                .iter()
+                .take_while(|d| **d == preco_render::episode::DESIGN_DELAY_CS)
+                .count();
+            assert_eq!(held, designed, "{delays:?}");
+        }
+        Err(e) => {
+            assert!(!r.design_success, "a valid body failed to render: {e}");
+            assert!(e.to_string().contains("body"), "{e}");
+        }
+    }
     // CuCo-FT: a fine-tune run from it on another task keeps the NCA design
     // MDP, starting from the trained task's canvas, and trains.
     let source_canvas =

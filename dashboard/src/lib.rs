@@ -6,10 +6,12 @@
 //! its evaluation episode as an animated GIF drawn on request by the code
 //! `preco render` uses (decisions D54). It reads the files the runs write
 //! and writes nothing. Given a coordinator, `/jobs` lists the cluster's
-//! jobs through its gRPC `ListJobs` (with TLS and a token as `preco jobs`).
+//! jobs through its gRPC `ListJobs` (with TLS and a token as `preco jobs`),
+//! and `/job?id=ID` draws one job's curves from its `GetJobHistory` while it
+//! runs (decisions D58).
 //!
 //! Routes: `/` (the runs), `/run?path=REL`, `/file?path=REL&name=best_design.png`,
-//! `/episode.gif?path=REL&task=T`, `/jobs`, `/healthz`.
+//! `/episode.gif?path=REL&task=T`, `/jobs`, `/job?id=ID`, `/healthz`.
 
 #![warn(missing_docs)]
 
@@ -196,6 +198,7 @@ pub fn router(mut config: DashboardConfig) -> Result<Router, DashboardError> {
         .route("/file", get(file))
         .route("/episode.gif", get(episode))
         .route("/jobs", get(jobs_page))
+        .route("/job", get(job_page))
         .route("/healthz", get(|| async { "ok\n" }))
         .with_state(state))
 }
@@ -244,12 +247,14 @@ async fn index(State(s): Shared) -> Result<Html<String>, DashboardError> {
     .await
 }
 
+fn no_coordinator() -> DashboardError {
+    DashboardError::NoSuchFile(
+        "no coordinator to list jobs from (start the dashboard with --coordinator)".into(),
+    )
+}
+
 async fn jobs_page(State(s): Shared) -> Result<Html<String>, DashboardError> {
-    let coordinator = s.jobs.as_ref().ok_or_else(|| {
-        DashboardError::NoSuchFile(
-            "no coordinator to list jobs from (start the dashboard with --coordinator)".into(),
-        )
-    })?;
+    let coordinator = s.jobs.as_ref().ok_or_else(no_coordinator)?;
     let rows = coordinator.list().await?;
     let now_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -260,6 +265,21 @@ async fn jobs_page(State(s): Shared) -> Result<Html<String>, DashboardError> {
         now_ms,
         s.config.refresh_s,
     )))
+}
+
+#[derive(Deserialize)]
+struct JobQuery {
+    id: Option<String>,
+}
+
+async fn job_page(
+    State(s): Shared,
+    Query(q): Query<JobQuery>,
+) -> Result<Html<String>, DashboardError> {
+    let coordinator = s.jobs.as_ref().ok_or_else(no_coordinator)?;
+    let id = required(&q.id, "id")?;
+    let shown = coordinator.job(id).await?;
+    Ok(Html(pages::job(&shown, s.config.refresh_s)))
 }
 
 #[derive(Deserialize)]

@@ -1,8 +1,8 @@
 //! The HTML of the dashboard's pages, with learning curves as inline SVG
 //! (drawn by the browser, so no fonts are needed here).
 
-use crate::jobs::JobRow;
-use crate::runs::{series, EpisodeSource, RunSummary, DESIGN_PNG, EVAL, TRAIN};
+use crate::jobs::{JobPage, JobRow};
+use crate::runs::{eval_tasks, series, EpisodeSource, RunSummary, DESIGN_PNG, EVAL, TRAIN};
 use percent_encoding::{utf8_percent_encode, AsciiSet, NON_ALPHANUMERIC};
 use preco_telemetry::CsvTable;
 use std::fmt::Write as _;
@@ -146,7 +146,8 @@ pub fn jobs(address: &str, rows: &[JobRow], now_ms: i64, refresh_s: u32) -> Stri
         let ago = (now_ms - j.updated_ms).max(0) / 1000;
         let _ = write!(
             b,
-            "<tr><td><code>{}</code></td><td>{}</td><td>{state}</td><td>{progress}</td><td>{}</td><td>{}</td><td>{ago} s ago</td></tr>",
+            "<tr><td><a href=\"job?id={}\"><code>{}</code></a></td><td>{}</td><td>{state}</td><td>{progress}</td><td>{}</td><td>{}</td><td>{ago} s ago</td></tr>",
+            q(&j.job_id),
             esc(&j.job_id),
             esc(j.kind),
             num(j.last_eval),
@@ -231,6 +232,92 @@ pub fn chart(series: &[(String, Vec<(f64, f64)>)], x_label: &str) -> String {
     s
 }
 
+/// A run's or job's curves from its metrics table: the evaluation and
+/// training returns (and each evaluated task's, when there are several),
+/// then the design entropy.
+fn curves(table: &CsvTable, eval_tasks: &[String]) -> String {
+    let x_label = if table.column("timesteps").is_some() {
+        "environment steps"
+    } else {
+        "row"
+    };
+    let mut b = String::from("<h2>Returns</h2>");
+    let mut lines = vec![
+        (
+            "evaluation (argmax body, mean actions)".to_string(),
+            series(table, EVAL),
+        ),
+        ("training (sampled)".to_string(), series(table, TRAIN)),
+    ];
+    if eval_tasks.len() > 1 {
+        for t in eval_tasks {
+            lines.push((
+                format!("evaluation on {t}"),
+                series(table, &format!("eval/{t}")),
+            ));
+        }
+    }
+    lines.retain(|(_, p)| !p.is_empty());
+    b.push_str(&chart(&lines, x_label));
+    let entropy = series(table, "design_entropy");
+    if !entropy.is_empty() {
+        b.push_str("<h2>Design entropy</h2>");
+        b.push_str(&chart(
+            &[("design entropy (nats)".to_string(), entropy)],
+            x_label,
+        ));
+    }
+    b
+}
+
+/// One cluster job: its state, and its curves from what its learner
+/// reported; an evaluate job's results per task.
+pub fn job(shown: &JobPage, refresh_s: u32) -> String {
+    let j = &shown.row;
+    let h = &shown.history;
+    let mut b = format!(
+        "<p><a href=\"jobs\">all jobs</a></p><h1>{}</h1><p>{} job, {}; {} of {} iterations; last evaluation {}; tasks {}.</p>",
+        esc(&j.job_id),
+        esc(j.kind),
+        esc(j.state),
+        j.iteration,
+        j.iterations,
+        num(j.last_eval),
+        esc(&j.tasks.join(", "))
+    );
+    if !j.error.is_empty() {
+        let _ = write!(b, "<p>Error: {}</p>", esc(&j.error));
+    }
+    if !h.table.rows.is_empty() {
+        let _ = write!(
+            b,
+            "<p>{} iterations reported (the coordinator's record of what the learner sent; the job's <code>metrics.csv</code> artifact is the whole log).</p>",
+            h.table.rows.len()
+        );
+        b.push_str(&curves(&h.table, &eval_tasks(&h.table)));
+    }
+    if let Some(last) = h.evaluations.last() {
+        let _ = write!(
+            b,
+            "<h2>Last evaluation</h2><p>Iteration {}, mean return {:.3}.</p><table><tr><th>task</th><th>return</th></tr>",
+            last.iteration, last.mean_return
+        );
+        for t in &last.tasks {
+            let _ = write!(
+                b,
+                "<tr><td>{}</td><td>{:.3}</td></tr>",
+                esc(&t.task),
+                t.total_return
+            );
+        }
+        b.push_str("</table>");
+    }
+    if h.table.rows.is_empty() && h.evaluations.is_empty() {
+        b.push_str("<p>Nothing reported yet.</p>");
+    }
+    page(&j.job_id, refresh_s, &b)
+}
+
 /// One run: its curves, its best body, and links to its episodes.
 pub fn run(
     summary: &RunSummary,
@@ -247,37 +334,7 @@ pub fn run(
         num(summary.last_eval),
         num(summary.best_eval)
     );
-    let x_label = if table.column("timesteps").is_some() {
-        "environment steps"
-    } else {
-        "row"
-    };
-    b.push_str("<h2>Returns</h2>");
-    let mut curves = vec![
-        (
-            "evaluation (argmax body, mean actions)".to_string(),
-            series(table, EVAL),
-        ),
-        ("training (sampled)".to_string(), series(table, TRAIN)),
-    ];
-    if summary.eval_tasks.len() > 1 {
-        for t in &summary.eval_tasks {
-            curves.push((
-                format!("evaluation on {t}"),
-                series(table, &format!("eval/{t}")),
-            ));
-        }
-    }
-    curves.retain(|(_, p)| !p.is_empty());
-    b.push_str(&chart(&curves, x_label));
-    let entropy = series(table, "design_entropy");
-    if !entropy.is_empty() {
-        b.push_str("<h2>Design entropy</h2>");
-        b.push_str(&chart(
-            &[("design entropy (nats)".to_string(), entropy)],
-            x_label,
-        ));
-    }
+    b.push_str(&curves(table, &summary.eval_tasks));
     if summary.has_design {
         let _ = write!(
             b,

@@ -125,6 +125,16 @@ pub fn series(table: &CsvTable, column: &str) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The tasks with evaluation columns (`eval/<task>`) in a metrics table.
+pub fn eval_tasks(table: &CsvTable) -> Vec<String> {
+    table
+        .columns
+        .iter()
+        .filter_map(|c| c.strip_prefix("eval/"))
+        .map(str::to_string)
+        .collect()
+}
+
 /// Reads the summary of the run in `dir` (`rel` below the root).
 pub fn summarise(dir: &Path, rel: &Path) -> Result<(RunSummary, CsvTable), DashboardError> {
     let csv = dir.join(CSV_FILE_NAME);
@@ -143,12 +153,7 @@ pub fn summarise(dir: &Path, rel: &Path) -> Result<(RunSummary, CsvTable), Dashb
         best_eval: evals.iter().map(|p| p.1).reduce(f64::max),
         idle_seconds,
         has_design: dir.join(DESIGN_PNG).is_file(),
-        eval_tasks: table
-            .columns
-            .iter()
-            .filter_map(|c| c.strip_prefix("eval/"))
-            .map(str::to_string)
-            .collect(),
+        eval_tasks: eval_tasks(&table),
     };
     Ok((summary, table))
 }

@@ -11,6 +11,8 @@ use preco_dashboard::jobs::CoordinatorAddress;
 use preco_dashboard::{router, serve, DashboardConfig};
 use preco_net::client::ClientSecurity;
 use preco_proto::v1;
+use preco_proto::v1::cluster_client::ClusterClient;
+use preco_proto::v1::cluster_server::ClusterServer;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use preco_proto::v1::coordinator_server::CoordinatorServer;
 use std::net::SocketAddr;
@@ -28,8 +30,8 @@ fn temp(name: &str) -> PathBuf {
     p
 }
 
-/// A coordinator's job API over the job store in `dir`.
-fn job_api(dir: &std::path::Path) -> CoordinatorServer<CoordinatorService> {
+/// The coordinator's services over the job store in `dir`.
+fn services(dir: &std::path::Path) -> CoordinatorService {
     let store = JobStore::open(&dir.join("jobs.redb")).unwrap();
     let core = CoordinatorCore::new(
         store,
@@ -39,16 +41,23 @@ fn job_api(dir: &std::path::Path) -> CoordinatorServer<CoordinatorService> {
             limits: JobLimits::default(),
         },
     );
-    CoordinatorServer::new(CoordinatorService::new(core))
+    CoordinatorService::new(core)
 }
 
-/// A coordinator's job API on a port-0 loopback socket.
+/// A coordinator's job API over the job store in `dir`.
+fn job_api(dir: &std::path::Path) -> CoordinatorServer<CoordinatorService> {
+    CoordinatorServer::new(services(dir))
+}
+
+/// A coordinator's job API and cluster API on a port-0 loopback socket.
 async fn coordinator(dir: &std::path::Path) -> SocketAddr {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
+    let service = services(dir);
     tokio::spawn(
         tonic::transport::Server::builder()
-            .add_service(job_api(dir))
+            .add_service(CoordinatorServer::new(service.clone()))
+            .add_service(ClusterServer::new(service))
             .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
     );
     addr
@@ -86,25 +95,31 @@ async fn get(addr: SocketAddr, target: &str) -> (u16, String) {
     (status, body)
 }
 
-#[tokio::test]
-async fn the_jobs_page_lists_the_coordinators_jobs_with_their_state_and_tasks() {
-    let dir = temp("list");
-    let addr = coordinator(&dir).await;
+/// Submits a pretraining job on Walker-v0 and Carrier-v0 through the job
+/// API.
+async fn submit_walker_and_carrier(addr: SocketAddr, iterations: usize) -> v1::Job {
     let mut client = CoordinatorClient::connect(format!("http://{addr}"))
         .await
         .unwrap();
     let spec = RunSpec {
         tasks: vec!["Walker-v0".into(), "Carrier-v0".into()],
-        iterations: Some(7),
+        iterations: Some(iterations),
         ..RunSpec::default()
     };
-    let job = client
+    client
         .submit_job(v1::SubmitJobRequest {
             spec: Some(spec_to_wire(JobKind::Pretrain, &spec, None)),
         })
         .await
         .unwrap()
-        .into_inner();
+        .into_inner()
+}
+
+#[tokio::test]
+async fn the_jobs_page_lists_the_coordinators_jobs_with_their_state_and_tasks() {
+    let dir = temp("list");
+    let addr = coordinator(&dir).await;
+    let job = submit_walker_and_carrier(addr, 7).await;
     let runs = dir.join("runs");
     std::fs::create_dir_all(&runs).unwrap();
     let web = dashboard(runs, Some(addr.to_string())).await;
@@ -116,12 +131,108 @@ async fn the_jobs_page_lists_the_coordinators_jobs_with_their_state_and_tasks() 
     assert!(page.contains("1 jobs at"), "{page}");
     assert!(
         page.contains(&format!(
-            "<tr><td><code>{}</code></td><td>pretrain</td><td>queued</td>",
+            "<tr><td><a href=\"job?id={0}\"><code>{0}</code></a></td><td>pretrain</td><td>queued</td>",
             job.job_id
         )),
         "{page}"
     );
     assert!(page.contains("<td>Walker-v0, Carrier-v0</td>"), "{page}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[tokio::test]
+async fn a_running_jobs_page_draws_the_curves_its_learner_reported() {
+    let dir = temp("history");
+    let addr = coordinator(&dir).await;
+    let job = submit_walker_and_carrier(addr, 600).await;
+    // A learner takes the job and reports 300 iterations, more than one
+    // page of history, with an evaluation every 10.
+    let mut cluster = ClusterClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap();
+    let given = cluster
+        .learner_heartbeat(v1::LearnerHeartbeatRequest {
+            learner_id: "learner-1".into(),
+            address: "127.0.0.1:1".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(given.job.map(|j| j.job_id), Some(job.job_id.clone()));
+    let metric = |name: &str, value: f64| v1::Metric {
+        name: name.into(),
+        value,
+    };
+    for i in 0..300u32 {
+        let x = f64::from(i);
+        let mut metrics = vec![
+            metric("timesteps", 4096.0 * (x + 1.0)),
+            metric("train_score", x / 100.0),
+            metric("design_entropy", 40.0 - x / 10.0),
+        ];
+        let evaluation = (i % 10 == 9).then(|| {
+            metrics.push(metric("eval_score", x / 50.0));
+            metrics.push(metric("eval/Walker-v0", x / 40.0));
+            metrics.push(metric("eval/Carrier-v0", x / 60.0));
+            v1::EvaluationResult {
+                iteration: i,
+                mean_return: x / 50.0,
+                tasks: ["Walker-v0", "Carrier-v0"]
+                    .iter()
+                    .zip([x / 40.0, x / 60.0])
+                    .map(|(t, r)| v1::TaskReturn {
+                        task: t.to_string(),
+                        total_return: r,
+                        ..Default::default()
+                    })
+                    .collect(),
+            }
+        });
+        cluster
+            .report_progress(v1::ProgressReport {
+                job_id: job.job_id.clone(),
+                learner_id: "learner-1".into(),
+                metrics: Some(v1::IterationMetrics {
+                    iteration: i,
+                    metrics,
+                }),
+                evaluation,
+            })
+            .await
+            .unwrap();
+    }
+    let runs = dir.join("runs");
+    std::fs::create_dir_all(&runs).unwrap();
+    let web = dashboard(runs, Some(addr.to_string())).await;
+    let (status, page) = get(web, &format!("/job?id={}", job.job_id)).await;
+    assert_eq!(status, 200, "{page}");
+    assert!(
+        page.contains("pretrain job, running; 300 of 600 iterations"),
+        "{page}"
+    );
+    assert!(page.contains("300 iterations reported"), "{page}");
+    for curve in [
+        "evaluation (argmax body, mean actions)",
+        "training (sampled)",
+        "evaluation on Walker-v0",
+        "evaluation on Carrier-v0",
+        "design entropy (nats)",
+    ] {
+        assert!(page.contains(curve), "no {curve:?} in {page}");
+    }
+    // The x axis runs to the last reported iteration's steps, on every page.
+    assert!(page.contains(">1228800</text>"), "{page}");
+    assert!(page.contains("Iteration 299, mean return 5.980."), "{page}");
+    assert!(
+        page.contains("<tr><td>Walker-v0</td><td>7.475</td></tr>"),
+        "{page}"
+    );
+    let (status, body) = get(web, "/job?id=job-424242").await;
+    assert_eq!(status, 404, "{body}");
+    assert!(body.contains("job-424242"), "{body}");
+    let (status, body) = get(web, "/job").await;
+    assert_eq!(status, 400, "{body}");
     std::fs::remove_dir_all(dir).ok();
 }
 

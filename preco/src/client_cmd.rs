@@ -7,6 +7,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use preco_coordinator::store::JobKind;
 use preco_coordinator::wire::{is_terminal, spec_to_wire};
+use preco_dashboard::jobs::{CoordinatorAddress, JobsSource};
 use preco_net::client::{AuthChannel, ClientSecurity};
 use preco_policy::Variant;
 use preco_proto::conversions::{job_kind_name, job_state_name};
@@ -85,6 +86,18 @@ pub enum JobsCommand {
     Watch {
         /// Job id.
         job_id: String,
+        #[command(flatten)]
+        at: At,
+    },
+    /// What a job's learner has reported so far, as a metrics CSV on
+    /// stdout (one row per iteration, as the job's `metrics.csv` holds it).
+    History {
+        /// Job id.
+        job_id: String,
+        /// Its evaluations as JSON lines instead (iteration, mean and per-task
+        /// returns).
+        #[arg(long)]
+        evaluations: bool,
         #[command(flatten)]
         at: At,
     },
@@ -365,6 +378,38 @@ pub fn jobs(c: JobsCommand) -> Result<ExitCode> {
             JobsCommand::Watch { job_id, at } => {
                 let mut client = connect(&at.coordinator, &at.security.client()?).await?;
                 return watch(&mut client, &job_id).await;
+            }
+            JobsCommand::History {
+                job_id,
+                evaluations,
+                at,
+            } => {
+                let source = JobsSource::new(CoordinatorAddress {
+                    address: at.coordinator.clone(),
+                    security: at.security.client()?,
+                });
+                let history = source.job(&job_id).await?.history;
+                if evaluations {
+                    for e in &history.evaluations {
+                        let tasks: serde_json::Map<String, serde_json::Value> = e
+                            .tasks
+                            .iter()
+                            .map(|t| (t.task.clone(), t.total_return.into()))
+                            .collect();
+                        println!(
+                            "{}",
+                            serde_json::json!({
+                                "iteration": e.iteration,
+                                "mean_return": e.mean_return,
+                                "tasks": tasks,
+                            })
+                        );
+                    }
+                } else if history.table.rows.is_empty() {
+                    bail!("job {job_id} has reported no iterations yet");
+                } else {
+                    print!("{}", history.table.to_csv()?);
+                }
             }
             JobsCommand::Cancel { job_id, at } => {
                 let mut client = connect(&at.coordinator, &at.security.client()?).await?;

@@ -631,3 +631,78 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
         })
     }
 }
+
+/// Values in one iteration's metrics row at most.
+pub const MAX_METRICS: usize = 512;
+/// Bytes of a metric's name at most.
+pub const MAX_METRIC_NAME: usize = 128;
+/// Tasks of one evaluation at most.
+pub const MAX_EVALUATED_TASKS: usize = 64;
+/// Cells of an evaluated body at most.
+pub const MAX_BODY_CELLS: usize = 4096;
+
+/// An iteration's metrics row as a learner reports it: at most
+/// [`MAX_METRICS`] values, each under a distinct, non-empty name of at most
+/// [`MAX_METRIC_NAME`] bytes. The coordinator keeps these rows (decisions
+/// D58), so they are bounded before they are stored.
+pub fn check_iteration_metrics(m: &v1::IterationMetrics) -> Result<(), WireError> {
+    if m.metrics.len() > MAX_METRICS {
+        return Err(WireError::new(
+            "metrics",
+            format!("{} values, more than {MAX_METRICS}", m.metrics.len()),
+        ));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for (i, metric) in m.metrics.iter().enumerate() {
+        let field = format!("metrics[{i}].name");
+        if metric.name.is_empty() || metric.name.len() > MAX_METRIC_NAME {
+            return Err(WireError::new(
+                field,
+                format!(
+                    "{:?} is not 1 to {MAX_METRIC_NAME} bytes long",
+                    metric
+                        .name
+                        .chars()
+                        .take(MAX_METRIC_NAME)
+                        .collect::<String>()
+                ),
+            ));
+        }
+        if !seen.insert(metric.name.as_str()) {
+            return Err(WireError::new(
+                field,
+                format!("{:?} appears twice", metric.name),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// An evaluation as a learner reports it: at most [`MAX_EVALUATED_TASKS`]
+/// known tasks, each body at most [`MAX_BODY_CELLS`] cells in whole rows of
+/// its width.
+pub fn check_evaluation(e: &v1::EvaluationResult) -> Result<(), WireError> {
+    if e.tasks.len() > MAX_EVALUATED_TASKS {
+        return Err(WireError::new(
+            "tasks",
+            format!("{} tasks, more than {MAX_EVALUATED_TASKS}", e.tasks.len()),
+        ));
+    }
+    for (i, t) in e.tasks.iter().enumerate() {
+        task(&format!("tasks[{i}].task"), &t.task)?;
+        let cells = t.body.len();
+        if cells > MAX_BODY_CELLS {
+            return Err(WireError::new(
+                format!("tasks[{i}].body"),
+                format!("{cells} cells, more than {MAX_BODY_CELLS}"),
+            ));
+        }
+        if cells > 0 && (t.body_width == 0 || cells % t.body_width as usize != 0) {
+            return Err(WireError::new(
+                format!("tasks[{i}].body_width"),
+                format!("{} does not divide the body's {cells} cells", t.body_width),
+            ));
+        }
+    }
+    Ok(())
+}

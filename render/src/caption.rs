@@ -20,6 +20,12 @@ pub fn episode_caption(task: &str, control_step: usize, total_return: f64) -> St
     format!("{task}  step {control_step}  return {total_return:.2}")
 }
 
+/// The caption of a design frame: the task and how many design steps of
+/// how many made the canvas.
+pub fn design_caption(task: &str, design_step: usize, design_steps: usize) -> String {
+    format!("{task}  design {design_step}/{design_steps}")
+}
+
 /// The caption scale for a view of `cell_px` pixels per voxel: font pixels
 /// grow with the voxels, one screen pixel each up to 15 px per voxel.
 pub fn caption_scale(cell_px: u32) -> usize {

@@ -16,13 +16,17 @@
 //! A caption ([`crate::caption`]: task, control step, return so far) is
 //! drawn over the top-left corner unless turned off.
 //!
+//! A design that takes several steps (CuCo's growth) comes first: each
+//! canvas with a voxel in it, before the body exists in the world, as a
+//! grid of cells ([`draw_design`]), each shown [`DESIGN_DELAY_CS`].
+//!
 //! Frames are palette images, drawn straight into palette indices with no
 //! anti-aliasing, so the GIF holds exactly the colours drawn and the same
 //! episode gives the same bytes.
 
 use crate::caption::{caption_scale, draw_caption};
 use crate::{material_rgb, RenderError};
-use preco_sim::{Material, Simulator, VOXEL_SIZE};
+use preco_sim::{Body, Material, Simulator, VOXEL_SIZE};
 use std::borrow::Cow;
 
 /// What a frame shows: `width_cells` × `height_cells` voxels of the world at
@@ -226,6 +230,41 @@ pub fn draw_frame(
     Ok(())
 }
 
+/// Draws a design canvas, the body as designed so far (before it exists in
+/// the world): its cells at `view.cell_px` pixels each, centred across the
+/// frame with the bottom row on the line the camera keeps a robot's centre
+/// at ([`View::FOLLOW_HEIGHT`]). Every cell has a one-pixel grid border;
+/// an empty cell is background inside it, any other its material's colour.
+/// A canvas larger than the frame is clipped.
+pub fn draw_design(canvas: &Body, view: &View, pixels: &mut Vec<u8>) -> Result<(), RenderError> {
+    let (w, h) = view.size_px()?;
+    let (w, h) = (usize::from(w), usize::from(h));
+    pixels.clear();
+    pixels.resize(w * h, BACKGROUND);
+    let cell = view.cell_px as i64;
+    let (cols, rows) = (canvas.width() as i64, canvas.height() as i64);
+    let left = (w as i64 - cols * cell) / 2;
+    let bottom = h as i64 - (h as f64 * View::FOLLOW_HEIGHT).round() as i64;
+    let top = bottom - rows * cell;
+    for r in 0..rows {
+        for c in 0..cols {
+            let material = canvas.get(r as usize, c as usize);
+            let inside = match material {
+                Material::Empty => BACKGROUND,
+                m => palette_index(m),
+            };
+            let (x0, y0) = (left + c * cell, top + r * cell);
+            for y in y0.max(0)..(y0 + cell).min(h as i64) {
+                for x in x0.max(0)..(x0 + cell).min(w as i64) {
+                    let border = x == x0 || y == y0 || x == x0 + cell - 1 || y == y0 + cell - 1;
+                    pixels[y as usize * w + x as usize] = if border { GRID } else { inside };
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// One-pixel lines at every [`GRID_CELLS`] voxels of world x and y: the
 /// pixel column (row) whose span holds such a line.
 fn draw_grid(left: f64, bottom: f64, scale: f64, w: usize, h: usize, pixels: &mut [u8]) {
@@ -295,8 +334,13 @@ fn fill_quad(corners: &[(f64, f64); 4], colour: u8, w: usize, h: usize, pixels: 
     }
 }
 
+/// How long each design frame is shown, in hundredths of a second: a design
+/// takes a handful of steps, each worth a look.
+pub const DESIGN_DELAY_CS: u16 = 25;
+
 /// An animated GIF being recorded, state by state, in memory: the first
-/// state, every `every`th after it and the last become frames.
+/// state, every `every`th after it and the last become frames, after a
+/// frame for each design canvas recorded before them.
 pub struct EpisodeGif {
     view: View,
     size: (u16, u16),
@@ -387,15 +431,49 @@ impl EpisodeGif {
         }
     }
 
+    /// Records a design canvas as a frame of its own, shown
+    /// [`DESIGN_DELAY_CS`] whatever the GIF's delay and stride (a canvas
+    /// with no voxel is skipped: it shows nothing). Design frames come
+    /// before the episode's: one recorded after a world state is refused.
+    pub fn record_design(&mut self, canvas: &Body, caption: &str) -> Result<(), RenderError> {
+        if self.seen > 0 {
+            return Err(RenderError::DesignAfterEpisode);
+        }
+        if canvas.voxel_count() == 0 {
+            return Ok(());
+        }
+        draw_design(canvas, &self.view, &mut self.pixels)?;
+        if self.captions {
+            let (w, h) = (usize::from(self.size.0), usize::from(self.size.1));
+            let scale = caption_scale(self.view.cell_px);
+            draw_caption(caption, scale, w, h, &mut self.pixels);
+        }
+        self.pending = true;
+        self.keep_for(DESIGN_DELAY_CS)
+    }
+
+    /// [`EpisodeGif::record_design`] for a watcher that cannot fail, as
+    /// [`EpisodeGif::watch`].
+    pub fn watch_design(&mut self, canvas: &Body, caption: &str) {
+        if self.failed.is_none() {
+            self.failed = self.record_design(canvas, caption).err();
+        }
+    }
+
     /// Appends the pending state as a frame.
     fn keep(&mut self) -> Result<(), RenderError> {
+        self.keep_for(self.delay_cs)
+    }
+
+    /// Appends the pending picture as a frame shown `delay_cs`.
+    fn keep_for(&mut self, delay_cs: u16) -> Result<(), RenderError> {
         if !self.pending {
             return Ok(());
         }
         let frame = gif::Frame {
             width: self.size.0,
             height: self.size.1,
-            delay: self.delay_cs,
+            delay: delay_cs,
             buffer: Cow::Borrowed(&self.pixels),
             ..gif::Frame::default()
         };

@@ -100,6 +100,9 @@ pub enum RenderError {
         /// The body's material codes, row by row.
         body: String,
     },
+    /// A design canvas recorded after the episode's world states began.
+    #[error("a design frame was recorded after the episode's first world state")]
+    DesignAfterEpisode,
     /// An episode GIF was finished before any frame was added.
     #[error("the episode has no frame to draw (the body never reached the control stage)")]
     NoFrames,

@@ -285,3 +285,51 @@ fn actuators_are_drawn_darker_while_contracted_and_lighter_while_expanded() {
     assert!(colours.contains(&palette_index(Material::Rigid)));
     assert!(colours.contains(&palette_index(Material::Soft)));
 }
+
+#[test]
+fn a_growing_design_comes_first_one_held_frame_per_canvas_with_a_voxel() {
+    use preco_render::episode::{draw_design, DESIGN_DELAY_CS};
+    let view = View::default();
+    let cell = view.cell_px as usize;
+    let (w, h) = view.size_px().unwrap();
+    let (w, h) = (usize::from(w), usize::from(h));
+    // The canvas is centred across the frame, its bottom row on the
+    // follow line; a cell has a grid border and its material inside.
+    let mut canvas = Body::empty(3, 3);
+    canvas.set(1, 1, Material::Rigid);
+    canvas.set(2, 0, Material::VerticalActuator);
+    let mut pixels = Vec::new();
+    draw_design(&canvas, &view, &mut pixels).unwrap();
+    let left = (w - 3 * cell) / 2;
+    let bottom = h - (h as f64 * View::FOLLOW_HEIGHT).round() as usize;
+    let top = bottom - 3 * cell;
+    let centre =
+        |r: usize, c: usize| pixels[(top + r * cell + cell / 2) * w + left + c * cell + cell / 2];
+    assert_eq!(centre(1, 1), palette_index(Material::Rigid));
+    assert_eq!(centre(2, 0), palette_index(Material::VerticalActuator));
+    assert_eq!(centre(0, 0), BACKGROUND, "an empty cell");
+    assert_eq!(pixels[top * w + left], GRID, "a cell's border");
+    assert_eq!(pixels[(top - 1) * w + left], BACKGROUND, "above the canvas");
+
+    // An empty canvas is no frame; each other is one, held longer than the
+    // episode's, and the episode's states follow at their own delay.
+    let (sim, robot) = walker_sim();
+    let mut gif = EpisodeGif::new(view, 2, 1).unwrap();
+    gif.record_design(&Body::empty(3, 3), "design 0/2").unwrap();
+    gif.record_design(&canvas, "design 1/2").unwrap();
+    gif.record(&sim, robot, "step 0").unwrap();
+    assert!(matches!(
+        gif.record_design(&canvas, "late"),
+        Err(RenderError::DesignAfterEpisode)
+    ));
+    let (bytes, frames) = gif.finish().unwrap();
+    assert_eq!(frames, 2);
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::Indexed);
+    let mut decoder = options.read_info(bytes.as_slice()).unwrap();
+    let mut delays = Vec::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        delays.push(frame.delay);
+    }
+    assert_eq!(delays, [DESIGN_DELAY_CS, 2]);
+}

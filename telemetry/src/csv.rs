@@ -102,16 +102,8 @@ impl CsvLog {
                 got: values.len(),
             });
         }
-        use std::fmt::Write as _;
         self.line.clear();
-        for (i, v) in values.iter().enumerate() {
-            if i > 0 {
-                self.line.push(',');
-            }
-            // Writing into a String cannot fail.
-            let _ = write!(self.line, "{v}");
-        }
-        self.line.push('\n');
+        push_row_line(&mut self.line, values);
         self.file
             .write_all(self.line.as_bytes())
             .and_then(|()| self.file.flush())
@@ -130,7 +122,7 @@ impl CsvLog {
 }
 
 /// A metrics CSV read back: its columns and numeric rows.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct CsvTable {
     /// Column names, in order.
     pub columns: Vec<String>,
@@ -139,6 +131,38 @@ pub struct CsvTable {
 }
 
 impl CsvTable {
+    /// Adds a row of named values: a name not seen before becomes a new last
+    /// column (NaN in the rows before), and a column the row does not name
+    /// is NaN in it. A name given twice keeps its last value.
+    pub fn push_named_row(&mut self, values: impl IntoIterator<Item = (String, f64)>) {
+        let mut row = vec![f64::NAN; self.columns.len()];
+        for (name, value) in values {
+            match self.columns.iter().position(|c| *c == name) {
+                Some(k) => row[k] = value,
+                None => {
+                    self.columns.push(name);
+                    for r in &mut self.rows {
+                        r.push(f64::NAN);
+                    }
+                    row.push(value);
+                }
+            }
+        }
+        self.rows.push(row);
+    }
+
+    /// The table as the text [`CsvLog`] writes: the header line, then one
+    /// line per row. Fails as [`CsvLog::open`] does for bad column names.
+    pub fn to_csv(&self) -> Result<String> {
+        let names: Vec<&str> = self.columns.iter().map(String::as_str).collect();
+        let mut text = header_line(&names)?;
+        text.push('\n');
+        for row in &self.rows {
+            push_row_line(&mut text, row);
+        }
+        Ok(text)
+    }
+
     /// The values of column `name`, row by row; `None` if there is no such
     /// column.
     pub fn column(&self, name: &str) -> Option<Vec<f64>> {
@@ -238,6 +262,20 @@ fn parse_header(line: &str) -> Option<Vec<String>> {
 }
 
 /// Checks the column list and returns its CSV header line (no line break).
+/// One row's line, as every CSV here writes it: shortest round-trip values
+/// separated by commas, then a line break.
+fn push_row_line(out: &mut String, values: &[f64]) {
+    use std::fmt::Write as _;
+    for (i, v) in values.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        // Writing into a String cannot fail.
+        let _ = write!(out, "{v}");
+    }
+    out.push('\n');
+}
+
 pub(crate) fn header_line(columns: &[&str]) -> Result<String> {
     if columns.is_empty() {
         return Err(TelemetryError::NoColumns);
@@ -269,6 +307,29 @@ pub(crate) fn header_line(columns: &[&str]) -> Result<String> {
 mod tests {
     use super::*;
     use std::fs;
+
+    #[test]
+    fn named_rows_make_a_column_per_name_and_write_back_as_the_log_would() {
+        let mut t = CsvTable::default();
+        let row = |pairs: &[(&str, f64)]| -> Vec<(String, f64)> {
+            pairs.iter().map(|(n, v)| (n.to_string(), *v)).collect()
+        };
+        t.push_named_row(row(&[("step", 0.0), ("train_score", 0.5)]));
+        t.push_named_row(row(&[("step", 1.0), ("eval_score", 2.25)]));
+        t.push_named_row(row(&[("eval_score", 3.0), ("step", 2.0)]));
+        assert_eq!(t.columns, ["step", "train_score", "eval_score"]);
+        let text = t.to_csv().unwrap();
+        assert_eq!(
+            text,
+            "step,train_score,eval_score\n0,0.5,NaN\n1,NaN,2.25\n2,NaN,3\n"
+        );
+        let path = std::env::temp_dir().join(format!("preco-csv-named-{}.csv", std::process::id()));
+        std::fs::write(&path, &text).unwrap();
+        let back = read_csv(&path).unwrap();
+        assert_eq!(back.to_csv().unwrap(), text, "read back, written again");
+        std::fs::remove_file(&path).unwrap();
+        assert!(CsvTable::default().to_csv().is_err(), "no columns");
+    }
 
     fn temp_path(name: &str) -> PathBuf {
         let p = std::env::temp_dir().join(format!("preco-csv-{}-{name}", std::process::id()));

@@ -38,7 +38,7 @@ mod tensorboard;
 pub mod tfrecord;
 
 pub use csv::{read_csv, CsvLog, CsvTable};
-pub use sink::{MetricsSink, CSV_FILE_NAME};
+pub use sink::{MetricsSink, CSV_FILE_NAME, STEP_COLUMN};
 pub use tensorboard::{read_events, TensorBoardWriter, FILE_VERSION};
 
 use std::io;

@@ -28,6 +28,9 @@ pub struct MetricsSink {
     scalars: Vec<(usize, f32)>,
 }
 
+/// The first column of every metrics CSV: the iteration ("step").
+pub const STEP_COLUMN: &str = "step";
+
 impl MetricsSink {
     /// Opens the sink in `dir` (created if missing) for the metric `columns`,
     /// which must be distinct, non-empty, free of control characters, and
@@ -38,7 +41,7 @@ impl MetricsSink {
             return Err(TelemetryError::NoColumns);
         }
         let mut all = Vec::with_capacity(columns.len() + 1);
-        all.push("step");
+        all.push(STEP_COLUMN);
         all.extend_from_slice(columns);
         // Validate before touching the file system.
         header_line(&all)?;
@@ -202,7 +205,7 @@ mod tests {
             Err(TelemetryError::NoColumns)
         ));
         assert!(matches!(
-            MetricsSink::new(&dir, &["step"]),
+            MetricsSink::new(&dir, &[STEP_COLUMN]),
             Err(TelemetryError::DuplicateColumn(_))
         ));
         assert!(!dir.exists(), "validation happens before creating anything");

@@ -5,6 +5,7 @@
 use preco_policy::store::TensorFile;
 use preco_policy::PolicyConfig;
 use preco_proto::v1;
+use preco_proto::v1::cluster_client::ClusterClient;
 use preco_proto::v1::coordinator_client::CoordinatorClient;
 use preco_proto::v1::learner_client::LearnerClient;
 use preco_system_tests::{scratch, start_coordinator, Proc};
@@ -76,6 +77,8 @@ fn bad_messages_get_a_status_naming_the_field_and_the_services_keep_serving() {
             "127.0.0.1:0",
             "--data",
             &data,
+            "--learner-id",
+            "learner-bad",
         ],
         true,
     );
@@ -174,6 +177,58 @@ fn bad_messages_get_a_status_naming_the_field_and_the_services_keep_serving() {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         let work = work.expect("the learner never opened collection");
+
+        // Progress reports: stale (another learner), oversized or malformed;
+        // none of them reaches the job's history.
+        let mut cluster = ClusterClient::new(channel(&caddr).await);
+        let report = |learner: &str, metrics: Vec<v1::Metric>| v1::ProgressReport {
+            job_id: job.job_id.clone(),
+            learner_id: learner.into(),
+            metrics: Some(v1::IterationMetrics {
+                iteration: 0,
+                metrics,
+            }),
+            evaluation: None,
+        };
+        let metric = |name: String| v1::Metric { name, value: 1.0 };
+        expect_status(
+            cluster
+                .report_progress(report("learner-gone", vec![metric("timesteps".into())]))
+                .await,
+            Code::FailedPrecondition,
+            "learner-gone",
+        );
+        let flood: Vec<v1::Metric> = (0..600).map(|i| metric(format!("m{i}"))).collect();
+        expect_status(
+            cluster.report_progress(report("learner-bad", flood)).await,
+            Code::InvalidArgument,
+            "metrics.metrics",
+        );
+        expect_status(
+            cluster
+                .report_progress(report("learner-bad", vec![metric("x".repeat(4096))]))
+                .await,
+            Code::InvalidArgument,
+            "metrics.metrics[0].name",
+        );
+        let history = jobs
+            .get_job_history(v1::GetJobHistoryRequest {
+                job_id: job.job_id.clone(),
+                from_iteration: 0,
+            })
+            .await
+            .expect("history")
+            .into_inner();
+        assert!(history.iterations.is_empty(), "{history:?}");
+        expect_status(
+            jobs.get_job_history(v1::GetJobHistoryRequest {
+                job_id: "job-424242".into(),
+                from_iteration: 0,
+            })
+            .await,
+            Code::NotFound,
+            "job_id",
+        );
 
         // Unknown job and unknown slot.
         expect_status(

@@ -94,10 +94,34 @@ fn a_cluster_job_gives_the_same_bytes_and_metrics_as_preco_train() {
     let flags = job_flags("3", "128");
     let job = submit(&c, "pretrain", &flags);
     watch(&c, &job);
-    assert_same_as_preco_train(&c, &job, &flags);
+    let fetched = assert_same_as_preco_train(&c, &job, &flags);
     let shown = c.job(&job);
     assert_eq!(shown["state"], "succeeded");
     assert_eq!(shown["iteration"], 3);
+    // What the coordinator kept of the learner's reports is the job's
+    // metrics.csv, byte for byte, timings included (decisions D58).
+    let (code, history, err) = c.client(&["jobs", "history", &job]);
+    assert_eq!(code, 0, "jobs history failed: {err}");
+    assert_eq!(
+        history,
+        String::from_utf8_lossy(&read(&fetched.join("metrics.csv"))),
+        "the reported history differs from the job's metrics.csv"
+    );
+    let (code, evaluations, err) = c.client(&["jobs", "history", &job, "--evaluations"]);
+    assert_eq!(code, 0, "jobs history --evaluations failed: {err}");
+    let iterations: Vec<u64> = evaluations
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+            assert!(v["tasks"]["Walker-v0"].is_f64(), "{l}");
+            v["iteration"].as_u64().expect("iteration")
+        })
+        .collect();
+    assert_eq!(
+        iterations,
+        [0, 2],
+        "an evaluation every 2 iterations from the first"
+    );
     // Every process stops cleanly on SIGTERM.
     let mut c = c;
     let mut all: Vec<&mut preco_system_tests::Proc> = c.actors.iter_mut().collect();
@@ -272,6 +296,14 @@ fn finetune_and_evaluate_jobs_run_from_a_finished_job() {
     assert_eq!(results.len(), 2);
     assert_eq!(results[1]["task"], "Hurdler-v0");
     assert!(results.iter().all(|r| r["return"].is_number()));
+    // Its history holds that evaluation, task by task.
+    let (code, out, err) = c.client(&["jobs", "history", &evaluate, "--evaluations"]);
+    assert_eq!(code, 0, "jobs history --evaluations failed: {err}");
+    let reported: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON line");
+    for r in &results {
+        let task = r["task"].as_str().unwrap_or_default();
+        assert_eq!(reported["tasks"][task], r["return"], "{out}");
+    }
     // A fine-tune from a job that does not exist is refused, naming the field.
     let (code, _, err) = c.client(&[
         "submit",
