@@ -15,7 +15,7 @@
 //! let policy = Policy::new(policy_cfg, 0, &Device::Cpu).unwrap();
 //! let mut worker = TaskWorker::new(WorkerConfig::new(TaskId::Walker, 2, 2)).unwrap();
 //! let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-//! let batch = worker.collect(&policy, 0, 8, &mut rng).unwrap();
+//! let batch = worker.collect(&policy, 0, 0, 8, &mut rng).unwrap();
 //! assert_eq!(batch.len(), 16);
 //! assert!(batch.obs.design[0]); // every episode starts with its design step
 //! ```

@@ -189,6 +189,7 @@ pub fn worker_config(a: &SlotAssignment) -> WorkerConfig {
         fixed_connections: a.fixed_connections.clone(),
         initial_design: a.initial_design.clone(),
         gamma: a.gamma,
+        empty_floor: a.empty_floor,
         ..WorkerConfig::new(a.task, a.n_envs, a.other_dim)
     }
 }
@@ -342,7 +343,7 @@ async fn collect_iteration(
         let (worker, policy, result) = tokio::task::spawn_blocking(move || {
             let mut rng = stream(seed, iteration, stream_id);
             let r = worker
-                .collect(&policy, version, horizon, &mut rng)
+                .collect(&policy, version, iteration, horizon, &mut rng)
                 .and_then(|b| Ok((b, worker.state_bytes()?)));
             (worker, policy, r)
         })

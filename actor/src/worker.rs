@@ -6,7 +6,7 @@ use preco_envs::{
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
-use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyError, RunningMeanStd};
+use preco_policy::{ActMode, EmptyFloor, ObsBatch, ObsRow, Policy, PolicyError, RunningMeanStd};
 use preco_sim::Body;
 use rand::Rng;
 use std::collections::VecDeque;
@@ -71,6 +71,10 @@ pub struct WorkerConfig {
     pub clip_obs: f64,
     /// Clip of normalised rewards.
     pub clip_reward: f64,
+    /// The floor on the empty material that training designs are sampled
+    /// under, by iteration (decisions D60; `None`: the policy's own
+    /// distribution). Evaluations take the policy's own argmax.
+    pub empty_floor: Option<EmptyFloor>,
 }
 
 impl WorkerConfig {
@@ -89,6 +93,7 @@ impl WorkerConfig {
             gamma: 0.99,
             clip_obs: 10.0,
             clip_reward: 10.0,
+            empty_floor: None,
         }
     }
 
@@ -399,14 +404,17 @@ impl TaskWorker {
 
     /// Runs `horizon` steps of every environment with `policy` (sampling),
     /// continuing episodes across calls, and returns the trajectories tagged
-    /// with `version`.
+    /// with `version`; `iteration` is the run's iteration they belong to,
+    /// which sets the floor on the empty material (D60).
     pub fn collect<R: Rng>(
         &mut self,
         policy: &Policy,
         version: u64,
+        iteration: usize,
         horizon: usize,
         rng: &mut R,
     ) -> Result<TrajectoryBatch, WorkerError> {
+        let floor = EmptyFloor::of(self.config.empty_floor.as_ref(), iteration);
         self.check_policy(policy)?;
         let e = self.envs.len();
         let n = self.config.n_cells();
@@ -433,7 +441,7 @@ impl TaskWorker {
         };
         for _ in 0..horizon {
             let batch = self.observation_batch(policy)?;
-            let acted = policy.act(&batch, ActMode::Sample, rng)?;
+            let acted = policy.act_floored(&batch, ActMode::Sample, floor, rng)?;
             t.obs.extend(&batch)?;
             let actions: Vec<Vec<f64>> = acted
                 .actions

@@ -24,7 +24,7 @@ fn trajectories_start_with_design_and_are_normalised() {
     let policy = small_policy(14);
     let mut w = TaskWorker::new(WorkerConfig::new(TaskId::UpStepper, 3, 14)).unwrap();
     let mut rng = StdRng::seed_from_u64(1);
-    let t = w.collect(&policy, 7, 40, &mut rng).unwrap();
+    let t = w.collect(&policy, 7, 7, 40, &mut rng).unwrap();
     t.validate().unwrap();
     assert_eq!(t.policy_version, 7);
     assert!(
@@ -50,7 +50,7 @@ fn trajectories_start_with_design_and_are_normalised() {
     assert!(t.episodes.iter().all(|e| e.design_success || e.length == 1));
     let wrong = small_policy(2);
     assert!(w
-        .collect(&wrong, 0, 1, &mut rng)
+        .collect(&wrong, 0, 0, 1, &mut rng)
         .unwrap_err()
         .to_string()
         .contains("task-vector width"));
@@ -62,12 +62,12 @@ fn a_restored_worker_continues_exactly() {
     let config = WorkerConfig::new(TaskId::Walker, 2, 2);
     let mut whole = TaskWorker::new(config.clone()).unwrap();
     let mut rng = StdRng::seed_from_u64(3);
-    let a1 = whole.collect(&policy, 0, 30, &mut rng).unwrap();
-    let a2 = whole.collect(&policy, 0, 30, &mut rng).unwrap();
+    let a1 = whole.collect(&policy, 0, 0, 30, &mut rng).unwrap();
+    let a2 = whole.collect(&policy, 0, 0, 30, &mut rng).unwrap();
 
     let mut half = TaskWorker::new(config.clone()).unwrap();
     let mut rng = StdRng::seed_from_u64(3);
-    let b1 = half.collect(&policy, 0, 30, &mut rng).unwrap();
+    let b1 = half.collect(&policy, 0, 0, 30, &mut rng).unwrap();
     let mut f = TensorFile::default();
     half.write(&mut f);
     let dir = std::env::temp_dir().join(format!("preco-actor-{}", std::process::id()));
@@ -76,7 +76,7 @@ fn a_restored_worker_continues_exactly() {
     drop(half);
     let mut restored =
         TaskWorker::restore(config, &TensorFile::load(&path).unwrap(), &path).unwrap();
-    let b2 = restored.collect(&policy, 0, 30, &mut rng).unwrap();
+    let b2 = restored.collect(&policy, 0, 0, 30, &mut rng).unwrap();
     assert_eq!(a1, b1);
     assert_eq!(
         a2, b2,
@@ -94,7 +94,7 @@ fn a_worker_holding_bodies_starts_their_next_episodes_in_control_and_resumes_the
     let run = |halves: bool| {
         let mut w = TaskWorker::new(config.clone()).unwrap();
         let mut rng = StdRng::seed_from_u64(5);
-        let first = w.collect(&policy, 0, 700, &mut rng).unwrap();
+        let first = w.collect(&policy, 0, 0, 700, &mut rng).unwrap();
         let mut file = TensorFile::default();
         w.write(&mut file);
         if halves {
@@ -102,7 +102,7 @@ fn a_worker_holding_bodies_starts_their_next_episodes_in_control_and_resumes_the
             let back = TensorFile::from_bytes(&file.to_bytes().unwrap(), path).unwrap();
             w = TaskWorker::restore(config.clone(), &back, path).unwrap();
         }
-        let second = w.collect(&policy, 0, 700, &mut rng).unwrap();
+        let second = w.collect(&policy, 0, 0, 700, &mut rng).unwrap();
         (first, second, file)
     };
     let (first, second, file) = run(false);
@@ -161,7 +161,7 @@ fn evaluation_after(weights_seed: u64, rollout_seed: u64) -> preco_actor::EvalRe
     config.fixed_body = Some(preco_sim::Body::from_codes(&body).unwrap());
     let mut w = TaskWorker::new(config.clone()).unwrap();
     let mut rng = StdRng::seed_from_u64(rollout_seed);
-    w.collect(&policy, 0, 40, &mut rng).unwrap();
+    w.collect(&policy, 0, 0, 40, &mut rng).unwrap();
     config.n_envs = 1;
     let first = evaluate(&policy, &config, w.obs_stats()).unwrap();
     let again = evaluate(&policy, &config, w.obs_stats()).unwrap();
@@ -192,4 +192,40 @@ fn evaluation_repeats_for_equal_seeds_and_differs_for_different_ones() {
         "rollout seeds 1 and 2 give the same return {}",
         a.total_return
     );
+}
+
+/// The materials of the design rows of `t`.
+fn designed_cells(t: &preco_policy::trajectory::TrajectoryBatch) -> Vec<f32> {
+    let n = t.obs.n_cells;
+    (0..t.len())
+        .filter(|&i| t.obs.design[i])
+        .flat_map(|i| t.actions[i * n..(i + 1) * n].iter().copied())
+        .collect()
+}
+
+#[test]
+fn designs_keep_empty_cells_under_the_floor_of_their_iteration_and_none_after_it() {
+    let policy = small_policy(14);
+    let floored = WorkerConfig {
+        empty_floor: Some(preco_policy::EmptyFloor {
+            probability: 0.5,
+            iterations: 4,
+        }),
+        ..WorkerConfig::new(TaskId::UpStepper, 8, 14)
+    };
+    let plain = WorkerConfig::new(TaskId::UpStepper, 8, 14);
+    let run = |config: &WorkerConfig, iteration: usize| {
+        let mut w = TaskWorker::new(config.clone()).unwrap();
+        w.collect(&policy, 0, iteration, 30, &mut StdRng::seed_from_u64(3))
+            .unwrap()
+    };
+    // From the floor's last iteration on, the same bytes as no floor (D60).
+    assert_eq!(run(&floored, 4), run(&plain, 4));
+    let share = |t| {
+        let cells = designed_cells(&t);
+        cells.iter().filter(|&&m| m == 0.0).count() as f64 / cells.len() as f64
+    };
+    let (with, without) = (share(run(&floored, 0)), share(run(&plain, 0)));
+    // Half the cells at least, against about a fifth from the fresh policy.
+    assert!(with > 0.45 && without < 0.35, "{with} against {without}");
 }

@@ -932,6 +932,7 @@ fn assignment(c: &TrainConfig, slot: &SlotId, learner: &str) -> Option<SlotAssig
         fixed_connections: w.fixed_connections.clone(),
         initial_design: w.initial_design.clone(),
         policy: c.policy.clone(),
+        empty_floor: w.empty_floor,
         learner_address: learner.to_string(),
     })
 }

@@ -639,6 +639,13 @@ fn check_config(config: TrainConfig, settings: &MecoSettings) -> Result<TrainCon
             "ppo.design_batch_iterations = {k}: MeCo's inner loops update the design every iteration"
         )));
     }
+    if config.ppo.empty_floor.is_some() {
+        // An inner loop's iterations are not the run's (D60).
+        return Err(TrainError::Config(
+            "ppo.empty_floor: MeCo's inner loops sample from the policy's own design distribution"
+                .into(),
+        ));
+    }
     if config.ppo.design_baseline == DesignBaseline::Episode {
         // An episode open at the end of an inner loop would never close:
         // the next loop starts a fresh learner (D51).
@@ -695,7 +702,7 @@ fn inner_loop(
         // The design weight's schedule counts a task's inner iterations,
         // each one PreCo iteration's steps per task, as the lr does (D31, D36).
         let w = config.ppo.design_weight_at(outer * n + i);
-        let stats = learner.update_weighted(&batches, lr, w, &mut rng)?;
+        let stats = learner.update_weighted(&batches, lr, w, 0.0, &mut rng)?;
         out.update_seconds += t1.elapsed().as_secs_f64();
         for b in &batches {
             out.finished += b.episodes.len();

@@ -39,13 +39,15 @@ pub trait RolloutSide: Send {
 /// What the loop asks of the side that learns.
 pub trait UpdateSide: Send {
     /// One update on an iteration's batches at learning rate `lr`, design
-    /// rows weighted `design_weight` (D33, D36), with `rng` for the
+    /// rows weighted `design_weight` (D33, D36) and sampled under the
+    /// empty-material floor `empty_floor` (D60), with `rng` for the
     /// minibatch permutations; the version counts up by one.
     fn update(
         &mut self,
         batches: &[TrajectoryBatch],
         lr: f64,
         design_weight: f64,
+        empty_floor: f64,
         rng: &mut StdRng,
     ) -> Result<UpdateStats, TrainError>;
 
@@ -66,6 +68,7 @@ impl UpdateSide for Learner {
         batches: &[TrajectoryBatch],
         lr: f64,
         design_weight: f64,
+        empty_floor: f64,
         rng: &mut StdRng,
     ) -> Result<UpdateStats, TrainError> {
         Ok(Learner::update_weighted(
@@ -73,6 +76,7 @@ impl UpdateSide for Learner {
             batches,
             lr,
             design_weight,
+            empty_floor,
             rng,
         )?)
     }
@@ -250,7 +254,7 @@ impl RolloutSide for EmbeddedRollouts {
             .par_iter_mut()
             .map(|(k, w)| {
                 let mut rng = stream(seed, iteration, rollout_stream(*k, w.config().shard));
-                w.collect(acting, acting_version, horizon, &mut rng)
+                w.collect(acting, acting_version, iteration, horizon, &mut rng)
             })
             .collect::<Result<Vec<_>, _>>()?;
         if self.lagged {

@@ -5,7 +5,7 @@
 use crate::train::TrainConfig;
 use preco_envs::InvalidDesign;
 use preco_learner::{ActionRatio, DesignBaseline, ValueClip};
-use preco_policy::Variant;
+use preco_policy::{EmptyFloor, Variant};
 use serde::{Deserialize, Serialize};
 
 /// The small preset's learning-rate horizon when a run keeps its iterations
@@ -125,6 +125,12 @@ pub struct RunSpec {
     /// Episodes each sampled body lives (D55).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub body_episodes: Option<usize>,
+    /// The floor on the empty material's probability at iteration 0 (D60).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub empty_floor: Option<f64>,
+    /// Iterations the floor falls to 0 over (default: half the run; D60).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub empty_floor_iterations: Option<usize>,
     /// Policy lag (0: synchronous).
     #[serde(default)]
     pub max_policy_lag: Option<usize>,
@@ -161,6 +167,11 @@ impl RunSpec {
             ),
             ("design_baseline", self.design_baseline.is_some()),
             ("body_episodes", self.body_episodes.is_some()),
+            ("empty_floor", self.empty_floor.is_some()),
+            (
+                "empty_floor_iterations",
+                self.empty_floor_iterations.is_some(),
+            ),
         ]
         .into_iter()
         .find_map(|(field, given)| given.then_some(field))
@@ -227,6 +238,15 @@ impl RunSpec {
         set!(c.ppo.design_baseline, self.design_baseline);
         set!(c.ppo.body_episodes, self.body_episodes.map(Some));
         set!(c.invalid_design, self.invalid_design);
+        // D60: the floor falls over half the run unless the spec says.
+        if let Some(probability) = self.empty_floor {
+            c.ppo.empty_floor = Some(EmptyFloor {
+                probability,
+                iterations: self
+                    .empty_floor_iterations
+                    .unwrap_or((c.iterations / 2).max(1)),
+            });
+        }
         set!(c.max_policy_lag, self.max_policy_lag);
         if let Some(rows) = &self.fixed_robot {
             c.height = rows.len();

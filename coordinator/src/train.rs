@@ -11,7 +11,7 @@ use preco_learner::{
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::TrajectoryBatch;
-use preco_policy::{Policy, PolicyConfig, PolicyError};
+use preco_policy::{EmptyFloor, Policy, PolicyConfig, PolicyError};
 use preco_streams::{stream, UPDATE_STREAM};
 use preco_telemetry::MetricsSink;
 use serde::{Deserialize, Serialize};
@@ -314,6 +314,21 @@ impl TrainConfig {
                 ));
             }
         }
+        if self.ppo.empty_floor.is_some() {
+            // D60: the floor lifts the empty material of PreCo's one-step
+            // design; a fixed robot designs nothing and CuCo's NCA grows
+            // from a seed under its own gate.
+            let why = if self.fixed_robot.is_some() {
+                Some("a fixed_robot has no design to sample")
+            } else if self.nca_design.is_some() {
+                Some("CuCo's NCA designer keeps the reference's distribution (decisions D30)")
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return bad(format!("ppo.empty_floor: {why}"));
+            }
+        }
         if let Some(n) = self.ppo.body_episodes.filter(|&n| n > 1) {
             if self.fixed_robot.is_some() {
                 return bad(format!(
@@ -449,6 +464,7 @@ impl TrainConfig {
         w.codesign.invalid_design = self.invalid_design;
         w.codesign.body_episodes = self.ppo.body_episodes.unwrap_or(1);
         w.gamma = self.ppo.gamma;
+        w.empty_floor = self.ppo.empty_floor;
         w.fixed_body = self
             .fixed_robot
             .as_ref()
@@ -1034,7 +1050,10 @@ impl Trainer {
         let t1 = Instant::now();
         let mut rng = stream(self.config.seed, j, UPDATE_STREAM);
         let design_weight = self.config.ppo.design_weight_at(j);
-        let update = self.updates.update(&batches, lr, design_weight, &mut rng)?;
+        let floor = EmptyFloor::of(self.config.ppo.empty_floor.as_ref(), j);
+        let update = self
+            .updates
+            .update(&batches, lr, design_weight, floor, &mut rng)?;
         let update_seconds = t1.elapsed().as_secs_f64();
         let finished: Vec<_> = batches.iter().flat_map(|b| b.episodes.iter()).collect();
         let design_success_rate = if finished.is_empty() {
@@ -1138,6 +1157,13 @@ impl Trainer {
         if p.design_baseline == DesignBaseline::Episode {
             tracing::info!(
                 "each body judged by its whole episode's return against the bodies whose episodes ended with it (decisions D51)"
+            );
+        }
+        if let Some(f) = &p.empty_floor {
+            tracing::info!(
+                "sampled designs keep each cell empty with probability at least {} falling to 0 over {} iterations (decisions D60)",
+                f.probability,
+                f.iterations
             );
         }
         if let Some(n) = p.body_episodes.filter(|&n| n > 1) {

@@ -125,6 +125,14 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             return Err(WireError::new(field, "0"));
         }
     }
+    if s.empty_floor.is_none() {
+        if let Some(n) = s.empty_floor_iterations {
+            return Err(WireError::new(
+                "spec.empty_floor_iterations",
+                format!("{n} without spec.empty_floor"),
+            ));
+        }
+    }
     let from_job = (!s.from_job.is_empty()).then(|| s.from_job.clone());
     Ok(Submission {
         kind,
@@ -157,6 +165,8 @@ pub fn submission_from_wire(spec: Option<v1::JobSpec>) -> Result<Submission, Wir
             invalid_design: named::<InvalidDesign>("spec.invalid_design", &s.invalid_design)?,
             design_baseline: named::<DesignBaseline>("spec.design_baseline", &s.design_baseline)?,
             body_episodes: opt(s.body_episodes),
+            empty_floor: s.empty_floor,
+            empty_floor_iterations: opt(s.empty_floor_iterations),
             value_clip: named::<ValueClip>("spec.value_clip", &s.value_clip)?,
             max_policy_lag: opt(s.max_policy_lag),
             stage_iterations: (!s.stage_iterations.is_empty())
@@ -214,6 +224,8 @@ pub fn spec_to_wire(kind: JobKind, spec: &RunSpec, from_job: Option<&str>) -> v1
             .map(|r| r.name().to_string())
             .unwrap_or_default(),
         body_episodes: u(spec.body_episodes),
+        empty_floor: spec.empty_floor,
+        empty_floor_iterations: u(spec.empty_floor_iterations),
         variant: match spec.variant {
             None => String::new(),
             Some(Variant::Shared) => "shared".into(),

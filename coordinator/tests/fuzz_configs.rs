@@ -103,6 +103,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 pick(&["", "critic", "population", "episode", "Population", "pop"]),
                 prop::collection::vec(prop_oneof![4 => 1..5u32, 1 => any::<u32>()], 0..3),
                 wild_count(),
+                (prop::option::weighted(0.2, wild_f64()), wild_count()),
             ),
         ),
     )
@@ -132,6 +133,7 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                     design_baseline,
                     stage_iterations,
                     body_episodes,
+                    (empty_floor, empty_floor_iterations),
                 ),
             ) = b;
             v1::JobSpec {
@@ -167,6 +169,8 @@ fn job_spec() -> impl Strategy<Value = v1::JobSpec> {
                 max_policy_lag: lag,
                 stage_iterations,
                 body_episodes,
+                empty_floor,
+                empty_floor_iterations,
             }
         })
 }
@@ -580,6 +584,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     DesignBaseline::Episode,
                 ])),
                 opt(count()),
+                (prop::option::weighted(0.2, wild_f64()), opt(count())),
             ),
         ),
     )
@@ -603,6 +608,7 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                     design_batch_iterations,
                     design_baseline,
                     body_episodes,
+                    (empty_floor, empty_floor_iterations),
                 ),
             ) = c;
             RunSpec {
@@ -633,6 +639,8 @@ fn run_spec() -> impl Strategy<Value = RunSpec> {
                 design_batch_iterations,
                 design_baseline,
                 body_episodes,
+                empty_floor,
+                empty_floor_iterations,
                 invalid_design,
                 max_policy_lag,
                 stage_iterations: None,
@@ -662,6 +670,7 @@ fn run_specs_resolve_or_refuse() {
             spec.design_weight,
             spec.design_entropy_coef,
             spec.design_lr_scale,
+            spec.empty_floor,
         ]
         .iter()
         .all(|v| v.is_none_or(f64::is_finite))

@@ -221,6 +221,44 @@ fn every_episode_designs_unless_told_and_a_bodys_lifetime_reaches_every_environm
 }
 
 #[test]
+fn designs_have_no_empty_floor_unless_told_and_a_floor_reaches_every_environment_over_half_the_run_by_default(
+) {
+    for preset in [Preset::Small, Preset::Paper] {
+        let mut s = spec(preset);
+        let c = s.to_config(None);
+        assert_eq!(c.ppo.empty_floor, None);
+        // Unset, the setting stays out of configs and checkpoints (D60).
+        stays_out_of_the_config(&c, "empty_floor");
+        s.iterations = Some(40);
+        s.empty_floor = Some(0.2);
+        let resolved = s.to_config(None).resolved().unwrap();
+        let half = preco_policy::EmptyFloor {
+            probability: 0.2,
+            iterations: 20,
+        };
+        assert_eq!(resolved.ppo.empty_floor, Some(half));
+        for shards in resolved.worker_configs().unwrap() {
+            for w in shards {
+                assert_eq!(w.empty_floor, Some(half));
+            }
+        }
+        s.empty_floor_iterations = Some(7);
+        assert_eq!(
+            s.to_config(None).ppo.empty_floor.map(|f| f.iterations),
+            Some(7)
+        );
+        // A fixed robot designs nothing to floor.
+        s.fixed_robot = Some(vec![vec![3, 3], vec![3, 3]]);
+        let e = s
+            .to_config(None)
+            .resolved()
+            .expect_err("refused")
+            .to_string();
+        assert!(e.contains("ppo.empty_floor: a fixed_robot"), "{e}");
+    }
+}
+
+#[test]
 fn an_invalid_design_ends_its_episode_unless_told_and_the_rule_reaches_every_environment() {
     for preset in [Preset::Small, Preset::Paper] {
         let mut s = spec(preset);

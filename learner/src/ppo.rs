@@ -12,7 +12,7 @@ use crate::LearnerError;
 use candle_core::{Tensor, Var};
 use preco_policy::store::TensorFile;
 use preco_policy::trajectory::TrajectoryBatch;
-use preco_policy::{ObsBatch, Policy, PolicyInput};
+use preco_policy::{EmptyFloor, ObsBatch, Policy, PolicyInput};
 use rand::seq::SliceRandom;
 use rand::Rng;
 use rayon::prelude::*;
@@ -112,6 +112,13 @@ pub struct PpoConfig {
     /// `design_baseline = episode`. A named option (D55).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub body_episodes: Option<usize>,
+    /// A floor on each cell's probability of the empty material, falling
+    /// to 0 over the run's first iterations (None: no floor, the
+    /// reference). The actors sample designs from the floored distribution
+    /// (`WorkerConfig::empty_floor`) and the update's ratios and entropy
+    /// read the floor of the iteration it trains. A named option (D60).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub empty_floor: Option<EmptyFloor>,
 }
 
 /// The baseline of design rows' advantages.
@@ -290,6 +297,7 @@ impl Default for PpoConfig {
             design_batch_iterations: None,
             design_baseline: DesignBaseline::Critic,
             body_episodes: None,
+            empty_floor: None,
         }
     }
 }
@@ -377,6 +385,11 @@ impl PpoConfig {
                     "needs design_baseline = episode",
                 );
             }
+        }
+        if let Some(floor) = &self.empty_floor {
+            floor.validate().map_err(|e| {
+                LearnerError::Config(format!("ppo.{} = {}: {}", e.field, e.value, e.requirement))
+            })?;
         }
         if let ValueClip::Range(c) = self.value_clip {
             if !ValueClip::valid_range(c) {
@@ -590,9 +603,21 @@ pub fn ppo_loss(
     input: &PolicyInput,
     t: &Targets,
 ) -> Result<(Tensor, LossStats), LearnerError> {
+    ppo_loss_floored(policy, cfg, input, t, 0.0)
+}
+
+/// [`ppo_loss`] with the design distribution under the empty-material
+/// floor `empty_floor` (decisions D60; 0: none).
+pub fn ppo_loss_floored(
+    policy: &Policy,
+    cfg: &PpoConfig,
+    input: &PolicyInput,
+    t: &Targets,
+    empty_floor: f64,
+) -> Result<(Tensor, LossStats), LearnerError> {
     let dev = policy.device();
     let b = input.len();
-    let ev = policy.evaluate(input, &t.actions)?;
+    let ev = policy.evaluate_floored(input, &t.actions, empty_floor)?;
     let old_lp = Tensor::from_slice(&t.old_log_probs, b, dev)?;
     let old_v = Tensor::from_slice(&t.old_values, b, dev)?;
     let ret = Tensor::from_slice(&t.returns, b, dev)?;
@@ -809,7 +834,9 @@ impl Learner {
         rng: &mut R,
     ) -> Result<UpdateStats, LearnerError> {
         let w = self.config.design_weight;
-        self.update_weighted(batches, lr, w, rng)
+        // A run from scratch is at iteration `version`.
+        let floor = EmptyFloor::of(self.config.empty_floor.as_ref(), self.version as usize);
+        self.update_weighted(batches, lr, w, floor, rng)
     }
 
     /// [`Learner::update`] with design rows weighted `design_weight` (this
@@ -818,12 +845,15 @@ impl Learner {
     /// `design_batch_iterations` (D46) the design rows are held until their
     /// batch is full, and weigh 0 in the updates that hold them. With
     /// `design_baseline = episode` (D51) a design row waits, untrained, for
-    /// the update in which its episode ends.
+    /// the update in which its episode ends. `empty_floor` is this
+    /// iteration's floor on the empty material (D60,
+    /// [`EmptyFloor::at`]; 0: none), under which its designs were sampled.
     pub fn update_weighted<R: Rng>(
         &mut self,
         batches: &[TrajectoryBatch],
         lr: f64,
         design_weight: f64,
+        empty_floor: f64,
         rng: &mut R,
     ) -> Result<UpdateStats, LearnerError> {
         // D46: this update either holds its design rows (they weigh 0 here)
@@ -962,7 +992,8 @@ impl Learner {
             mean_return: returns.iter().map(|&r| f64::from(r)).sum::<f64>() / rows as f64,
             ..UpdateStats::default()
         };
-        let (old_cells, design_entropy) = self.cell_pass(&obs, &actions, &old_lp, &stale)?;
+        let (old_cells, design_entropy) =
+            self.cell_pass(&obs, &actions, &old_lp, &stale, empty_floor)?;
         stats.design_entropy = design_entropy;
         let old_cells = (cfg.design_ratio == ActionRatio::PerCell
             || cfg.control_ratio == ActionRatio::PerCell)
@@ -986,7 +1017,8 @@ impl Learner {
                         let (input, targets) = self.minibatch(
                             &obs, chunk, &actions, &old_lp, &old_v, &returns, &adv, &old_cells,
                         )?;
-                        let (loss, s) = ppo_loss(&self.policy, &cfg, &input, &targets)?;
+                        let (loss, s) =
+                            ppo_loss_floored(&self.policy, &cfg, &input, &targets, empty_floor)?;
                         let grads = gradients(&loss, self.policy.vars())?;
                         Ok((chunk.len(), s, grads))
                     })
@@ -1026,7 +1058,10 @@ impl Learner {
             let (input, targets) = self.minibatch(
                 &obs, &sel, &actions, &old_lp, &old_v, &returns, &adv, &old_cells,
             )?;
-            stats.first_loss_after = ppo_loss(&self.policy, &cfg, &input, &targets)?.1.loss;
+            stats.first_loss_after =
+                ppo_loss_floored(&self.policy, &cfg, &input, &targets, empty_floor)?
+                    .1
+                    .loss;
         }
         stats.mean.mean_of(stats.gradient_steps.max(1) as f64);
         self.version += 1;
@@ -1078,6 +1113,7 @@ impl Learner {
         actions: &[f32],
         old_lp: &[f32],
         stale: &[bool],
+        empty_floor: f64,
     ) -> Result<(Vec<f32>, f64), LearnerError> {
         let n = obs.n_cells;
         let control = self.config.control_ratio == ActionRatio::PerCell;
@@ -1088,9 +1124,11 @@ impl Learner {
             .par_chunks(self.config.chunk_rows.max(1))
             .map(|chunk| {
                 let input = PolicyInput::new(obs, Some(chunk), self.policy.device())?;
-                let ev = self
-                    .policy
-                    .evaluate(&input, &cell_rows(actions, &input.order, n))?;
+                let ev = self.policy.evaluate_floored(
+                    &input,
+                    &cell_rows(actions, &input.order, n),
+                    empty_floor,
+                )?;
                 let nd = input.n_design;
                 let entropy = if nd > 0 {
                     f64::from(ev.entropy.narrow(0, 0, nd)?.sum_all()?.to_scalar::<f32>()?)

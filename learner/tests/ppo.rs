@@ -2,13 +2,15 @@
 //! problem, and exact save/restore of the learner.
 
 use candle_core::Device;
-use preco_learner::ppo::{gradients, ppo_loss, Targets};
+use preco_learner::ppo::{gradients, ppo_loss, ppo_loss_floored, Targets};
 use preco_learner::{
     population_design_advantages, ActionRatio, DesignBaseline, Learner, PpoConfig, ValueClip,
 };
 use preco_policy::store::{ArrayData, TensorFile};
 use preco_policy::trajectory::{EpisodeStats, TrajectoryBatch};
-use preco_policy::{ActMode, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant};
+use preco_policy::{
+    ActMode, EmptyFloor, ObsBatch, ObsRow, Policy, PolicyConfig, PolicyInput, Variant,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -572,6 +574,17 @@ fn collect(
     horizon: usize,
     rng: &mut StdRng,
 ) -> TrajectoryBatch {
+    collect_floored(learner, envs, horizon, 0.0, rng)
+}
+
+/// [`collect`] with designs sampled under the empty-material floor `floor`.
+fn collect_floored(
+    learner: &Learner,
+    envs: &mut [ToyEnv],
+    horizon: usize,
+    floor: f64,
+    rng: &mut StdRng,
+) -> TrajectoryBatch {
     let c = learner.policy.config().clone();
     let e = envs.len();
     let mut t = TrajectoryBatch {
@@ -608,7 +621,10 @@ fn collect(
     };
     for _ in 0..horizon {
         let b = rows(envs);
-        let acted = learner.policy.act(&b, ActMode::Sample, rng).unwrap();
+        let acted = learner
+            .policy
+            .act_floored(&b, ActMode::Sample, floor, rng)
+            .unwrap();
         t.obs.extend(&b).unwrap();
         for (i, env) in envs.iter_mut().enumerate() {
             let (r, done) = env.step(&acted.actions[i]);
@@ -1258,5 +1274,125 @@ fn a_held_body_keeps_its_design_row_open_through_its_earlier_episodes_and_a_chec
             e.contains(&format!("ppo.body_episodes = {n}")) && e.contains(why),
             "{e}"
         );
+    }
+}
+
+#[test]
+fn an_update_under_the_empty_floor_its_designs_were_sampled_with_reads_them_as_on_policy() {
+    let c = tiny(10, 4);
+    let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
+    let mut rng = StdRng::seed_from_u64(5);
+    let mut obs = ObsBatch::new(&c);
+    for i in 0..8 {
+        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        obs.push(ObsRow {
+            design: i < 5,
+            tokens: &tokens,
+            other: &[0.3, -0.2],
+            pad: &[0; 4],
+            act_mask: &[1, 0, 1, 0],
+        })
+        .unwrap();
+    }
+    let floor = 0.4;
+    let acted = policy
+        .act_floored(&obs, ActMode::Sample, floor, &mut rng)
+        .unwrap();
+    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
+    let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
+    let targets = Targets {
+        actions: input
+            .order
+            .iter()
+            .flat_map(|&i| acted.actions[i].clone())
+            .collect(),
+        old_log_probs: pick(&acted.log_probs),
+        old_values: pick(&acted.values),
+        returns: (0..8).map(|i| i as f32 * 0.3 - 1.0).collect(),
+        advantages: (0..8)
+            .map(|i| if i % 2 == 0 { 1.0 } else { -0.7 })
+            .collect(),
+        old_design_cell_log_probs: None,
+        old_control_cell_log_probs: None,
+    };
+    let cfg = PpoConfig {
+        design_ratio: ActionRatio::Joint,
+        control_ratio: ActionRatio::Joint,
+        ..PpoConfig::default()
+    };
+    // D60: the floor the actors sampled under gives ratio 1 on every row.
+    let (_, under) = ppo_loss_floored(&policy, &cfg, &input, &targets, floor).unwrap();
+    assert!(under.approx_kl.abs() < 1e-5, "{}", under.approx_kl);
+    assert_eq!(under.clip_fraction, 0.0);
+    // Read without it, the same designs look off-policy.
+    let (_, without) = ppo_loss(&policy, &cfg, &input, &targets).unwrap();
+    assert!(without.approx_kl.abs() > 1e-3, "{}", without.approx_kl);
+
+    // A learner's plain update reads its config's floor at its version.
+    let schedule = EmptyFloor {
+        probability: floor,
+        iterations: 10,
+    };
+    let mut t = collect_floored(
+        &Learner::new(
+            Policy::new(c.clone(), 3, &Device::Cpu).unwrap(),
+            cfg.clone(),
+        ),
+        &mut toy_envs(4),
+        32,
+        floor,
+        &mut StdRng::seed_from_u64(6),
+    );
+    t.policy_version = 0;
+    let floored_cfg = PpoConfig {
+        empty_floor: Some(schedule),
+        ..cfg.clone()
+    };
+    let mut a = Learner::new(
+        Policy::new(c.clone(), 3, &Device::Cpu).unwrap(),
+        floored_cfg,
+    );
+    let mut b = Learner::new(
+        Policy::new(c.clone(), 3, &Device::Cpu).unwrap(),
+        cfg.clone(),
+    );
+    let mut n = Learner::new(Policy::new(c, 3, &Device::Cpu).unwrap(), cfg);
+    a.update(
+        std::slice::from_ref(&t),
+        1e-3,
+        &mut StdRng::seed_from_u64(2),
+    )
+    .unwrap();
+    b.update_weighted(
+        std::slice::from_ref(&t),
+        1e-3,
+        1.0,
+        floor,
+        &mut StdRng::seed_from_u64(2),
+    )
+    .unwrap();
+    n.update(&[t], 1e-3, &mut StdRng::seed_from_u64(2)).unwrap();
+    let weights = |l: &Learner| l.policy.values().unwrap();
+    assert_eq!(weights(&a), weights(&b));
+    assert_ne!(weights(&a), weights(&n));
+}
+
+#[test]
+fn an_empty_floor_outside_zero_and_one_or_over_no_iterations_is_refused_by_name() {
+    for (probability, iterations, field) in [
+        (1.0, 10, "ppo.empty_floor.probability"),
+        (0.0, 10, "ppo.empty_floor.probability"),
+        (f64::NAN, 10, "ppo.empty_floor.probability"),
+        (0.2, 0, "ppo.empty_floor.iterations"),
+    ] {
+        let cfg = PpoConfig {
+            empty_floor: Some(EmptyFloor {
+                probability,
+                iterations,
+            }),
+            ..PpoConfig::default()
+        };
+        let e = cfg.validate().expect_err("refused").to_string();
+        assert!(e.contains(field), "{e}");
     }
 }

@@ -71,6 +71,19 @@ impl Policy {
         mode: ActMode,
         rng: &mut R,
     ) -> Result<Acted, PolicyError> {
+        self.act_floored(batch, mode, 0.0, rng)
+    }
+
+    /// [`Policy::act`] with design rows drawn from the distribution whose
+    /// empty material has the floor `empty_floor` (decisions D60; 0: the
+    /// policy's own distribution, byte for byte).
+    pub fn act_floored<R: Rng + ?Sized>(
+        &self,
+        batch: &ObsBatch,
+        mode: ActMode,
+        empty_floor: f64,
+        rng: &mut R,
+    ) -> Result<Acted, PolicyError> {
         let n = self.config().n_cells;
         let input = PolicyInput::new(batch, None, self.device())?;
         let out = self.forward_detached(&input)?;
@@ -91,11 +104,22 @@ impl Policy {
             if j < input.n_design {
                 for cell in 0..n {
                     let l = &logits[(j * n + cell) * N_MATERIALS..][..N_MATERIALS];
-                    let m = match mode {
-                        ActMode::Sample => dist::sample_categorical(l, rng),
-                        ActMode::Deterministic => dist::argmax(l),
+                    let m = if empty_floor == 0.0 {
+                        let m = match mode {
+                            ActMode::Sample => dist::sample_categorical(l, rng),
+                            ActMode::Deterministic => dist::argmax(l),
+                        };
+                        logp += dist::log_softmax(l)[m];
+                        m
+                    } else {
+                        let lp = dist::floored_log_probs(l, empty_floor);
+                        let m = match mode {
+                            ActMode::Sample => dist::sample_log_probs(&lp, rng),
+                            ActMode::Deterministic => dist::argmax_log_probs(&lp),
+                        };
+                        logp += lp[m];
+                        m
                     };
-                    logp += dist::log_softmax(l)[m];
                     action.push(m as f32);
                 }
             } else {
@@ -127,6 +151,19 @@ impl Policy {
         input: &PolicyInput,
         actions: &[f32],
     ) -> Result<Evaluation, PolicyError> {
+        self.evaluate_floored(input, actions, 0.0)
+    }
+
+    /// [`Policy::evaluate`] under the design distribution whose empty
+    /// material has the floor `empty_floor` (decisions D60; 0: the policy's
+    /// own): log-probabilities and entropies of design rows are those of the
+    /// floored distribution, with the graph through the logits.
+    pub fn evaluate_floored(
+        &self,
+        input: &PolicyInput,
+        actions: &[f32],
+        empty_floor: f64,
+    ) -> Result<Evaluation, PolicyError> {
         let n = self.config().n_cells;
         let (nd, nc) = (input.n_design, input.n_control());
         if actions.len() != input.len() * n {
@@ -156,7 +193,15 @@ impl Policy {
                 onehot[i * N_MATERIALS + m] = 1.0;
             }
             let onehot = Tensor::from_vec(onehot, (nd, n, N_MATERIALS), dev)?;
-            let ls = candle_nn::ops::log_softmax(&out.design_logits, D::Minus1)?;
+            let mut ls = candle_nn::ops::log_softmax(&out.design_logits, D::Minus1)?;
+            if empty_floor != 0.0 {
+                let mut lift = vec![0.0f32; N_MATERIALS];
+                lift[dist::EMPTY_MATERIAL] = empty_floor as f32;
+                let lift = Tensor::from_vec(lift, N_MATERIALS, dev)?;
+                ls = (ls.exp()? * (1.0 - empty_floor))?
+                    .broadcast_add(&lift)?
+                    .log()?;
+            }
             let chosen = (&ls * &onehot)?;
             parts_lp.push(chosen.sum((1, 2))?);
             design_cell_log_probs = Some(chosen.sum(2)?);

@@ -53,6 +53,7 @@ pub mod weights;
 
 pub use actions::{ActMode, Acted, Evaluation};
 pub use config::{ConfigError, PolicyConfig, Variant};
+pub use dist::EmptyFloor;
 pub use error::PolicyError;
 pub use input::{ObsBatch, ObsRow, PolicyInput};
 pub use model::{Policy, PolicyOutput};

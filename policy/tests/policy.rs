@@ -477,3 +477,88 @@ fn a_learned_sigma_and_task_encoders_are_parameters_the_loss_trains() {
         }
     }
 }
+
+#[test]
+fn a_floor_on_the_empty_material_is_the_distribution_sampled_evaluated_and_no_floor_is_the_policys_own(
+) {
+    let c = tiny(Variant::Shared);
+    let policy = Policy::new(c.clone(), 11, &Device::Cpu).unwrap();
+    let mut rng = StdRng::seed_from_u64(4);
+    let mut rows = Vec::new();
+    for i in 0..40 {
+        let (t, o, p, a) = control_row(&mut rng, &c, &[]);
+        rows.push((i % 4 != 3, t, o, p, a));
+    }
+    let batch = batch_of(&c, &rows);
+    // No floor: the policy's own distribution, draw for draw (D60).
+    let own = policy
+        .act(&batch, ActMode::Sample, &mut StdRng::seed_from_u64(9))
+        .unwrap();
+    let unfloored = policy
+        .act_floored(&batch, ActMode::Sample, 0.0, &mut StdRng::seed_from_u64(9))
+        .unwrap();
+    assert_eq!(own, unfloored);
+
+    let floor = 0.4;
+    let acted = policy
+        .act_floored(
+            &batch,
+            ActMode::Sample,
+            floor,
+            &mut StdRng::seed_from_u64(9),
+        )
+        .unwrap();
+    let input = PolicyInput::new(&batch, None, policy.device()).unwrap();
+    let out = policy.forward_detached(&input).unwrap();
+    let logits = flat(&out.design_logits);
+    let actions: Vec<f32> = input
+        .order
+        .iter()
+        .flat_map(|&r| acted.actions[r].clone())
+        .collect();
+    let ev = policy.evaluate_floored(&input, &actions, floor).unwrap();
+    let plain = policy.evaluate(&input, &actions).unwrap();
+    let (lp, plain_lp) = (
+        ev.log_probs.to_vec1::<f32>().unwrap(),
+        plain.log_probs.to_vec1::<f32>().unwrap(),
+    );
+    let ent = ev.entropy.to_vec1::<f32>().unwrap();
+    let n = c.n_cells;
+    let (mut empty, mut own_empty) = (0.0, 0.0);
+    for (j, &row) in input.order.iter().enumerate() {
+        let act = &acted.actions[row];
+        if j < input.n_design {
+            let (mut want_lp, mut want_ent) = (0.0, 0.0);
+            for cell in 0..n {
+                let l = &logits[(j * n + cell) * 5..][..5];
+                let q = dist::floored_log_probs(l, floor);
+                want_lp += q[act[cell] as usize];
+                want_ent -= q.iter().map(|x| x.exp() * x).sum::<f64>();
+                empty += q[0].exp();
+                own_empty += dist::log_softmax(l)[0].exp();
+            }
+            // What the actor stored is what the update reads.
+            assert!((f64::from(acted.log_probs[row]) - want_lp).abs() < 1e-4);
+            assert!((f64::from(lp[j]) - want_lp).abs() < 1e-4, "row {row}");
+            assert!((f64::from(ent[j]) - want_ent).abs() < 1e-4, "row {row}");
+            assert!((lp[j] - plain_lp[j]).abs() > 1e-3, "row {row}");
+        } else {
+            // Control rows are the policy's own with or without a floor.
+            assert_eq!(act, &own.actions[row]);
+            assert!((lp[j] - plain_lp[j]).abs() < 1e-6);
+        }
+    }
+    // The floor lifts the empty material's share of the cells.
+    let cells = (input.n_design * n) as f64;
+    let sampled = input.order[..input.n_design]
+        .iter()
+        .flat_map(|&r| acted.actions[r].iter())
+        .filter(|&&m| m == 0.0)
+        .count() as f64;
+    assert!(empty / cells >= floor && empty > own_empty);
+    let se = (0.25 / cells).sqrt();
+    assert!(
+        (sampled / cells - empty / cells).abs() < 5.0 * se,
+        "{sampled} of {cells} cells empty, expected {empty:.1}"
+    );
+}

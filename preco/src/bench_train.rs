@@ -92,7 +92,7 @@ fn run_case(
     // One warm-up iteration, then the measured ones.
     for it in 0..=iterations {
         let t = Instant::now();
-        let batch = worker.collect(&learner.policy, learner.version, horizon, &mut rng)?;
+        let batch = worker.collect(&learner.policy, learner.version, it, horizon, &mut rng)?;
         let r = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let lr = learner.config.lr;

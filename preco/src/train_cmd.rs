@@ -196,6 +196,15 @@ pub struct RunFlags {
     /// `--design-baseline episode`; decisions D55).
     #[arg(long)]
     body_episodes: Option<usize>,
+    /// A floor on each cell's probability of the empty material in sampled
+    /// designs, falling linearly to 0 over `--empty-floor-iterations`: a
+    /// number in (0, 1) (default: none, the reference; decisions D60).
+    #[arg(long)]
+    empty_floor: Option<f64>,
+    /// Iterations the empty-material floor falls to 0 over (default: half
+    /// the run).
+    #[arg(long, requires = "empty_floor")]
+    empty_floor_iterations: Option<usize>,
     /// What a sampled design that breaks EvoGym's validity rule (one
     /// 4-connected piece with an actuator) becomes: `end` (its episode ends
     /// with return 0, the reference and the default) or `keep-largest-part`
@@ -304,6 +313,8 @@ pub fn run_spec(a: &RunFlags, robot: Option<&PathBuf>) -> Result<RunSpec> {
         design_batch_iterations: a.design_batch_iterations,
         design_baseline: a.design_baseline,
         body_episodes: a.body_episodes,
+        empty_floor: a.empty_floor,
+        empty_floor_iterations: a.empty_floor_iterations,
         invalid_design: a.invalid_design,
         max_policy_lag: a.max_policy_lag,
         stage_iterations: None,
@@ -395,6 +406,11 @@ fn settings_given(r: &RunFlags) -> Vec<&'static str> {
         ),
         ("--design-baseline", r.design_baseline.is_some()),
         ("--body-episodes", r.body_episodes.is_some()),
+        ("--empty-floor", r.empty_floor.is_some()),
+        (
+            "--empty-floor-iterations",
+            r.empty_floor_iterations.is_some(),
+        ),
         ("--invalid-design", r.invalid_design.is_some()),
         ("--max-policy-lag", r.max_policy_lag.is_some()),
     ]
@@ -734,6 +750,9 @@ fn cuco_config(a: &TrainArgs) -> Result<CucoConfig> {
         None => {}
         Some("variant") => bail!(
             "--variant does not apply to --algo cuco (its network is the NCA and a controller)"
+        ),
+        Some("empty_floor" | "empty_floor_iterations") => bail!(
+            "--empty-floor does not apply to --algo cuco (its NCA grows each body from a seed under its own gate, decisions D30, D60)"
         ),
         Some(_) => bail!(
             "--design-weight, --design-weight-iterations, --design-entropy-coef, --design-lr-scale, \

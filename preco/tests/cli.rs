@@ -1142,6 +1142,33 @@ fn bodies_living_several_episodes_show_in_the_settings_and_without_an_episode_ba
 }
 
 #[test]
+fn an_empty_floor_shows_in_the_settings_and_a_bad_one_one_without_a_probability_or_one_for_another_algorithm_is_refused_by_name(
+) {
+    let tmp = TempDir::new("train-empty-floor");
+    let out = tmp.path("run");
+    let out = out.to_str().unwrap();
+    let floor = ppo_option_setting(
+        out,
+        "empty_floor",
+        &["--empty-floor", "0.2", "--empty-floor-iterations", "30"],
+    );
+    assert_eq!(
+        floor,
+        serde_json::json!({"probability": 0.2, "iterations": 30})
+    );
+    let o = walker_train(out, &["--empty-floor", "1.5", "--iterations", "1"]);
+    assert_ne!(o.status.code(), Some(0));
+    let e = stderr(&o);
+    assert!(
+        e.contains("ppo.empty_floor.probability = 1.5") && !e.contains("panicked"),
+        "{e}"
+    );
+    let e = walker_refusal(out, "--empty-floor-iterations", "30");
+    assert!(e.contains("--empty-floor"), "{e}");
+    refused_for_algorithms(out, &["meco", "cuco", "ga"], "--empty-floor", "0.2");
+}
+
+#[test]
 fn a_rule_for_invalid_designs_shows_in_the_settings_and_a_bad_one_or_one_without_a_design_is_refused_by_name(
 ) {
     let tmp = TempDir::new("train-invalid-design");

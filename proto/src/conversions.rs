@@ -7,7 +7,7 @@
 use crate::v1;
 use preco_envs::{CodesignConfig, DesignEncoding, InvalidDesign, TaskId};
 use preco_policy::trajectory::{ActorReport, EpisodeStats, TrajectoryBatch};
-use preco_policy::{ObsBatch, PolicyConfig};
+use preco_policy::{EmptyFloor, ObsBatch, PolicyConfig};
 use preco_sim::Body;
 
 /// A job's state as clients print it (`unknown` for a value this build
@@ -398,6 +398,8 @@ pub struct SlotAssignment {
     pub initial_design: Option<Body>,
     /// The network.
     pub policy: PolicyConfig,
+    /// The floor on the empty material designs are sampled under (D60).
+    pub empty_floor: Option<EmptyFloor>,
     /// The learner's address.
     pub learner_address: String,
 }
@@ -475,6 +477,10 @@ impl SlotAssignment {
             keep_largest_part: self.codesign.invalid_design == InvalidDesign::KeepLargestPart,
             body_episodes: self.codesign.body_episodes as u32,
             nca_design,
+            empty_floor: self.empty_floor.map(|f| v1::EmptyFloor {
+                probability: f.probability,
+                iterations: f.iterations as u32,
+            }),
         }
     }
 }
@@ -613,6 +619,25 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
         if a.learner_address.is_empty() {
             return Err(WireError::new("learner_address", "empty"));
         }
+        let empty_floor = match a.empty_floor {
+            None => None,
+            Some(f) => {
+                if fixed_body.is_some() || codesign.growth_gate {
+                    return Err(WireError::new(
+                        "empty_floor",
+                        "a floor on sampled designs needs PreCo's design step (none with a fixed body or CuCo's NCA)",
+                    ));
+                }
+                let floor = EmptyFloor {
+                    probability: f.probability,
+                    iterations: f.iterations as usize,
+                };
+                floor.validate().map_err(|e| {
+                    WireError::new(e.field, format!("{} {}", e.value, e.requirement))
+                })?;
+                Some(floor)
+            }
+        };
         Ok(SlotAssignment {
             slot,
             task,
@@ -627,6 +652,7 @@ impl TryFrom<v1::Assignment> for SlotAssignment {
             fixed_connections,
             initial_design,
             policy,
+            empty_floor,
             learner_address: a.learner_address,
         })
     }

@@ -773,7 +773,12 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                     prop::option::of(body()).prop_map(move |b| b.filter(|_| fixed)),
                     Just(job),
                     Just(addr),
-                    (Just(nca), prop::option::of(body()), 1..5usize),
+                    (
+                        Just(nca),
+                        prop::option::of(body()),
+                        1..5usize,
+                        prop::option::of((0.01f64..0.99, 1..1000usize)),
+                    ),
                 )
             },
         )
@@ -783,7 +788,7 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                 body,
                 (job_id, task_index, sep, repair),
                 learner_address,
-                (nca, canvas, lives),
+                (nca, canvas, lives, floor),
             )| {
                 let (task, shards, shard, n_envs, horizon, seed, w, h, gamma, pad) = head;
                 let other_dim = task.task_observation_len() + pad;
@@ -817,6 +822,7 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                     codesign.growth_gate = true;
                     codesign.design_encoding = preco_envs::DesignEncoding::Raw;
                 }
+                let designing = nca.is_none() && body.is_none();
                 SlotAssignment {
                     slot: SlotId {
                         job_id,
@@ -839,14 +845,24 @@ fn valid_assignment() -> impl Strategy<Value = SlotAssignment> {
                         .filter(|_| nca.is_some())
                         .map(|rows| Body::from_codes(&rows).expect("valid codes")),
                     policy,
+                    // D60: a floor needs PreCo's design step.
+                    empty_floor: floor
+                        .filter(|_| designing)
+                        .map(|(probability, iterations)| preco_policy::EmptyFloor {
+                            probability,
+                            iterations,
+                        }),
                     learner_address,
                 }
             },
         )
 }
 
-const ASSIGNMENT_FIELDS: [&str; 19] = [
+const ASSIGNMENT_FIELDS: [&str; 22] = [
     "body_episodes",
+    "empty_floor",
+    "empty_floor.iterations",
+    "empty_floor.probability",
     "nca_design",
     "nca_design.design_steps",
     "nca_design.initial_design",
@@ -909,6 +925,8 @@ enum AssignMutation {
     Body(Vec<i32>),
     /// CuCo's MDP: design steps and a canvas, or none.
     Nca(Option<(u32, Vec<i32>)>),
+    /// The empty-material floor (D60): a probability and iterations, or none.
+    Floor(Option<(f64, u32)>),
     /// Replace the policy JSON with this text.
     PolicyText(String),
     /// Set one numeric field of the policy JSON.
@@ -948,6 +966,11 @@ fn assign_mutation() -> impl Strategy<Value = AssignMutation> {
         3 => (0..POLICY_FIELDS.len(), prop_oneof![4 => -2..70i64, 1 => any::<i64>()])
             .prop_map(|(k, v)| AssignMutation::PolicyField(k, v)),
         1 => any::<usize>().prop_map(AssignMutation::PolicyCut),
+        1 => prop::option::of((
+            prop_oneof![3 => 0.0..1.0f64, 1 => any::<f64>()],
+            prop_oneof![3 => 0..4u32, 1 => any::<u32>()],
+        ))
+        .prop_map(AssignMutation::Floor),
         1 => prop_oneof![Just(String::new()), "[a-z:0-9]{1,5}"].prop_map(AssignMutation::Address),
     ]
 }
@@ -980,6 +1003,12 @@ fn mutate_assignment(a: &mut v1::Assignment, m: &AssignMutation) {
                     design_steps,
                     initial_design,
                 })
+        }
+        AssignMutation::Floor(f) => {
+            a.empty_floor = f.map(|(probability, iterations)| v1::EmptyFloor {
+                probability,
+                iterations,
+            })
         }
         AssignMutation::PolicyText(t) => a.policy_config_json = t.clone(),
         AssignMutation::PolicyField(k, v) => {

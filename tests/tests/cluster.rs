@@ -142,6 +142,10 @@ fn a_lagged_cluster_job_gives_the_same_bytes_as_a_lagged_preco_train() {
     let mut c = Cluster::start("lagged", 2);
     let mut flags = job_flags("6", "128");
     flags.extend(["--max-policy-lag".to_string(), "1".to_string()]);
+    // The empty-material floor (decisions D60) travels to the actors, who
+    // sample iteration j's designs under iteration j's floor while acting
+    // with the weights of j − 1; it ends at iteration 4, after the restart.
+    flags.extend(["--empty-floor", "0.3", "--empty-floor-iterations", "4"].map(String::from));
     let job = submit(&c, "pretrain", &flags);
     // A restart in a lagged run resumes with the weights its next
     // iteration was opened with (kept in the checkpoint).

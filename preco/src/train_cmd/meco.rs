@@ -84,6 +84,11 @@ pub(super) fn new_run_config(a: &TrainArgs) -> Result<(TrainConfig, MecoSettings
             "--design-baseline episode does not apply to --algo meco (an inner loop's learner lives one outer step, decisions D51)"
         );
     }
+    if a.run.empty_floor.is_some() {
+        bail!(
+            "--empty-floor does not apply to --algo meco (an inner loop's iterations are not the run's, decisions D60)"
+        );
+    }
     let mut config = build_config(a)?;
     if a.config.is_none() {
         if a.run.iterations.is_none() {
