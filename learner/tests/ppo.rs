@@ -37,6 +37,12 @@ fn tiny(token_dim: usize, n_cells: usize) -> PolicyConfig {
 /// offset from the current ones so that ratios and values are inside their
 /// clip ranges but away from the kinks.
 fn sampled_minibatch() -> (Policy, PolicyInput, Targets) {
+    sampled_minibatch_with(0.0, 0.03)
+}
+
+/// [`sampled_minibatch`] with designs sampled under the empty-material
+/// floor `floor` (D60) and old log-probs offset by `lp_offset`.
+fn sampled_minibatch_with(floor: f64, lp_offset: f32) -> (Policy, PolicyInput, Targets) {
     let c = tiny(10, 4);
     let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
     let mut rng = StdRng::seed_from_u64(5);
@@ -54,10 +60,15 @@ fn sampled_minibatch() -> (Policy, PolicyInput, Targets) {
         })
         .unwrap();
     }
-    let acted = policy.act(&obs, ActMode::Sample, &mut rng).unwrap();
+    let acted = policy
+        .act_floored(&obs, ActMode::Sample, floor, &mut rng)
+        .unwrap();
     let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
     let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
-    let old_lp: Vec<f32> = pick(&acted.log_probs).iter().map(|x| x + 0.03).collect();
+    let old_lp: Vec<f32> = pick(&acted.log_probs)
+        .iter()
+        .map(|x| x + lp_offset)
+        .collect();
     let old_v: Vec<f32> = pick(&acted.values).iter().map(|x| x - 0.02).collect();
     let targets = Targets {
         actions: input
@@ -1279,42 +1290,9 @@ fn a_held_body_keeps_its_design_row_open_through_its_earlier_episodes_and_a_chec
 
 #[test]
 fn an_update_under_the_empty_floor_its_designs_were_sampled_with_reads_them_as_on_policy() {
-    let c = tiny(10, 4);
-    let policy = Policy::new(c.clone(), 1, &Device::Cpu).unwrap();
-    let mut rng = StdRng::seed_from_u64(5);
-    let mut obs = ObsBatch::new(&c);
-    for i in 0..8 {
-        let tokens: Vec<f32> = (0..4 * 10).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        obs.push(ObsRow {
-            design: i < 5,
-            tokens: &tokens,
-            other: &[0.3, -0.2],
-            pad: &[0; 4],
-            act_mask: &[1, 0, 1, 0],
-        })
-        .unwrap();
-    }
     let floor = 0.4;
-    let acted = policy
-        .act_floored(&obs, ActMode::Sample, floor, &mut rng)
-        .unwrap();
-    let input = PolicyInput::new(&obs, None, &Device::Cpu).unwrap();
-    let pick = |v: &[f32]| input.order.iter().map(|&i| v[i]).collect::<Vec<f32>>();
-    let targets = Targets {
-        actions: input
-            .order
-            .iter()
-            .flat_map(|&i| acted.actions[i].clone())
-            .collect(),
-        old_log_probs: pick(&acted.log_probs),
-        old_values: pick(&acted.values),
-        returns: (0..8).map(|i| i as f32 * 0.3 - 1.0).collect(),
-        advantages: (0..8)
-            .map(|i| if i % 2 == 0 { 1.0 } else { -0.7 })
-            .collect(),
-        old_design_cell_log_probs: None,
-        old_control_cell_log_probs: None,
-    };
+    let (policy, input, targets) = sampled_minibatch_with(floor, 0.0);
+    let c = policy.config().clone();
     let cfg = PpoConfig {
         design_ratio: ActionRatio::Joint,
         control_ratio: ActionRatio::Joint,

@@ -115,7 +115,7 @@ impl Policy {
                         let lp = dist::floored_log_probs(l, empty_floor);
                         let m = match mode {
                             ActMode::Sample => dist::sample_log_probs(&lp, rng),
-                            ActMode::Deterministic => dist::argmax_log_probs(&lp),
+                            ActMode::Deterministic => dist::argmax(&lp),
                         };
                         logp += lp[m];
                         m

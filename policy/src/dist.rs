@@ -65,17 +65,6 @@ pub fn floored_log_probs(logits: &[f32], floor: f64) -> Vec<f64> {
         .collect()
 }
 
-/// The most likely category of log-probabilities (first on ties).
-pub fn argmax_log_probs(lp: &[f64]) -> usize {
-    let mut best = 0;
-    for (i, &x) in lp.iter().enumerate() {
-        if x > lp[best] {
-            best = i;
-        }
-    }
-    best
-}
-
 /// Samples one category from log-probabilities (inverse CDF on one uniform
 /// draw).
 pub fn sample_log_probs<R: Rng + ?Sized>(lp: &[f64], rng: &mut R) -> usize {
@@ -90,11 +79,12 @@ pub fn sample_log_probs<R: Rng + ?Sized>(lp: &[f64], rng: &mut R) -> usize {
     lp.len() - 1
 }
 
-/// The most likely category (first on ties, like `argmax`).
-pub fn argmax(logits: &[f32]) -> usize {
+/// The most likely category of logits or log-probabilities (first on ties,
+/// like `argmax`).
+pub fn argmax<T: PartialOrd>(logits: &[T]) -> usize {
     let mut best = 0;
-    for (i, &x) in logits.iter().enumerate() {
-        if x > logits[best] {
+    for (i, x) in logits.iter().enumerate() {
+        if *x > logits[best] {
             best = i;
         }
     }
