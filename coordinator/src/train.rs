@@ -299,15 +299,22 @@ impl TrainConfig {
         } else if self.fixed_connections.is_some() {
             return bad("fixed_connections without a fixed_robot".into());
         }
-        if !self.invalid_design.is_end() {
-            let why = if self.fixed_robot.is_some() {
-                Some("a fixed_robot has no design to repair")
+        // D44 and D60 act on PreCo's one-step design: a fixed robot designs
+        // nothing and CuCo's NCA grows from a seed under its own gate (D30).
+        let not_preco_design = |fixed: &'static str, cuco: &'static str| {
+            if self.fixed_robot.is_some() {
+                Some(fixed)
             } else if self.nca_design.is_some() {
-                Some("CuCo's NCA designer keeps the reference's rule (decisions D30)")
+                Some(cuco)
             } else {
                 None
-            };
-            if let Some(why) = why {
+            }
+        };
+        if !self.invalid_design.is_end() {
+            if let Some(why) = not_preco_design(
+                "a fixed_robot has no design to repair",
+                "CuCo's NCA designer keeps the reference's rule (decisions D30)",
+            ) {
                 return bad(format!(
                     "invalid_design = {}: {why}",
                     self.invalid_design.name()
@@ -315,17 +322,10 @@ impl TrainConfig {
             }
         }
         if self.ppo.empty_floor.is_some() {
-            // D60: the floor lifts the empty material of PreCo's one-step
-            // design; a fixed robot designs nothing and CuCo's NCA grows
-            // from a seed under its own gate.
-            let why = if self.fixed_robot.is_some() {
-                Some("a fixed_robot has no design to sample")
-            } else if self.nca_design.is_some() {
-                Some("CuCo's NCA designer keeps the reference's distribution (decisions D30)")
-            } else {
-                None
-            };
-            if let Some(why) = why {
+            if let Some(why) = not_preco_design(
+                "a fixed_robot has no design to sample",
+                "CuCo's NCA designer keeps the reference's distribution (decisions D30)",
+            ) {
                 return bad(format!("ppo.empty_floor: {why}"));
             }
         }
